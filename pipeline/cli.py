@@ -1,0 +1,51 @@
+"""The ``latmos`` command line: a thin layer over the stage functions.
+
+Every subcommand parses its arguments, calls one library function and prints its result. Errors
+that a user can cause (:class:`pipeline.errors.LatmosError`) print as one line, ``error: ...``, and
+exit with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Callable
+
+from pipeline.errors import LatmosError
+
+# Subcommand groups that live beside their library code; each module defines
+# ``add_subparser(subparsers)`` which registers the command and sets ``func`` (args -> exit code).
+_GROUPS = ["pipeline.cli_main", "pipeline.automata.cli", "pipeline.planning.cli"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="latmos", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for mod in _GROUPS:
+        try:
+            module = importlib.import_module(mod)
+        except ModuleNotFoundError as e:
+            if e.name == mod:  # the group is not part of this build
+                continue
+            raise
+        module.add_subparser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    func: Callable[[argparse.Namespace], int] = args.func
+    try:
+        return int(func(args) or 0)
+    except LatmosError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,271 @@
+"""The LATMOS task model: encoder slot → input projection → causal backbone → heads.
+
+This is the seam shared by the trainer, the key-step head, the planner and the automata benchmark
+(DESIGN.md §3.3)::
+
+    model = TaskModel(TaskModelConfig(obs_shape=[1536], hidden_dim=256))
+    out = model(obs, mask)                 # obs [B, T, *obs_shape], mask [B, T] bool (True = real)
+    out.latent                             # [B, T, H]  latent task states h_0..h_T
+    out.accept_logits                      # [B, T, 2]  logits of (reject, accept) per prefix
+    state = model.init_state(B)
+    out_t, state = model.step(obs[:, t], state)   # incremental; equals forward on the prefix
+    model.save_pretrained(dir); TaskModel.from_pretrained(dir)   # config.json + model.safetensors
+
+Observations are either vectors (frozen pretrained embeddings, symbol valuations, explicit state
+vectors) or images. The optional *task-specific encoder* (paper eq. 3) maps each observation to a
+vector; with ``encoder_concat`` its output is concatenated to the flattened observation, otherwise
+it replaces it (images). The acceptance head is the paper's: one hidden layer of width H/2,
+LeakyReLU, dropout, 2 logits (softmax gives P(accept)).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import torch
+from torch import nn
+
+from pipeline.backbones import BackboneState, build_backbone
+from pipeline.errors import LatmosModelError
+
+__all__ = ["TaskModelConfig", "TaskModel", "TaskOutput", "BackboneState", "build_encoder"]
+
+MODEL_TYPE = "latmos-task-model"
+CONFIG_NAME, WEIGHTS_NAME = "config.json", "model.safetensors"
+
+
+@dataclass
+class TaskModelConfig:
+    """Architecture of a :class:`TaskModel` (serialised as ``config.json``).
+
+    Attributes:
+        obs_shape: shape of one observation, e.g. ``[1536]`` (embedding) or ``[3, 64, 64]`` (image).
+        hidden_dim: width H of the latent task state.
+        backbone: ``attention`` (paper), ``gru`` or ``ssm``.
+        num_layers, num_heads, ff_dim: backbone depth, attention heads, feed-forward width.
+        dropout: dropout in backbone and heads.
+        max_len: longest sequence (attention positions).
+        ssm_state: SSM state size per channel.
+        encoder: task-specific encoder spec or ``None``: ``{"type": "mlp", "out_dim": 64,
+            "hidden": 128}`` for vectors, ``{"type": "cnn", "out_dim": 64, "channels": [16, 32, 64]}``
+            for images ``[C, H, W]`` (uint8 0..255 or float 0..1).
+        encoder_concat: concatenate the encoder output to the flattened observation (eq. 3) instead
+            of replacing it.
+        input_norm: LayerNorm the (encoded) observation before the input projection; evens out the
+            scale differences between feature sources.
+        meta: free-form metadata carried with the model (feature source, label space, obs type...).
+    """
+
+    obs_shape: list[int]
+    hidden_dim: int = 256
+    backbone: str = "attention"
+    num_layers: int = 4
+    num_heads: int = 4
+    ff_dim: int | None = None
+    dropout: float = 0.1
+    max_len: int = 1024
+    ssm_state: int = 16
+    encoder: dict[str, Any] | None = None
+    encoder_concat: bool = True
+    input_norm: bool = True
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"model_type": MODEL_TYPE, **asdict(self)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TaskModelConfig:
+        d = dict(d)
+        d.pop("model_type", None)
+        known = set(cls.__dataclass_fields__)
+        unknown = set(d) - known
+        if unknown:
+            raise LatmosModelError(f"config has unknown keys {sorted(unknown)}")
+        return cls(**d)
+
+
+class TaskOutput(NamedTuple):
+    """Outputs of :meth:`TaskModel.forward` (``[B, T, ...]``) or :meth:`TaskModel.step` (``[B, ...]``)."""
+
+    latent: torch.Tensor
+    accept_logits: torch.Tensor
+
+    @property
+    def p_accept(self) -> torch.Tensor:
+        """P(accept) per prefix: softmax of the logits, channel 1."""
+        return self.accept_logits.softmax(-1)[..., 1]
+
+
+class _MLPEncoder(nn.Module):
+    def __init__(self, in_dim: int, out_dim: int, hidden: int = 128, dropout: float = 0.1) -> None:
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(in_dim, hidden), nn.LeakyReLU(), nn.Dropout(dropout),
+                                 nn.Linear(hidden, out_dim))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
+
+
+class _CNNEncoder(nn.Module):
+    """Small conv net for images ``[N, C, H, W]``; uint8 input is scaled to [0, 1]."""
+
+    def __init__(self, in_channels: int, out_dim: int, channels: list[int] | None = None) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        c = in_channels
+        for w in channels or [16, 32, 64]:
+            layers += [nn.Conv2d(c, w, 3, stride=2, padding=1), nn.GroupNorm(1, w), nn.LeakyReLU()]
+            c = w
+        self.conv = nn.Sequential(*layers)
+        self.fc = nn.Linear(c, out_dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dtype == torch.uint8:
+            x = x.float() / 255.0
+        return self.fc(self.conv(x).mean(dim=(2, 3)))
+
+
+def build_encoder(spec: dict[str, Any] | None, obs_shape: list[int]) -> tuple[nn.Module | None, int]:
+    """Build the task-specific encoder of ``spec`` for observations of ``obs_shape``.
+
+    Returns:
+        (module or None, output dimension of the module or 0).
+    """
+    if not spec:
+        return None, 0
+    kind = spec.get("type")
+    out_dim = int(spec.get("out_dim", 64))
+    if kind == "mlp":
+        return _MLPEncoder(math.prod(obs_shape), out_dim, int(spec.get("hidden", 128))), out_dim
+    if kind == "cnn":
+        if len(obs_shape) != 3:
+            raise LatmosModelError(f"cnn encoder needs image observations [C, H, W], got {obs_shape}")
+        return _CNNEncoder(obs_shape[0], out_dim, spec.get("channels")), out_dim
+    raise LatmosModelError(f"unknown encoder type {kind!r}; choose mlp or cnn")
+
+
+class TaskModel(nn.Module):
+    """Latent automaton task model (see the module docstring for the API)."""
+
+    def __init__(self, config: TaskModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        c = config
+        self.obs_shape = [int(s) for s in c.obs_shape]
+        self.encoder, enc_dim = build_encoder(c.encoder, self.obs_shape)
+        flat = math.prod(self.obs_shape)
+        if self.encoder is None:
+            in_dim = flat
+        else:
+            in_dim = enc_dim + (flat if c.encoder_concat else 0)
+            if c.encoder_concat and len(self.obs_shape) != 1:
+                raise LatmosModelError("encoder_concat needs vector observations; set encoder_concat=false for images")
+        self.input_norm = nn.LayerNorm(in_dim) if c.input_norm else nn.Identity()
+        self.input_proj = nn.Linear(in_dim, c.hidden_dim)
+        self.backbone = build_backbone(c.backbone, c.hidden_dim, c.num_layers, c.num_heads, c.ff_dim,
+                                       c.dropout, c.max_len, c.ssm_state)
+        h = c.hidden_dim
+        self.accept_head = nn.Sequential(nn.Linear(h, max(1, h // 2)), nn.LeakyReLU(), nn.Dropout(c.dropout),
+                                         nn.Linear(max(1, h // 2), 2))
+
+    # -- observation encoding -------------------------------------------------------------
+    def embed_obs(self, obs: torch.Tensor) -> torch.Tensor:
+        """Observations ``[..., *obs_shape]`` → backbone inputs ``[..., H]``."""
+        lead = obs.shape[: obs.dim() - len(self.obs_shape)]
+        if list(obs.shape[len(lead):]) != self.obs_shape:
+            raise LatmosModelError(
+                f"observation shape {list(obs.shape[len(lead):])} does not match the model's {self.obs_shape}"
+            )
+        flat_obs = obs.reshape(-1, *self.obs_shape)
+        parts = []
+        if self.encoder is None or self.config.encoder_concat:
+            parts.append(flat_obs.reshape(flat_obs.shape[0], -1).float())
+        if self.encoder is not None:
+            parts.append(self.encoder(flat_obs if len(self.obs_shape) > 1 else flat_obs.float()))
+        x = torch.cat(parts, dim=-1) if len(parts) > 1 else parts[0]
+        return self.input_proj(self.input_norm(x)).reshape(*lead, -1)
+
+    # -- full sequences -------------------------------------------------------------------
+    def forward(self, obs: torch.Tensor, mask: torch.Tensor | None = None) -> TaskOutput:
+        """Evaluate whole sequences.
+
+        Args:
+            obs: ``[B, T, *obs_shape]``, right-padded.
+            mask: optional ``[B, T]`` bool, True on real steps. The backbone is causal and padding is
+                on the right, so outputs at real steps never see padding; padded outputs are zeroed.
+
+        Returns:
+            :class:`TaskOutput` with ``latent [B, T, H]`` and ``accept_logits [B, T, 2]``.
+        """
+        latent = self.backbone(self.embed_obs(obs))
+        if mask is not None:
+            latent = latent * mask[..., None].to(latent.dtype)
+        return TaskOutput(latent, self.accept_head(latent))
+
+    # -- incremental evaluation -------------------------------------------------------------
+    def init_state(self, batch_size: int) -> BackboneState:
+        """Empty incremental state for ``batch_size`` sequences."""
+        device = self.input_proj.weight.device
+        return self.backbone.init_state(batch_size, device)
+
+    def step(self, obs_t: torch.Tensor, state: BackboneState) -> tuple[TaskOutput, BackboneState]:
+        """Consume one observation per sequence.
+
+        Args:
+            obs_t: ``[B, *obs_shape]``.
+            state: from :meth:`init_state` or a previous :meth:`step` (``state.batch_size == B``).
+
+        Returns:
+            (:class:`TaskOutput` with ``latent [B, H]``, ``accept_logits [B, 2]``; the new state).
+        """
+        y, new_state = self.backbone.step(self.embed_obs(obs_t), state)
+        return TaskOutput(y, self.accept_head(y)), new_state
+
+    # -- persistence ---------------------------------------------------------------------------
+    def save_pretrained(self, directory: str | Path) -> Path:
+        """Write ``config.json`` and ``model.safetensors`` to ``directory`` (atomically per file)."""
+        from safetensors.torch import save_file
+
+        from pipeline.io import atomic_write_text, atomic_path
+
+        d = Path(directory)
+        d.mkdir(parents=True, exist_ok=True)
+        state = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
+        with atomic_path(d / WEIGHTS_NAME) as tmp:
+            save_file(state, str(tmp))
+        atomic_write_text(d / CONFIG_NAME, json.dumps(self.config.to_dict(), indent=2))
+        return d
+
+    @classmethod
+    def from_pretrained(cls, directory: str | Path, map_location: str | torch.device = "cpu") -> TaskModel:
+        """Load a model written by :meth:`save_pretrained` (no unpickling)."""
+        from safetensors.torch import load_file
+
+        d = Path(directory)
+        cfg_path = d / CONFIG_NAME
+        if not cfg_path.is_file() or not (d / WEIGHTS_NAME).is_file():
+            raise LatmosModelError(f"{d}: not a TaskModel directory (needs {CONFIG_NAME} and {WEIGHTS_NAME})")
+        try:
+            raw = json.loads(cfg_path.read_text())
+        except json.JSONDecodeError as e:
+            raise LatmosModelError(f"{cfg_path}: invalid JSON ({e.msg} at line {e.lineno})") from None
+        if not isinstance(raw, dict) or raw.get("model_type") != MODEL_TYPE:
+            raise LatmosModelError(f"{cfg_path}: not a LATMOS TaskModel config (model_type != {MODEL_TYPE!r})")
+        model = cls(TaskModelConfig.from_dict(raw))
+        try:
+            weights = load_file(str(d / WEIGHTS_NAME), device=str(map_location))
+        except Exception as e:  # safetensors raises its own error types
+            raise LatmosModelError(f"{d / WEIGHTS_NAME}: unreadable weights ({e})") from None
+        missing, unexpected = model.load_state_dict(weights, strict=False)
+        if missing or unexpected:
+            raise LatmosModelError(
+                f"{d / WEIGHTS_NAME}: weights do not fit the config (missing {missing[:3]}, unexpected {unexpected[:3]})"
+            )
+        return model.eval()
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
