@@ -1,13 +1,39 @@
-"""The extraction job: takes of an Ego-Exo4D root → one segment-feature table.
+"""The extraction job: takes of an Ego-Exo4D root → a segment-feature table, sharded and resumable.
 
 :func:`extract_features` reads the raw key-step annotations of the requested splits, runs a
-registered source over the takes and writes the segment table (DESIGN.md §3.1) atomically. A take
-that fails (no feature file, unreadable tensor, wrong dim, NaN rows, undecodable video) is skipped
+registered source over the takes and writes the segment table (DESIGN.md §3.1). A take that fails
+(no feature file, unreadable tensor, wrong dim, NaN rows, missing or undecodable video) is skipped
 and counted with its reason; one bad take never stops the job.
+
+Work units. The takes of all requested splits, sorted by ``take_uid``, are cut into *parts* of
+``takes_per_part`` consecutive takes; part ``c`` belongs to shard ``c % num_shards``. Each part is
+extracted on its own (a source never batches across parts, see
+:meth:`feature_extractors.base.Extractor.extract_groups`) and written atomically as
+``part-<c>.parquet``; then the shard's manifest ``_manifests/shard-<i>-of-<n>.json`` records the part
+(its SHA-256, row count and the outcome of each take) — also atomically. So:
+
+* a rerun skips every part whose file exists with the recorded hash and recomputes the rest; a
+  half-written file is never trusted (temp files are ignored, a part without a manifest entry or
+  with another hash is recomputed) — killing the job at any point and rerunning gives the same
+  bytes as an uninterrupted run;
+* shards are independent processes (one per SLURM array task) writing disjoint parts into one
+  directory; the union of all parts equals an unsharded run, and a rerun with another shard count
+  reuses every finished part;
+* an output directory made with other settings (source, model, modality, splits, part size, take
+  list) is refused rather than mixed (``overwrite=True`` clears it).
+
+Output: ``out`` is a directory of parts (what :func:`pipeline.store.read_segment_table` and pyarrow
+datasets read as one table), or — if it ends in ``.parquet`` — one file: the parts are built in a
+hidden ``.<name>.parts/`` work directory beside it (resumable the same way), merged atomically
+into ``out`` at the end and the work directory removed (one shard only).
 """
 
 from __future__ import annotations
 
+import argparse
+import hashlib
+import json
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,17 +43,28 @@ import numpy as np
 import pandas as pd
 
 from feature_extractors.base import TakeResult, get_extractor
-from pipeline.egoexo import SkipLog, load_keystep_takes, takes_to_frame
-from pipeline.errors import LatmosDataError
+from pipeline.egoexo import SkipLog, Take, load_keystep_takes, takes_to_frame
+from pipeline.errors import LatmosConfigError, LatmosDataError
+from pipeline.io import atomic_write_json, read_json
 from pipeline.progress import progress_bar
-from pipeline.store import write_segment_table
+from pipeline.store import read_segment_table, write_segment_table
 
-__all__ = ["ExtractSummary", "extract_features", "results_to_table"]
+__all__ = ["ExtractSummary", "extract_features", "results_to_table", "add_extract_arguments", "extract_kwargs",
+           "plan_parts", "MANIFEST_DIR"]
+
+MANIFEST_DIR = "_manifests"
+MANIFEST_VERSION = 1
+_SHARD_KEYS = ("shard", "num_shards", "created")
 
 
 @dataclass
 class ExtractSummary:
-    """Outcome of an extraction run."""
+    """Outcome of an extraction run (of one shard).
+
+    ``num_done`` counts takes with at least one embedding (resumed ones included), ``num_resumed``
+    those found finished by an earlier run, ``failed`` maps take_uid -> reason; ``skips`` holds
+    segment skips and take failures by reason.
+    """
 
     out: Path
     num_takes: int
@@ -36,10 +73,37 @@ class ExtractSummary:
     skips: SkipLog
     failed: dict[str, str] = field(default_factory=dict)
     seconds: float = 0.0
+    num_resumed: int = 0
+    num_empty: int = 0
+    num_parts: int = 0
+    shard_index: int = 0
+    num_shards: int = 1
+    source: str = ""
 
     def as_dict(self) -> dict[str, Any]:
         return {"out": str(self.out), "takes": self.num_takes, "done": self.num_done, "failed": len(self.failed),
-                "segments": self.num_segments, "skipped": self.skips.as_dict(), "seconds": round(self.seconds, 2)}
+                "segments": self.num_segments, "skipped": self.skips.as_dict(), "seconds": round(self.seconds, 2),
+                "resumed": self.num_resumed, "empty": self.num_empty, "parts": self.num_parts,
+                "shard": self.shard_index, "num_shards": self.num_shards,
+                "failed_takes": dict(sorted(self.failed.items()))}
+
+    def report(self) -> str:
+        """A few lines for the end of a run: done / resumed / failed takes and skip reasons."""
+        head = (f"extract {self.source} shard {self.shard_index + 1}/{self.num_shards}: {self.num_takes} takes — "
+                f"{self.num_done} done ({self.num_resumed} from an earlier run), {len(self.failed)} failed, "
+                f"{self.num_empty} without any segment; {self.num_segments} segments in {self.num_parts} parts; "
+                f"{self.seconds:.1f} s -> {self.out}")
+        lines = [head]
+        reasons: dict[str, list[str]] = {}
+        for uid, r in sorted(self.failed.items()):
+            reasons.setdefault(r, []).append(uid)
+        for r, uids in sorted(reasons.items()):
+            lines.append(f"  failed: {len(uids)} take(s) {r} (e.g. {', '.join(uids[:3])})")
+        for r, n in sorted(self.skips.counts.items()):
+            if not r.startswith("takes failed"):
+                ex = self.skips.examples.get(r, [])
+                lines.append(f"  {r}: {n}" + (f" (e.g. {', '.join(ex)})" if ex else ""))
+        return "\n".join(lines)
 
 
 def results_to_table(results: list[TakeResult]) -> tuple[pd.DataFrame, np.ndarray]:
@@ -59,41 +123,302 @@ def results_to_table(results: list[TakeResult]) -> tuple[pd.DataFrame, np.ndarra
     return meta.iloc[order].reset_index(drop=True), emb[order]
 
 
+# -- planning ----------------------------------------------------------------------------------
+
+def plan_parts(takes: list[Take], takes_per_part: int) -> list[list[Take]]:
+    """All takes sorted by take_uid, cut into parts of ``takes_per_part`` (part ``c`` -> shard ``c % n``)."""
+    if takes_per_part < 1:
+        raise LatmosConfigError(f"takes_per_part must be >= 1, not {takes_per_part}")
+    ordered = sorted(takes, key=lambda t: t.take_uid)
+    return [ordered[i:i + takes_per_part] for i in range(0, len(ordered), takes_per_part)]
+
+
+def _takes_digest(takes: list[Take]) -> str:
+    h = hashlib.sha256()
+    for t in sorted(takes, key=lambda t: t.take_uid):
+        h.update(json.dumps([t.take_uid, t.take_name, t.scenario, t.split, t.duration_sec,
+                             [[s.start_time, s.end_time, s.step_unique_id, s.step_id, s.step_name, s.step_description,
+                               s.is_essential] for s in t.segments]], default=str).encode())
+    return h.hexdigest()
+
+
+def _file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _part_name(c: int) -> str:
+    return f"part-{c:05d}.parquet"
+
+
+def _manifest_path(work: Path, shard: int, n: int) -> Path:
+    return work / MANIFEST_DIR / f"shard-{shard:04d}-of-{n:04d}.json"
+
+
+def _read_manifests(work: Path) -> list[tuple[Path, dict[str, Any]]]:
+    d = work / MANIFEST_DIR
+    out = []
+    if d.is_dir():
+        for p in sorted(d.glob("shard-*.json")):
+            try:
+                m = read_json(p)
+            except LatmosDataError:
+                continue  # an unreadable manifest is ignored: its parts are recomputed
+            if isinstance(m, dict) and isinstance(m.get("parts"), dict):
+                out.append((p, m))
+    return out
+
+
+def _clear(work: Path) -> None:
+    for p in work.glob("part-*.parquet"):
+        p.unlink()
+    shutil.rmtree(work / MANIFEST_DIR, ignore_errors=True)
+
+
+def _take_record(r: TakeResult) -> dict[str, Any]:
+    rec: dict[str, Any] = {"segments": len(r.segment_positions)}
+    if r.error is not None:
+        rec.update(status="failed", reason=r.error)
+    else:
+        rec["status"] = "done" if r.segment_positions else "empty"
+    if r.skipped:
+        rec["skipped"] = [[int(p), s] for p, s in r.skipped]
+    return rec
+
+
+# -- the job -----------------------------------------------------------------------------------
+
 def extract_features(source: str, root: str | Path, out: str | Path, splits: tuple[str, ...] = ("train", "val"),
-                     options: dict[str, Any] | None = None, progress: bool = True) -> ExtractSummary:
+                     options: dict[str, Any] | None = None, progress: bool = True, *,
+                     model: str | None = None, modality: str | None = None, pretrained: str | None = None,
+                     revision: str | None = None, device: str | None = None, batch_size: int | None = None,
+                     precision: str | None = None, num_workers: int | None = None, frames: int | None = None,
+                     text_conditioned_on_video: bool = False, video_source: str | None = None,
+                     shard_index: int = 0, num_shards: int = 1, takes_per_part: int = 16,
+                     overwrite: bool = False) -> ExtractSummary:
     """Extract segment embeddings of ``splits`` under ``root`` with ``source`` into ``out``.
 
     Args:
         source: registered source name (``omnivore``, ``egovlpv2``, ``xclip``, ``open_clip``).
         root: Ego-Exo4D download root (annotations + features or videos).
-        out: output ``.parquet`` file.
+        out: output directory of part files, or a ``.parquet`` file (module docstring).
         splits: raw key-step splits to read.
-        options: keyword arguments of the source's constructor.
-        progress: show a progress bar.
+        options: keyword arguments of the source's constructor (merged under the explicit ones below).
+        progress: show a progress bar (segments/s and ETA).
+        model, modality, pretrained, revision, device, batch_size, precision, num_workers, frames,
+        text_conditioned_on_video, video_source: source options, passed on only when set (None/False);
+            a source that does not take one raises :class:`LatmosConfigError`.
+        shard_index, num_shards: this process extracts parts ``c`` with ``c % num_shards == shard_index``.
+        takes_per_part: takes per part file (the resume unit; part of the output's identity).
+        overwrite: clear an output directory made with other settings instead of refusing.
 
     Returns:
-        :class:`ExtractSummary`; raises :class:`LatmosDataError` if no take produced a segment.
+        :class:`ExtractSummary` of this shard; raises :class:`LatmosDataError` if the shard had takes
+        and none produced a segment.
     """
     t0 = time.perf_counter()
     root, out = Path(root), Path(out)
+    if num_shards < 1 or not 0 <= shard_index < num_shards:
+        raise LatmosConfigError(f"shard_index must be in [0, {num_shards}) and num_shards >= 1 "
+                                f"(got {shard_index}/{num_shards})")
+    single_file = out.suffix == ".parquet"
+    if single_file and num_shards > 1:
+        raise LatmosConfigError(f"{out}: a sharded run writes a directory of parts; give --out a directory")
+    opts = dict(options or {})
+    for k, v in {"model": model, "modality": modality, "pretrained": pretrained, "revision": revision,
+                 "device": device, "batch_size": batch_size, "precision": precision, "num_workers": num_workers,
+                 "frames": frames, "video_source": video_source}.items():
+        if v is not None:
+            opts[k] = v
+    if text_conditioned_on_video:
+        opts["text_conditioned_on_video"] = True
+
     skips = SkipLog(f"extract {source}")
     takes = load_keystep_takes(root, splits, skips)
-    extractor = get_extractor(source, **(options or {}))
-    results: list[TakeResult] = []
+    parts = plan_parts(takes, takes_per_part)
+    mine = [c for c in range(len(parts)) if c % num_shards == shard_index]
+    extractor = get_extractor(source, **opts)
+    prov = {k: v for k, v in extractor.provenance().items() if k not in _SHARD_KEYS}
+    identity = {"provenance": prov, "splits": list(splits), "takes_per_part": takes_per_part,
+                "num_parts": len(parts), "takes_sha256": _takes_digest(takes)}
+    fingerprint = hashlib.sha256(json.dumps(identity, sort_keys=True, default=str).encode()).hexdigest()
+
+    work = out.parent / f".{out.name}.parts" if single_file else out
+    if single_file and out.exists() and not work.exists():
+        pass  # a finished single-file table: rebuilt (the old behaviour: the file is overwritten atomically)
+    work.mkdir(parents=True, exist_ok=True)
+    manifests = _read_manifests(work)
+    foreign = [p for p, m in manifests if m.get("fingerprint") != fingerprint]
+    if foreign:
+        if not overwrite:
+            raise LatmosConfigError(
+                f"{out}: holds parts made with other settings ({foreign[0].name}: source/model/modality/splits/"
+                "takes_per_part or the annotations differ); use a new --out or overwrite")
+        _clear(work)
+        manifests = []
+
+    # finished parts: recorded in any manifest with this fingerprint and present with that hash
+    known: dict[int, dict[str, Any]] = {}
+    for _, m in manifests:
+        for c_str, rec in m["parts"].items():
+            known.setdefault(int(c_str), rec)
+    own_path = _manifest_path(work, shard_index, num_shards)
+    own = next((m for p, m in manifests if p == own_path), None)
+    manifest = {"version": MANIFEST_VERSION, "fingerprint": fingerprint, "source": source,
+                "shard": shard_index, "num_shards": num_shards, "identity": identity,
+                "parts": dict(own["parts"]) if own else {}}
+    done: dict[int, dict[str, Any]] = {}
+    for c in mine:
+        rec = known.get(c)
+        if rec is None:
+            continue
+        f = work / _part_name(c)
+        if rec.get("file") is None:
+            if not f.exists():
+                done[c] = rec
+        elif f.is_file() and _file_sha256(f) == rec.get("sha256"):
+            done[c] = rec
+    pending = [c for c in mine if c not in done]
+
+    shard_prov = {**prov, "shard": shard_index, "num_shards": num_shards}
+    records: dict[int, dict[str, Any]] = dict(done)
+    n_seg = sum(len(t.segments) for c in pending for t in parts[c])
+    desc = f"extract {source}" + (f" [{shard_index + 1}/{num_shards}]" if num_shards > 1 else "")
+    with progress_bar(total=n_seg, desc=desc, unit="seg", enable=progress) as bar:
+        if pending:
+            need = {c: {t.take_uid for t in parts[c]} for c in pending}
+            part_of = {t.take_uid: c for c in pending for t in parts[c]}
+            got: dict[int, list[TakeResult]] = {c: [] for c in pending}
+            n_ok = n_fail = 0
+            for r in extractor.extract_groups(root, [parts[c] for c in pending]):
+                c = part_of[r.take.take_uid]
+                got[c].append(r)
+                need[c].discard(r.take.take_uid)
+                n_ok += r.error is None
+                n_fail += r.error is not None
+                bar.update(len(r.take.segments))
+                bar.set_postfix(takes=n_ok, failed=n_fail, refresh=False)
+                if not need[c]:
+                    records[c] = _finish_part(work, c, got.pop(c), shard_prov, manifest, own_path)
+            missing = [c for c in need if need[c]]
+            if missing:
+                raise RuntimeError(f"source {source!r} did not yield every take (parts {missing[:5]})")
+
+    # the summary over all of this shard's parts (resumed ones from their manifest records)
     failed: dict[str, str] = {}
-    n_seg = sum(len(t.segments) for t in takes)
-    with progress_bar(total=n_seg, desc=f"extract {source}", unit="seg", enable=progress) as bar:
-        for r in extractor.extract(root, takes):
-            if r.error is not None:
-                failed[r.take.take_uid] = r.error
-                skips.add(f"takes failed: {r.error.split(': ')[-1]}", r.take.take_uid)
-            for _, reason in r.skipped:
-                skips.add(reason + "s", r.take.take_uid)
-            results.append(r)
-            bar.update(len(r.take.segments))
-    meta, emb = results_to_table(results)
-    if len(meta) == 0:
+    n_done = n_resumed = n_empty = n_rows = n_files = 0
+    for c in mine:
+        rec = records[c]
+        n_rows += int(rec.get("rows", 0))
+        n_files += rec.get("file") is not None
+        for uid, tr in rec["takes"].items():
+            status = tr.get("status")
+            if status == "failed":
+                failed[uid] = tr.get("reason", "failed")
+                skips.add(f"takes failed: {tr.get('reason', 'failed')}", uid)
+            elif status == "done":
+                n_done += 1
+                n_resumed += c in done
+            else:
+                n_empty += 1
+            for _, reason in tr.get("skipped", []):
+                skips.add(f"segments skipped: {reason}", uid)
+    n_takes = sum(len(parts[c]) for c in mine)
+    if n_takes and n_rows == 0:
+        if single_file:
+            shutil.rmtree(work, ignore_errors=True)
         raise LatmosDataError(f"{root}: no segment embeddings produced by {source} ({skips.summary()})")
-    write_segment_table(out, meta, emb, extractor.provenance())
-    done = len({r.take.take_uid for r in results if r.error is None and r.segment_positions})
-    return ExtractSummary(out, len(takes), done, len(meta), skips, failed, time.perf_counter() - t0)
+    if single_file:
+        files = [work / _part_name(c) for c in range(len(parts)) if records[c].get("file")]
+        tables = [read_segment_table(f) for f in files]
+        meta = pd.concat([t.meta for t in tables], ignore_index=True)
+        emb = np.concatenate([t.embeddings for t in tables])
+        write_segment_table(out, meta, emb, prov)
+        shutil.rmtree(work, ignore_errors=True)
+        n_files = 1
+    return ExtractSummary(out, n_takes, n_done, n_rows, skips, failed, time.perf_counter() - t0, n_resumed,
+                          n_empty, n_files, shard_index, num_shards, source)
+
+
+def _finish_part(work: Path, c: int, results: list[TakeResult], prov: dict[str, Any], manifest: dict[str, Any],
+                 manifest_path: Path) -> dict[str, Any]:
+    """Write part ``c`` (atomically), then record it in the shard manifest (atomically)."""
+    meta, emb = results_to_table(results)
+    f = work / _part_name(c)
+    rec: dict[str, Any] = {"rows": len(meta),
+                           "takes": {r.take.take_uid: _take_record(r) for r in sorted(results,
+                                                                                      key=lambda r: r.take.take_uid)}}
+    if len(meta):
+        write_segment_table(f, meta, emb, prov)
+        rec.update(file=f.name, sha256=_file_sha256(f))
+    else:
+        if f.exists():
+            f.unlink()
+        rec.update(file=None, sha256=None)
+    manifest["parts"][str(c)] = rec
+    manifest["parts"] = dict(sorted(manifest["parts"].items(), key=lambda kv: int(kv[0])))
+    atomic_write_json(manifest_path, manifest)
+    return rec
+
+
+# -- CLI helpers -------------------------------------------------------------------------------
+
+def add_extract_arguments(parser: argparse.ArgumentParser, common: bool = False) -> argparse.ArgumentParser:
+    """Add the source options and the sharding/resume options of ``latmos extract`` to ``parser``.
+
+    With ``common=True`` also ``--source``, ``--root``, ``--out`` and ``--split``. Every option
+    defaults to None/unset, so a source's own defaults apply; :func:`extract_kwargs` turns the parsed
+    namespace into keyword arguments of :func:`extract_features`.
+    """
+    if common:
+        parser.add_argument("--source", required=True, help="omnivore, egovlpv2, xclip or open_clip")
+        parser.add_argument("--root", required=True, type=Path, help="Ego-Exo4D download root")
+        parser.add_argument("--out", required=True, type=Path,
+                            help="output directory of part files (or one .parquet file, unsharded)")
+        parser.add_argument("--split", dest="splits", action="append", default=None,
+                            help="raw key-step split to read (repeatable; default train and val)")
+    g = parser.add_argument_group("video-model sources (xclip, open_clip)")
+    g.add_argument("--model", default=None,
+                   help="xclip: Hub id or save_pretrained directory (default microsoft/xclip-base-patch32); "
+                        "open_clip: architecture name, local directory or hf-hub:org/repo (default ViT-B-32)")
+    g.add_argument("--modality", default=None, choices=["video", "text", "video+text"],
+                   help="embedding modality (default video)")
+    g.add_argument("--pretrained", default=None,
+                   help="open_clip: pretrained tag or checkpoint file (default openai; 'none' = random weights)")
+    g.add_argument("--revision", default=None, help="xclip: Hub revision (branch, tag or commit)")
+    g.add_argument("--device", default=None, help="cpu, cuda, cuda:N (default: cuda if available)")
+    g.add_argument("--batch-size", type=int, default=None, help="segments per model batch (default 16)")
+    g.add_argument("--precision", default=None, choices=["fp32", "fp16", "bf16"], help="model precision")
+    g.add_argument("--num-workers", type=int, default=None,
+                   help="DataLoader worker processes decoding video (default 0 = in the main process)")
+    g.add_argument("--frames", type=int, default=None,
+                   help="frames per segment (open_clip, default 8; xclip: must equal the model's num_frames)")
+    g.add_argument("--text-conditioned-on-video", action="store_true", default=False,
+                   help="xclip: the reference's video-prompted text embedding (leaks the label into the feature)")
+    g.add_argument("--video-source", default=None, choices=["auto", "take", "clips"],
+                   help="take videos (downscaled/448), benchmark clips (clips_448p), or auto (take, else clips)")
+    s = parser.add_argument_group("sharding and resume")
+    s.add_argument("--shard-index", type=int, default=0, help="this task's shard, 0-based (e.g. $SLURM_ARRAY_TASK_ID)")
+    s.add_argument("--num-shards", type=int, default=1, help="number of shards")
+    s.add_argument("--takes-per-part", type=int, default=16, help="takes per part file (the resume unit)")
+    s.add_argument("--overwrite", action="store_true", default=False,
+                   help="clear an output directory made with other settings")
+    return parser
+
+
+def extract_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    """Keyword arguments of :func:`extract_features` from a namespace parsed with :func:`add_extract_arguments`
+    (``source``/``root``/``out``/``splits`` included when present)."""
+    keys = ["model", "modality", "pretrained", "revision", "device", "batch_size", "precision", "num_workers",
+            "frames", "text_conditioned_on_video", "video_source", "shard_index", "num_shards", "takes_per_part",
+            "overwrite"]
+    kw = {k: getattr(args, k) for k in keys if hasattr(args, k)}
+    for k in ("source", "root", "out"):
+        if getattr(args, k, None) is not None:
+            kw[k] = getattr(args, k)
+    if getattr(args, "splits", None):
+        kw["splits"] = tuple(args.splits)
+    return kw

@@ -33,7 +33,7 @@ from pipeline.io import read_json
 
 __all__ = ["Segment", "Take", "SkipLog", "KeystepVocabulary", "load_keystep_takes", "load_takes_json",
            "load_splits", "load_vocabulary", "load_benchmark_segments", "load_label_mapping",
-           "takes_to_frame", "keystep_json_path", "benchmark_dir"]
+           "takes_to_frame", "keystep_json_path", "benchmark_dir", "load_benchmark_takes"]
 
 RAW_SPLITS = ("train", "val")
 
@@ -336,3 +336,28 @@ def load_benchmark_segments(root: str | Path, split: str) -> pd.DataFrame:
     df["step_unique_id"] = df["step_unique_id"].astype("Int32")
     df["label_id"] = df["label_id"].astype("Int32")
     return df
+
+
+def load_benchmark_takes(root: str | Path, split: str) -> list[Take]:
+    """The benchmark segments of ``split`` grouped into :class:`Take` objects (time order).
+
+    Used to extract features for (and run the sequence model over) benchmark segments, including
+    the unannotated test split. ``scenario`` comes from ``takes.json`` when present; the
+    segments' ``step_unique_id`` is None where unannotated.
+    """
+    df = load_benchmark_segments(root, split)
+    meta = load_takes_json(root)
+    takes = []
+    for uid, g in df.sort_values(["take_uid", "start_time", "end_time"]).groupby("take_uid", sort=True):
+        segs = [Segment(float(r.start_time), float(r.end_time),
+                        None if pd.isna(r.step_unique_id) else int(r.step_unique_id), None,
+                        None if r.step_name is None or (isinstance(r.step_name, float)) else str(r.step_name))
+                for r in g.itertuples() if r.end_time > r.start_time]
+        if not segs:
+            continue
+        m = meta.get(uid, {})
+        dur = m.get("duration_sec")
+        takes.append(Take(str(uid), str(g["take_name"].iloc[0] or m.get("take_name", uid)),
+                          str(m.get("parent_task_name") or m.get("task_name") or "unknown"), split, segs,
+                          None if dur is None else float(dur)))
+    return takes

@@ -1,0 +1,288 @@
+"""Negative synthesis in embedding space (paper §III-A) → the sequence table (DESIGN.md §3.2).
+
+A *positive* is a real take: the segment-table rows of the take in time order, every prefix
+labelled 1. A *negative* with deviation ``i`` keeps the take's rows ``< i`` and replaces rows
+``>= i`` with segments drawn from the **same split's** pool; its labels are 1 before ``i`` and 0
+from ``i`` on. For each positive take and each step ``i`` there are ``k`` negatives.
+
+Sampling (``mode``):
+
+* ``uniform`` (default): a replacement is drawn uniformly over the split's step ids, then uniformly
+  over that step's segments (rare steps are not drowned out by frequent ones).
+* ``scenario``: hard negatives — the step id is drawn among the steps of the take's own scenario.
+
+The first replaced segment must really deviate: the step-id prefix ``s_0..s_{i-1}, x`` must not be
+the prefix of any real take of the split (otherwise the "negative" is a valid execution, the
+reference's bug #18). Such draws are redrawn (vectorised rejection with prefix hashes). Segments
+after the first replaced one are unconstrained: once a prefix is invalid, every extension is.
+
+Sequence table columns: ``sequence_id`` int64, ``take_uid`` str, ``split`` str, ``deviation`` int32
+(-1 = positive), ``rows`` list<int64> (indices into the segment table; embeddings are never
+copied). Everything is vectorised with numpy (no Python loop over takes or negatives) and seeded:
+the same table, seed and arguments give the same sequences.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from pipeline.errors import LatmosConfigError, LatmosDataError
+from pipeline.io import atomic_path
+
+__all__ = ["SequenceSet", "take_sequences", "synthesize", "write_sequences", "read_sequences", "step_labels"]
+
+_P = np.uint64(1_000_003)  # rolling-hash multiplier for step-id prefixes
+
+
+@dataclass
+class SequenceSet:
+    """Sequences as flat arrays (CSR layout).
+
+    Attributes:
+        rows: ``int64 [sum(lengths)]`` segment-table row indices, sequence after sequence.
+        offsets: ``int64 [n + 1]``; sequence ``j`` is ``rows[offsets[j]:offsets[j+1]]``.
+        deviation: ``int32 [n]``; -1 for positives, else the first replaced position.
+        take: ``int64 [n]`` index of the source take (into ``take_uids``).
+        take_uids: take uid per take index.
+        split: the split every sequence comes from.
+    """
+
+    rows: np.ndarray
+    offsets: np.ndarray
+    deviation: np.ndarray
+    take: np.ndarray
+    take_uids: np.ndarray
+    split: str
+
+    def __len__(self) -> int:
+        return len(self.deviation)
+
+    @property
+    def lengths(self) -> np.ndarray:
+        return np.diff(self.offsets)
+
+    def sequence(self, j: int) -> np.ndarray:
+        return self.rows[self.offsets[j]: self.offsets[j + 1]]
+
+    def to_frame(self) -> pd.DataFrame:
+        return pd.DataFrame({
+            "sequence_id": np.arange(len(self), dtype=np.int64),
+            "take_uid": self.take_uids[self.take],
+            "split": self.split,
+            "deviation": self.deviation,
+            "rows": [self.sequence(j) for j in range(len(self))],
+        })
+
+    def positives(self) -> SequenceSet:
+        return self.select(np.flatnonzero(self.deviation < 0))
+
+    def select(self, idx: np.ndarray) -> SequenceSet:
+        idx = np.asarray(idx, dtype=np.int64)
+        lengths = self.lengths[idx]
+        offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+        gather = np.repeat(self.offsets[idx], lengths) + _ragged_arange(lengths)
+        return SequenceSet(self.rows[gather], offsets, self.deviation[idx], self.take[idx], self.take_uids, self.split)
+
+
+def _ragged_arange(lengths: np.ndarray) -> np.ndarray:
+    """``concatenate([arange(n) for n in lengths])`` without a loop."""
+    total = int(lengths.sum())
+    if total == 0:
+        return np.zeros(0, dtype=np.int64)
+    starts = np.repeat(np.cumsum(lengths) - lengths, lengths)
+    return np.arange(total, dtype=np.int64) - starts
+
+
+def step_labels(lengths: np.ndarray, deviation: np.ndarray) -> np.ndarray:
+    """Flat per-step acceptance labels (1 before the deviation, 0 from it on) for a CSR set."""
+    pos = _ragged_arange(lengths)
+    dev = np.repeat(np.where(deviation < 0, np.iinfo(np.int32).max, deviation), lengths)
+    return (pos < dev).astype(np.int64)
+
+
+def take_sequences(meta: pd.DataFrame, split: str) -> SequenceSet:
+    """The positive sequences (one per take, rows in time order) of ``split`` in a segment table."""
+    sel = np.flatnonzero(meta["split"].to_numpy() == split)
+    if len(sel) == 0:
+        raise LatmosDataError(f"split {split!r} has no segments in the segment table")
+    uids = meta["take_uid"].to_numpy()[sel]
+    start = meta["start_time"].to_numpy()[sel]
+    order = sel[np.lexsort((start, uids))]
+    take_uids, first, counts = np.unique(meta["take_uid"].to_numpy()[order], return_index=True, return_counts=True)
+    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    n = len(take_uids)
+    return SequenceSet(order.astype(np.int64), offsets, np.full(n, -1, np.int32), np.arange(n, dtype=np.int64),
+                       take_uids.astype(object), split)
+
+
+def _prefix_hashes(steps: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """Rolling hashes of all step-id prefixes: ``out[offsets[t] + t + j]`` hashes ``steps[t][:j]``,
+    j = 0..L_t (so each take has L_t + 1 entries)."""
+    lengths = np.diff(offsets)
+    n, max_len = len(lengths), int(lengths.max(initial=0))
+    dense = np.zeros((n, max_len), dtype=np.uint64)
+    mask = _ragged_arange(lengths)
+    take_of = np.repeat(np.arange(n), lengths)
+    dense[take_of, mask] = steps.astype(np.uint64) + np.uint64(1)
+    h = np.zeros((n, max_len + 1), dtype=np.uint64)
+    with np.errstate(over="ignore"):
+        for j in range(max_len):  # loop over positions (≤ the longest take), vectorised over takes
+            h[:, j + 1] = h[:, j] * _P + dense[:, j]
+    keep = np.arange(max_len + 1)[None, :] <= lengths[:, None]
+    return h[keep]
+
+
+def _extend_hash(h: np.ndarray, step: np.ndarray) -> np.ndarray:
+    with np.errstate(over="ignore"):
+        return h * _P + step.astype(np.uint64) + np.uint64(1)
+
+
+def synthesize(meta: pd.DataFrame, split: str, k: int = 1, mode: str = "uniform", seed: int = 0,
+               max_redraws: int = 20, include_positives: bool = True) -> SequenceSet:
+    """Positives of ``split`` plus ``k`` negatives per take and deviation step.
+
+    Args:
+        meta: segment-table metadata (needs take_uid, split, start_time, step_unique_id, scenario).
+        split: which split to build; negatives draw only from this split's segments.
+        k: negatives per (take, deviation step); 0 gives positives only.
+        mode: ``uniform`` over step ids, or ``scenario`` (the take's scenario's steps).
+        seed: seed of the numpy Generator.
+        max_redraws: rejection rounds for replacements that would be valid continuations.
+        include_positives: put the positives first in the set.
+
+    Returns:
+        :class:`SequenceSet`: positives first (in take order), then negatives ordered by
+        (take, deviation, sample).
+    """
+    if mode not in ("uniform", "scenario"):
+        raise LatmosConfigError(f"unknown negative mode {mode!r}; choose uniform or scenario")
+    if k < 0:
+        raise LatmosConfigError(f"k must be >= 0, got {k}")
+    pos = take_sequences(meta, split)
+    if meta["step_unique_id"].iloc[pos.rows].isna().any():
+        raise LatmosDataError(f"split {split!r} has segments without step_unique_id; negatives need labelled takes")
+    rng = np.random.default_rng(seed)
+    steps_all = meta["step_unique_id"].to_numpy(dtype=np.int64, na_value=-1)
+    steps = steps_all[pos.rows]
+    lengths = pos.lengths
+    n_take = len(lengths)
+
+    # Pool of the split: rows grouped by step id (CSR), and step ids grouped by scenario.
+    pool_rows = pos.rows[np.argsort(steps, kind="stable")]
+    pool_steps, step_first, step_count = np.unique(steps_all[pool_rows], return_index=True, return_counts=True)
+    scen_all = meta["scenario"].astype(str).to_numpy()
+    take_scen = scen_all[pos.rows[pos.offsets[:-1]]]
+    scen_names, take_scen_id = np.unique(take_scen, return_inverse=True)
+    # scenario -> its step ids (indices into pool_steps)
+    pair = np.unique(np.stack([np.repeat(take_scen_id, lengths), np.searchsorted(pool_steps, steps)], 1), axis=0)
+    scen_first = np.searchsorted(pair[:, 0], np.arange(len(scen_names)))
+    scen_count = np.bincount(pair[:, 0], minlength=len(scen_names))
+
+    # Negatives: one per (take, deviation i, sample r), each of length L_take.
+    neg_take = np.repeat(np.arange(n_take), lengths * k)
+    neg_dev = np.repeat(_ragged_arange(lengths), k) if k else np.zeros(0, np.int64)
+    neg_len = lengths[neg_take]
+    n_neg = len(neg_take)
+
+    def draw_steps(take_idx: np.ndarray) -> np.ndarray:
+        """Indices into pool_steps, uniform over the split's (or the take's scenario's) steps."""
+        if mode == "uniform":
+            return rng.integers(0, len(pool_steps), size=len(take_idx))
+        s = take_scen_id[take_idx]
+        return pair[scen_first[s] + (rng.random(len(take_idx)) * scen_count[s]).astype(np.int64), 1]
+
+    def draw_rows(step_idx: np.ndarray) -> np.ndarray:
+        return pool_rows[step_first[step_idx] + (rng.random(len(step_idx)) * step_count[step_idx]).astype(np.int64)]
+
+    # Replaced positions j >= i of every negative, flat.
+    rep_counts = neg_len - neg_dev
+    rep_neg = np.repeat(np.arange(n_neg), rep_counts)
+    rep_take = neg_take[rep_neg]
+    rep_step = draw_steps(rep_take)
+    is_first = _ragged_arange(rep_counts) == 0
+
+    # Reject first replacements that continue a real prefix of the split.
+    hashes = _prefix_hashes(steps, pos.offsets)
+    valid = np.unique(hashes)
+    base = pos.offsets[:-1] + np.arange(n_take)  # index of the empty-prefix hash of each take
+    first_idx = np.flatnonzero(is_first)
+    prefix_h = hashes[base[neg_take] + neg_dev]  # hash of s_0..s_{i-1} per negative
+    bad = np.isin(_extend_hash(prefix_h, pool_steps[rep_step[first_idx]]), valid)
+    rounds = 0
+    while bad.any() and rounds < max_redraws:
+        redo = first_idx[bad]
+        rep_step[redo] = draw_steps(rep_take[redo])
+        bad[bad] = np.isin(_extend_hash(prefix_h[bad], pool_steps[rep_step[redo]]), valid)
+        rounds += 1
+    if bad.any():
+        # every allowed step continues some real prefix here (tiny scenario): drop those negatives
+        keep_neg = np.ones(n_neg, bool)
+        keep_neg[bad.nonzero()[0]] = False
+    else:
+        keep_neg = None
+    rep_rows = draw_rows(rep_step)
+
+    # Assemble: kept prefix rows then replacements, per negative.
+    neg_offsets = np.concatenate([[0], np.cumsum(neg_len)]).astype(np.int64)
+    pos_in_seq = _ragged_arange(neg_len)
+    src_take = np.repeat(neg_take, neg_len)
+    dev_rep = np.repeat(neg_dev, neg_len)
+    neg_rows = np.empty(int(neg_len.sum()), dtype=np.int64)
+    keep_mask = pos_in_seq < dev_rep
+    neg_rows[keep_mask] = pos.rows[pos.offsets[src_take[keep_mask]] + pos_in_seq[keep_mask]]
+    neg_rows[~keep_mask] = rep_rows
+    neg = SequenceSet(neg_rows, neg_offsets, neg_dev.astype(np.int32), neg_take.astype(np.int64), pos.take_uids, split)
+    if keep_neg is not None:
+        neg = neg.select(np.flatnonzero(keep_neg))
+    if not include_positives:
+        return neg
+    rows = np.concatenate([pos.rows, neg.rows])
+    offsets = np.concatenate([pos.offsets, neg.offsets[1:] + pos.offsets[-1]])
+    return SequenceSet(rows, offsets, np.concatenate([pos.deviation, neg.deviation]),
+                       np.concatenate([pos.take, neg.take]), pos.take_uids, split)
+
+
+def write_sequences(path: str | Path, seqs: SequenceSet, meta: dict[str, str] | None = None) -> Path:
+    """Write a sequence table (DESIGN.md §3.2) to Parquet, atomically."""
+    rows = pa.ListArray.from_arrays(pa.array(seqs.offsets.astype(np.int32)), pa.array(seqs.rows, pa.int64()))
+    table = pa.table({
+        "sequence_id": pa.array(np.arange(len(seqs), dtype=np.int64)),
+        "take_uid": pa.array(seqs.take_uids[seqs.take].astype(str)),
+        "split": pa.array([seqs.split] * len(seqs)),
+        "deviation": pa.array(seqs.deviation.astype(np.int32)),
+        "rows": rows,
+    }).replace_schema_metadata({b"latmos_sequences": __import__("json").dumps(meta or {}).encode()})
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp, compression="zstd")
+    return Path(path)
+
+
+def read_sequences(path: str | Path) -> SequenceSet:
+    """Read a sequence table written by :func:`write_sequences`."""
+    path = Path(path)
+    if not path.is_file():
+        raise LatmosDataError(f"{path}: sequence table not found")
+    try:
+        t = pq.read_table(path)
+    except Exception as e:
+        raise LatmosDataError(f"{path}: unreadable Parquet ({e})") from None
+    need = {"take_uid", "split", "deviation", "rows"}
+    if not need <= set(t.column_names):
+        raise LatmosDataError(f"{path}: not a sequence table (needs columns {sorted(need)})")
+    rows_col = t.column("rows").combine_chunks()
+    offsets = rows_col.offsets.to_numpy().astype(np.int64)
+    offsets = offsets - offsets[0]
+    rows = rows_col.flatten().to_numpy().astype(np.int64)
+    uids = t.column("take_uid").to_numpy(zero_copy_only=False)
+    take_uids, take = np.unique(uids, return_inverse=True)
+    splits = set(t.column("split").to_pylist())
+    if len(splits) != 1:
+        raise LatmosDataError(f"{path}: holds several splits {sorted(splits)}")
+    return SequenceSet(rows, offsets, t.column("deviation").to_numpy().astype(np.int32), take.astype(np.int64),
+                       take_uids.astype(object), splits.pop())

@@ -1,0 +1,30 @@
+# The embedded default: a synthetic procedural world in the Ego-Exo4D layout, Omnivore-style features.
+name: demo
+seed: 0
+data:
+  root: null          # null: generate the embedded default world into RUNDIR/world
+  source: omnivore
+  features: null
+  synth_seed: 0
+augment:
+  k_train: 2          # negatives per take and deviation step
+  k_val: 1
+  mode: uniform       # uniform over step ids | scenario (hard negatives)
+model:
+  hidden_dim: 256
+  backbone: attention # the paper's choice
+  num_layers: 4
+  num_heads: 4
+  dropout: 0.1
+train:
+  max_epochs: 30
+  batch_size: 64
+  lr: 0.001
+  patience: 6
+  monitor: val/loss
+  accelerator: cpu
+  devices: 1
+keystep:
+  hidden: 256
+  max_epochs: 200
+  patience: 15

@@ -1,0 +1,79 @@
+"""Negative synthesis: labels, kept prefixes, real deviations, no train/val leakage, determinism."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.augment import read_sequences, step_labels, synthesize, take_sequences, write_sequences
+from pipeline.errors import LatmosConfigError
+from pipeline.store import read_segment_table
+
+
+@pytest.fixture(scope="module")
+def table(tiny_table):
+    return read_segment_table(tiny_table)
+
+
+def test_positives_are_takes_in_time_order(table):
+    pos = take_sequences(table.meta, "train")
+    m = table.meta
+    for j in range(len(pos)):
+        rows = pos.sequence(j)
+        assert (m["take_uid"].iloc[rows] == pos.take_uids[pos.take[j]]).all()
+        assert np.all(np.diff(m["start_time"].to_numpy()[rows]) >= 0)
+    assert len(np.unique(pos.rows)) == len(pos.rows) == (m["split"] == "train").sum()
+
+
+@pytest.mark.parametrize("mode", ["uniform", "scenario"])
+def test_negatives(table, mode):
+    m = table.meta
+    k = 2
+    s = synthesize(m, "val", k=k, mode=mode, seed=5)
+    pos = take_sequences(m, "val")
+    steps = m["step_unique_id"].to_numpy(dtype=np.int64)
+    split = m["split"].to_numpy()
+    # no leakage: every row of every val sequence is a val row
+    assert (split[s.rows] == "val").all()
+    n_pos = len(pos)
+    assert (s.deviation[:n_pos] == -1).all()
+    assert len(s) == n_pos + k * pos.lengths.sum()
+    real_prefixes = {tuple(steps[pos.sequence(j)][:i]) for j in range(n_pos) for i in range(pos.lengths[j] + 1)}
+    for j in range(n_pos, len(s)):
+        take = s.take[j]
+        orig = pos.sequence(take)
+        seq = s.sequence(j)
+        i = s.deviation[j]
+        assert len(seq) == len(orig)
+        assert np.array_equal(seq[:i], orig[:i])  # the kept prefix is exactly the real one (bug #16)
+        assert tuple(steps[seq[: i + 1]]) not in real_prefixes  # the first replaced step really deviates (#18)
+        if mode == "scenario":
+            scen = m["scenario"].iloc[orig[0]]
+            scen_steps = set(steps[(m["scenario"] == scen).to_numpy() & (split == "val")])
+            assert set(steps[seq[i:]]) <= scen_steps  # steps of the take's own scenario (shared ones included)
+    y = step_labels(s.lengths, s.deviation)
+    for j in (0, n_pos, len(s) - 1):
+        lab = y[s.offsets[j]: s.offsets[j + 1]]
+        expect = np.ones(s.lengths[j]) if s.deviation[j] < 0 else (np.arange(s.lengths[j]) < s.deviation[j])
+        assert np.array_equal(lab, expect.astype(int))
+
+
+def test_deterministic_and_roundtrip(table, tmp_path):
+    a = synthesize(table.meta, "train", k=1, seed=1)
+    b = synthesize(table.meta, "train", k=1, seed=1)
+    c = synthesize(table.meta, "train", k=1, seed=2)
+    assert np.array_equal(a.rows, b.rows) and not np.array_equal(a.rows, c.rows)
+    write_sequences(tmp_path / "s.parquet", a)
+    r = read_sequences(tmp_path / "s.parquet")
+    assert np.array_equal(r.rows, a.rows) and np.array_equal(r.offsets, a.offsets)
+    assert np.array_equal(r.deviation, a.deviation)
+    assert list(r.take_uids[r.take]) == list(a.take_uids[a.take])
+    df = a.to_frame()
+    assert list(df.columns) == ["sequence_id", "take_uid", "split", "deviation", "rows"]
+
+
+def test_bad_arguments(table):
+    with pytest.raises(LatmosConfigError):
+        synthesize(table.meta, "val", mode="nope")
+    with pytest.raises(Exception, match="no segments"):
+        synthesize(table.meta, "test")

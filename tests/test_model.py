@@ -1,0 +1,96 @@
+"""The model API: step() == forward(), encoders, persistence, bad model directories."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from pipeline.errors import LatmosModelError
+from pipeline.model import BackboneState, TaskModel, TaskModelConfig
+
+
+@pytest.mark.parametrize("backbone", ["attention", "gru", "ssm"])
+@pytest.mark.parametrize("encoder", [None, {"type": "mlp", "out_dim": 8, "hidden": 16}])
+def test_step_equals_forward(backbone, encoder):
+    torch.manual_seed(0)
+    m = TaskModel(TaskModelConfig(obs_shape=[6], hidden_dim=32, backbone=backbone, num_layers=2, num_heads=4,
+                                  encoder=encoder)).eval()
+    x = torch.randn(3, 9, 6)
+    with torch.no_grad():
+        full = m(x)
+        state = m.init_state(3)
+        lat, log = [], []
+        for t in range(9):
+            o, state = m.step(x[:, t], state)
+            lat.append(o.latent)
+            log.append(o.accept_logits)
+    assert state.length == 9
+    assert torch.allclose(torch.stack(lat, 1), full.latent, atol=1e-5)
+    assert torch.allclose(torch.stack(log, 1), full.accept_logits, atol=1e-5)
+
+
+@pytest.mark.parametrize("backbone", ["attention", "gru", "ssm"])
+def test_causal_and_padding_invariant(backbone):
+    """Outputs at step t never depend on later steps (so right padding is harmless)."""
+    torch.manual_seed(1)
+    m = TaskModel(TaskModelConfig(obs_shape=[4], hidden_dim=16, backbone=backbone, num_layers=2, num_heads=2)).eval()
+    x = torch.randn(1, 6, 4)
+    y = x.clone()
+    y[:, 4:] = torch.randn(1, 2, 4) * 10
+    with torch.no_grad():
+        a, b = m(x).latent, m(y).latent
+    assert torch.allclose(a[:, :4], b[:, :4], atol=1e-5)
+    assert not torch.allclose(a[:, 4:], b[:, 4:], atol=1e-3)
+
+
+def test_state_gather_for_search():
+    """A parent's cached state expanded to several children equals stepping each child alone."""
+    torch.manual_seed(2)
+    m = TaskModel(TaskModelConfig(obs_shape=[5], hidden_dim=16, num_layers=2, num_heads=2)).eval()
+    prefix = torch.randn(1, 4, 5)
+    children = torch.randn(3, 5)
+    with torch.no_grad():
+        st = m.init_state(1)
+        for t in range(4):
+            _, st = m.step(prefix[:, t], st)
+        out, _ = m.step(children, st.index_select([0, 0, 0]))
+        full = m(torch.cat([prefix.expand(3, -1, -1), children[:, None]], 1)).latent[:, -1]
+    assert torch.allclose(out.latent, full, atol=1e-5)
+    both = BackboneState.cat([st, st])
+    assert both.batch_size == 2
+
+
+def test_image_encoder_and_roundtrip(tmp_path):
+    torch.manual_seed(3)
+    cfg = TaskModelConfig(obs_shape=[3, 16, 16], hidden_dim=16, num_layers=1, num_heads=2,
+                          encoder={"type": "cnn", "out_dim": 8, "channels": [4, 8]}, encoder_concat=False,
+                          meta={"obs": "image"})
+    m = TaskModel(cfg).eval()
+    x = torch.randint(0, 256, (2, 3, 3, 16, 16), dtype=torch.uint8)
+    m.save_pretrained(tmp_path / "m")
+    assert {p.name for p in (tmp_path / "m").iterdir()} == {"config.json", "model.safetensors"}
+    m2 = TaskModel.from_pretrained(tmp_path / "m")
+    assert m2.config.meta == {"obs": "image"}
+    with torch.no_grad():
+        assert torch.equal(m(x).accept_logits, m2(x).accept_logits)
+
+
+def test_bad_model_dirs(tmp_path):
+    with pytest.raises(LatmosModelError, match="not a TaskModel directory"):
+        TaskModel.from_pretrained(tmp_path)
+    (tmp_path / "config.json").write_text(json.dumps({"model_type": "bert"}))
+    (tmp_path / "model.safetensors").write_bytes(b"junk")
+    with pytest.raises(LatmosModelError, match="not a LATMOS TaskModel config"):
+        TaskModel.from_pretrained(tmp_path)
+    TaskModel(TaskModelConfig(obs_shape=[4], hidden_dim=8, num_layers=1, num_heads=2)).save_pretrained(tmp_path / "a")
+    (tmp_path / "a" / "model.safetensors").write_bytes(b"\x00" * 10)
+    with pytest.raises(LatmosModelError, match="unreadable weights"):
+        TaskModel.from_pretrained(tmp_path / "a")
+
+
+def test_obs_shape_mismatch():
+    m = TaskModel(TaskModelConfig(obs_shape=[4], hidden_dim=8, num_layers=1, num_heads=2))
+    with pytest.raises(LatmosModelError, match="does not match"):
+        m(torch.randn(1, 3, 5))
