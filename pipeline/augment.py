@@ -111,14 +111,15 @@ def take_sequences(meta: pd.DataFrame, split: str) -> SequenceSet:
     sel = np.flatnonzero(meta["split"].to_numpy() == split)
     if len(sel) == 0:
         raise LatmosDataError(f"split {split!r} has no segments in the segment table")
-    uids = meta["take_uid"].to_numpy()[sel]
+    codes, take_uids = pd.factorize(meta["take_uid"].to_numpy()[sel], sort=True)  # hash-based, no string sort
     start = meta["start_time"].to_numpy()[sel]
-    order = sel[np.lexsort((start, uids))]
-    take_uids, first, counts = np.unique(meta["take_uid"].to_numpy()[order], return_index=True, return_counts=True)
+    perm = np.lexsort((start, codes))
+    order = sel[perm]
+    counts = np.bincount(codes, minlength=len(take_uids))
     offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     n = len(take_uids)
     return SequenceSet(order.astype(np.int64), offsets, np.full(n, -1, np.int32), np.arange(n, dtype=np.int64),
-                       take_uids.astype(object), split)
+                       np.asarray(take_uids, dtype=object), split)
 
 
 def _prefix_hashes(steps: np.ndarray, offsets: np.ndarray) -> np.ndarray:
@@ -168,21 +169,30 @@ def synthesize(meta: pd.DataFrame, split: str, k: int = 1, mode: str = "uniform"
     if meta["step_unique_id"].iloc[pos.rows].isna().any():
         raise LatmosDataError(f"split {split!r} has segments without step_unique_id; negatives need labelled takes")
     rng = np.random.default_rng(seed)
-    steps_all = meta["step_unique_id"].to_numpy(dtype=np.int64, na_value=-1)
+    steps_all = meta["step_unique_id"].to_numpy(dtype=np.int64, na_value=-1)  # nulls were refused above
     steps = steps_all[pos.rows]
     lengths = pos.lengths
     n_take = len(lengths)
 
     # Pool of the split: rows grouped by step id (CSR), and step ids grouped by scenario.
-    pool_rows = pos.rows[np.argsort(steps, kind="stable")]
-    pool_steps, step_first, step_count = np.unique(steps_all[pool_rows], return_index=True, return_counts=True)
-    scen_all = meta["scenario"].astype(str).to_numpy()
-    take_scen = scen_all[pos.rows[pos.offsets[:-1]]]
-    scen_names, take_scen_id = np.unique(take_scen, return_inverse=True)
-    # scenario -> its step ids (indices into pool_steps)
-    pair = np.unique(np.stack([np.repeat(take_scen_id, lengths), np.searchsorted(pool_steps, steps)], 1), axis=0)
-    scen_first = np.searchsorted(pair[:, 0], np.arange(len(scen_names)))
-    scen_count = np.bincount(pair[:, 0], minlength=len(scen_names))
+    step_order = np.argsort(steps, kind="stable")
+    pool_rows = pos.rows[step_order]
+    sorted_steps = steps[step_order]
+    boundary = np.flatnonzero(np.diff(sorted_steps)) + 1
+    step_first = np.concatenate([[0], boundary]).astype(np.int64)
+    pool_steps = sorted_steps[step_first]
+    step_count = np.diff(np.concatenate([step_first, [len(sorted_steps)]]))
+    step_idx_of_row = np.empty(len(steps), np.int64)
+    step_idx_of_row[step_order] = np.repeat(np.arange(len(pool_steps)), step_count)
+    take_scen_id = np.zeros(n_take, np.int64)
+    if mode == "scenario":
+        scen_codes, scen_names = pd.factorize(meta["scenario"].to_numpy()[pos.rows[pos.offsets[:-1]]])
+        take_scen_id = scen_codes.astype(np.int64)
+        # scenario -> its step ids (indices into pool_steps), as sorted unique (scenario, step) codes
+        code = np.unique(np.repeat(take_scen_id, lengths) * len(pool_steps) + step_idx_of_row)
+        pair = np.stack([code // len(pool_steps), code % len(pool_steps)], 1)
+        scen_first = np.searchsorted(pair[:, 0], np.arange(len(scen_names)))
+        scen_count = np.bincount(pair[:, 0], minlength=len(scen_names))
 
     # Negatives: one per (take, deviation i, sample r), each of length L_take.
     neg_take = np.repeat(np.arange(n_take), lengths * k)
@@ -209,16 +219,20 @@ def synthesize(meta: pd.DataFrame, split: str, k: int = 1, mode: str = "uniform"
 
     # Reject first replacements that continue a real prefix of the split.
     hashes = _prefix_hashes(steps, pos.offsets)
-    valid = np.unique(hashes)
+    valid = np.unique(hashes)  # sorted
+
+    def is_valid(h: np.ndarray) -> np.ndarray:
+        at = np.minimum(np.searchsorted(valid, h), len(valid) - 1)
+        return valid[at] == h
     base = pos.offsets[:-1] + np.arange(n_take)  # index of the empty-prefix hash of each take
     first_idx = np.flatnonzero(is_first)
     prefix_h = hashes[base[neg_take] + neg_dev]  # hash of s_0..s_{i-1} per negative
-    bad = np.isin(_extend_hash(prefix_h, pool_steps[rep_step[first_idx]]), valid)
+    bad = is_valid(_extend_hash(prefix_h, pool_steps[rep_step[first_idx]]))
     rounds = 0
     while bad.any() and rounds < max_redraws:
         redo = first_idx[bad]
         rep_step[redo] = draw_steps(rep_take[redo])
-        bad[bad] = np.isin(_extend_hash(prefix_h[bad], pool_steps[rep_step[redo]]), valid)
+        bad[bad] = is_valid(_extend_hash(prefix_h[bad], pool_steps[rep_step[redo]]))
         rounds += 1
     if bad.any():
         # every allowed step continues some real prefix here (tiny scenario): drop those negatives

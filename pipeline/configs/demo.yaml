@@ -11,20 +11,20 @@ augment:
   k_val: 1
   mode: uniform       # uniform over step ids | scenario (hard negatives)
 model:
-  hidden_dim: 256
+  hidden_dim: 128
   backbone: attention # the paper's choice
   num_layers: 4
   num_heads: 4
   dropout: 0.1
 train:
-  max_epochs: 30
+  max_epochs: 20
   batch_size: 64
   lr: 0.001
-  patience: 6
+  patience: 5
   monitor: val/loss
   accelerator: cpu
   devices: 1
 keystep:
-  hidden: 256
+  hidden: 128
   max_epochs: 200
   patience: 15

@@ -1,0 +1,168 @@
+"""Main-job benchmarks (figures printed, nothing asserted).
+
+1. Negative synthesis: the vectorised :func:`pipeline.augment.synthesize` vs a straightforward
+   per-take Python loop doing identical work (same pools, same prefix-validity rejection).
+2. Loading a 100k × 1536 segment table into a contiguous float32 array vs reading the same bytes
+   raw (``np.fromfile``), each in a fresh process, with peak RSS relative to the data size.
+3. Training throughput (sequences/s) of the acceptance model on the embedded default's shape.
+
+Run: ``python benchmarks/bench_pipeline.py [--rows 100000] [--takes 3000]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+
+def synthetic_meta(n_takes: int, seed: int = 0) -> pd.DataFrame:
+    rng = np.random.default_rng(seed)
+    lengths = rng.integers(5, 16, n_takes)
+    take = np.repeat(np.arange(n_takes), lengths)
+    pos = np.concatenate([np.arange(n) for n in lengths])
+    scen = take % 3
+    step = scen * 100 + (pos + rng.integers(0, 3, len(pos))) % 30
+    return pd.DataFrame({"take_uid": [f"t{t:06d}" for t in take], "split": "train", "scenario": scen.astype(str),
+                         "start_time": pos * 5.0, "step_unique_id": pd.array(step, dtype="Int32")})
+
+
+def loop_synthesize(meta: pd.DataFrame, k: int, seed: int) -> list[list[int]]:
+    """The straightforward version: Python loops over takes, deviations, samples and positions."""
+    import random
+
+    rnd = random.Random(seed)
+    takes: dict[str, list[int]] = {}
+    for i, u in enumerate(meta["take_uid"]):
+        takes.setdefault(u, []).append(i)
+    steps = meta["step_unique_id"].tolist()
+    by_step: dict[int, list[int]] = {}
+    for i, s in enumerate(steps):
+        by_step.setdefault(s, []).append(i)
+    step_ids = sorted(by_step)
+    prefixes = set()
+    for rows in takes.values():
+        for i in range(len(rows) + 1):
+            prefixes.add(tuple(steps[r] for r in rows[:i]))
+    out = []
+    for rows in takes.values():
+        out.append(list(rows))
+        for i in range(len(rows)):
+            for _ in range(k):
+                seq = list(rows[:i])
+                for j in range(i, len(rows)):
+                    for _ in range(20):
+                        s = rnd.choice(step_ids)
+                        if j > i or tuple(steps[r] for r in seq) + (s,) not in prefixes:
+                            break
+                    seq.append(rnd.choice(by_step[s]))
+                out.append(seq)
+    return out
+
+
+def bench_augment(n_takes: int) -> dict:
+    from pipeline.augment import synthesize
+
+    meta = synthetic_meta(n_takes)
+    t = time.perf_counter()
+    v = synthesize(meta, "train", k=2, seed=0)
+    t_vec = time.perf_counter() - t
+    t = time.perf_counter()
+    loop = loop_synthesize(meta, 2, 0)
+    t_loop = time.perf_counter() - t
+    assert len(loop) == len(v)
+    return {"takes": n_takes, "sequences": len(v), "vectorised_s": round(t_vec, 4), "loop_s": round(t_loop, 3),
+            "speedup": round(t_loop / t_vec, 1)}
+
+
+_LOAD = r"""
+import resource, sys, time, json, numpy as np
+base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+mode, path, n, d = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
+if mode == "table":
+    from pipeline.store import read_segment_table
+    import pyarrow, pandas
+base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+t = time.perf_counter()
+if mode == "table":
+    x = read_segment_table(path).embeddings
+else:
+    x = np.fromfile(path, dtype=np.float32).reshape(n, d)
+dt = time.perf_counter() - t
+assert x.shape == (n, d) and x.flags.c_contiguous
+peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+print(json.dumps({"seconds": dt, "peak_rss_mb": (peak - base) / 1024}))
+"""
+
+
+def bench_load(n: int, d: int = 1536) -> dict:
+    from pipeline.store import write_segment_table
+
+    with tempfile.TemporaryDirectory() as tmp:
+        rng = np.random.default_rng(0)
+        emb = (rng.standard_normal((n, 32)).astype(np.float32) @ rng.standard_normal((32, d)).astype(np.float32))
+        emb += 0.1 * rng.standard_normal((n, d)).astype(np.float32)
+        meta = pd.DataFrame({"take_uid": [f"t{i // 10:06d}" for i in range(n)], "take_name": "x", "scenario": "s",
+                             "split": "train", "segment_index": np.arange(n, dtype=np.int32) % 10,
+                             "start_time": np.arange(n) * 1.0, "end_time": np.arange(n) * 1.0 + 0.5,
+                             "step_unique_id": pd.array(np.arange(n) % 300, dtype="Int32"), "step_name": None,
+                             "step_description": None, "is_essential": pd.array([True] * n, dtype="boolean")})
+        table, raw = Path(tmp) / "t.parquet", Path(tmp) / "raw.f32"
+        t = time.perf_counter()
+        write_segment_table(table, meta, emb, {"source": "bench"})
+        t_write = time.perf_counter() - t
+        emb.tofile(raw)
+        data_mb = emb.nbytes / 2**20
+        del emb
+        res = {}
+        for mode, path in (("raw", raw), ("table", table)):
+            runs = [json.loads(subprocess.run([sys.executable, "-c", _LOAD, mode, str(path), str(n), str(d)],
+                                              capture_output=True, text=True, check=True).stdout) for _ in range(3)]
+            res[mode] = min(runs, key=lambda r: r["seconds"])
+        return {"rows": n, "dim": d, "data_mb": round(data_mb, 1), "parquet_mb": round(table.stat().st_size / 2**20, 1),
+                "write_s": round(t_write, 2), "raw_read_s": round(res["raw"]["seconds"], 3),
+                "table_read_s": round(res["table"]["seconds"], 3),
+                "table_vs_raw_speed": round(res["raw"]["seconds"] / res["table"]["seconds"], 2),
+                "table_peak_rss_over_data": round(res["table"]["peak_rss_mb"] / data_mb, 2),
+                "raw_peak_rss_over_data": round(res["raw"]["peak_rss_mb"] / data_mb, 2)}
+
+
+def bench_train(epochs: int = 2) -> dict:
+    import torch
+
+    from pipeline.augment import synthesize
+    from pipeline.model import TaskModelConfig
+    from pipeline.train import TrainConfig, fit_acceptance
+
+    meta = synthetic_meta(150)
+    meta["split"] = np.where(meta["take_uid"].str[-1].isin(list("01")), "val", "train")
+    emb = np.random.default_rng(0).standard_normal((len(meta), 1536)).astype(np.float32)
+    tr, va = synthesize(meta, "train", k=2, seed=0), synthesize(meta, "val", k=1, seed=1)
+    with tempfile.TemporaryDirectory() as tmp:
+        res = fit_acceptance(emb, tr, va, TaskModelConfig(obs_shape=[1536], hidden_dim=256), TrainConfig(
+            max_epochs=epochs, accelerator="cpu", patience=99), tmp, progress=False)
+    return {"train_sequences": len(tr), "epochs": res.epochs, "fit_s": round(res.seconds, 1),
+            "sequences_per_s": round(res.train_sequences_per_second, 1), "threads": torch.get_num_threads()}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rows", type=int, default=100_000)
+    ap.add_argument("--takes", type=int, default=3000)
+    ap.add_argument("--skip-train", action="store_true")
+    a = ap.parse_args()
+    print("negative synthesis:", json.dumps(bench_augment(a.takes)))
+    print("segment table load:", json.dumps(bench_load(a.rows)))
+    if not a.skip_train:
+        print("training throughput:", json.dumps(bench_train()))
+
+
+if __name__ == "__main__":
+    main()
