@@ -83,22 +83,24 @@ def bench_augment(n_takes: int) -> dict:
 
 
 _LOAD = r"""
-import resource, sys, time, json, numpy as np
-base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+import sys, time, json, numpy as np
+def hwm():  # peak resident set (kB) of this process so far
+    return int(next(l for l in open("/proc/self/status") if l.startswith("VmHWM")).split()[1])
 mode, path, n, d = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
 if mode == "table":
     from pipeline.store import read_segment_table
     import pyarrow, pandas
-base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+base = hwm()
 t = time.perf_counter()
 if mode == "table":
     x = read_segment_table(path).embeddings
 else:
     x = np.fromfile(path, dtype=np.float32).reshape(n, d)
+s = float(x[:, 0].sum() + x[-1].sum())  # touch the data as a consumer would
+s += float(x.sum())
 dt = time.perf_counter() - t
 assert x.shape == (n, d) and x.flags.c_contiguous
-peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-print(json.dumps({"seconds": dt, "peak_rss_mb": (peak - base) / 1024}))
+print(json.dumps({"seconds": dt, "peak_rss_mb": (hwm() - base) / 1024}))
 """
 
 

@@ -18,8 +18,10 @@ lies in ``[s, e)``. This keeps every window that lies mostly inside the segment 
 boundary windows that mostly belong to the neighbours (the reference's floor/exclusive rule keeps
 one extra window before and drops one at the end). A segment too short to contain a window centre
 takes the window whose centre is nearest the segment midpoint. A segment that ends past the
-feature end is clamped to the windows that exist; one that *starts* at or after the feature end has
-no windows and is skipped and counted ("segment past feature end") — never a NaN row.
+feature end is clamped to the windows that exist (and counted); one that *starts* at or after the
+feature end has no windows and is skipped and counted ("segment past feature end") — never a NaN
+row. When a file's row count disagrees with the take's duration (``takes.json``) the last window is
+not moved (regular stride is assumed) and the take is counted.
 All segments of a take are pooled with one matrix product (no Python loop over segments).
 """
 
@@ -34,7 +36,14 @@ import numpy as np
 from feature_extractors.base import Extractor, TakeResult, register
 from pipeline.egoexo import Take
 
-__all__ = ["OmnivoreFeatures", "EgoVLPv2Features", "window_spans", "pool_segments", "load_window_tensor"]
+__all__ = ["OmnivoreFeatures", "EgoVLPv2Features", "num_windows", "window_spans", "pool_segments", "load_window_tensor"]
+
+
+def num_windows(frames: int, window: int = 32, stride: int = 16) -> int:
+    """Rows of a feature file for a video of ``frames`` frames (Ego-Exo4D's ``_num_fvs``)."""
+    if frames < window:
+        return 1
+    return (frames - window) // stride + 1 + (1 if (frames - window) % stride else 0)
 
 
 def window_spans(n: int, fps: float = 30.0, window: int = 32, stride: int = 16,
@@ -131,13 +140,20 @@ class _WindowFeatures(Extractor):
                 yield TakeResult(take, error=f"{path.name}: {e}")
                 continue
             frames = None if take.duration_sec is None else int(round(take.duration_sec * self.fps))
+            notes: list[tuple[int, str]] = []
+            if frames is not None and num_windows(frames, self.window, self.stride) != len(feats):
+                # the file does not fit the take's duration (truncated export?): trust the rows'
+                # regular stride rather than moving the last window to the wrong time
+                notes.append((-1, "takes whose feature rows disagree with duration_sec"))
+                frames = None
             starts, ends = window_spans(len(feats), self.fps, self.window, self.stride, frames)
             seg_s = np.array([s.start_time for s in take.segments])
             seg_e = np.array([s.end_time for s in take.segments])
             pooled, keep = pool_segments(feats, seg_s, seg_e, starts, ends)
             kept = set(keep.tolist())
             skipped = [(i, "segment past feature end") for i in range(len(take.segments)) if i not in kept]
-            yield TakeResult(take, keep.tolist(), pooled, skipped)
+            notes += [(int(i), "segments clamped at the feature end") for i in keep if seg_e[i] > ends[-1] + 1e-6]
+            yield TakeResult(take, keep.tolist(), pooled, skipped, notes=notes)
 
 
 @register("omnivore")

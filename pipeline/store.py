@@ -14,10 +14,17 @@ A table is a single ``.parquet`` file or a directory of part files (one per shar
 :mod:`pyarrow.dataset`, pandas and DuckDB read as one table. :func:`read_segment_table` returns
 the metadata as a DataFrame and the embeddings as one contiguous ``float32 [N, D]`` array without
 a Python loop over rows.
+
+Beside each part, :func:`write_segment_table` writes ``.<part>.embeddings.arrow``: the same
+embeddings, flat and uncompressed in Arrow IPC, tagged with the SHA-256 of the embedding bytes that
+is also stored in the Parquet schema metadata. The reader memory-maps it when the digests match
+(zero copy for a single part, ~raw-read speed); a missing or stale cache falls back to decoding the
+Parquet column, streamed batch by batch into one preallocated array (peak memory ~1x the data).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,7 +33,6 @@ from typing import Any
 import numpy as np
 import pandas as pd
 import pyarrow as pa
-import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 
 from pipeline.errors import LatmosDataError
@@ -36,6 +42,7 @@ __all__ = ["SegmentTable", "META_COLUMNS", "segment_schema", "write_segment_tabl
            "read_provenance", "table_files"]
 
 PROVENANCE_KEY = b"latmos"
+DIGEST_KEY = b"latmos_embedding_sha256"
 META_COLUMNS = ["take_uid", "take_name", "scenario", "split", "segment_index", "start_time", "end_time",
                 "step_unique_id", "step_name", "step_description", "is_essential"]
 _META_TYPES = {
@@ -115,15 +122,53 @@ def write_segment_table(path: str | Path, meta: pd.DataFrame, embeddings: np.nda
     """
     from pipeline import __version__
 
+    emb = np.ascontiguousarray(embeddings, dtype=np.float32)
+    digest = hashlib.sha256(memoryview(emb).cast("B")).hexdigest()
     prov = {"latmos_version": __version__, **provenance}
-    table = _to_arrow(meta, embeddings, prov)
+    table = _to_arrow(meta, emb, prov)
+    table = table.replace_schema_metadata({**table.schema.metadata, DIGEST_KEY: digest.encode()})
     with atomic_path(path) as tmp:
-        # byte-stream-split + zstd compresses float embeddings well and decodes fast
-        # (research/dependencies.md §7); it only applies with dictionary encoding off.
-        pq.write_table(table, tmp, compression="zstd", use_dictionary=["take_uid", "take_name", "scenario", "split",
-                                                                        "step_name", "step_description"],
-                       use_byte_stream_split=["embedding.list.item"], row_group_size=16384)
+        pq.write_table(table, tmp, compression="zstd",
+                       use_dictionary=["take_uid", "take_name", "scenario", "split", "step_name", "step_description"],
+                       use_byte_stream_split=["embedding.list.element"], row_group_size=16384)
+    _write_cache(Path(path), emb, digest)
     return Path(path)
+
+
+def cache_path(part: Path) -> Path:
+    """The embedding cache beside a Parquet part: ``.<name>.embeddings.arrow`` (a hidden file, so
+    ``pyarrow.dataset`` and globbing ``*.parquet`` never mistake it for a part)."""
+    stem = part.name[: -len(".parquet")] if part.name.endswith(".parquet") else part.name
+    return part.with_name(f".{stem}.embeddings.arrow")
+
+
+def _write_cache(part: Path, emb: np.ndarray, digest: str) -> None:
+    """Arrow IPC file holding the embeddings flat (uncompressed), memory-mappable zero-copy.
+
+    Parquet stays the contract (pandas, DuckDB, pyarrow.dataset read it); decoding a nested float
+    list from Parquet costs a repetition level per element, ~10x a raw read, so readers of this
+    package memory-map the cache instead when its digest matches the part's.
+    """
+    batch = pa.record_batch([pa.array(emb.reshape(-1), type=pa.float32())], names=["embedding"])
+    schema = batch.schema.with_metadata({DIGEST_KEY: digest.encode(), b"dim": str(emb.shape[1]).encode()})
+    with atomic_path(cache_path(part)) as tmp:
+        with pa.OSFile(str(tmp), "wb") as sink, pa.ipc.new_file(sink, schema) as w:
+            w.write_batch(batch.replace_schema_metadata(schema.metadata))
+
+
+def _read_cache(part: Path, digest: bytes | None, rows: int, dim: int) -> np.ndarray | None:
+    """The cached embeddings of ``part`` (memory-mapped, read-only) or None if absent or stale."""
+    c = cache_path(part)
+    if digest is None or not c.is_file():
+        return None
+    try:
+        reader = pa.ipc.open_file(pa.memory_map(str(c), "r"))
+        if (reader.schema.metadata or {}).get(DIGEST_KEY) != digest:
+            return None
+        flat = reader.get_batch(0).column(0).to_numpy(zero_copy_only=True)
+    except (pa.ArrowException, OSError, IndexError):
+        return None
+    return flat.reshape(rows, dim) if flat.size == rows * dim else None
 
 
 def table_files(path: str | Path) -> list[Path]:
@@ -181,27 +226,44 @@ def read_segment_table(path: str | Path, expect: dict[str, Any] | None = None,
             raise LatmosDataError(f"{f}: provenance differs from the other parts of {path}")
     _check_provenance(Path(path), provs[0], expect)
     try:
-        if len(files) == 1:
-            table = pq.read_table(files[0])
-        else:
-            table = pads.dataset([str(f) for f in files], format="parquet").to_table()
+        metas = [pq.read_table(f, columns=META_COLUMNS) for f in files]
+        meta_table = pa.concat_tables(metas) if len(metas) > 1 else metas[0]
+        dim = pq.read_schema(files[0]).field("embedding").type.list_size
     except Exception as e:
         raise LatmosDataError(f"{path}: unreadable Parquet ({e})") from None
+    keep = None
     if splits is not None:
-        mask = np.isin(table.column("split").to_numpy(zero_copy_only=False), splits)
-        table = table.filter(pa.array(mask))
-    if "embedding" not in table.column_names:
-        raise LatmosDataError(f"{path}: no 'embedding' column")
-    emb_col = table.column("embedding")
-    dim = emb_col.type.list_size
-    if len(table) == 0:
-        emb = np.zeros((0, dim), dtype=np.float32)
-    else:
-        flat = emb_col.combine_chunks().flatten()  # .flatten() respects slices; .values would not
-        emb = flat.to_numpy(zero_copy_only=False).reshape(-1, dim)
-        if not emb.flags.c_contiguous or emb.dtype != np.float32:
-            emb = np.ascontiguousarray(emb, dtype=np.float32)
-    meta = table.drop_columns(["embedding"]).to_pandas()
+        keep = np.isin(meta_table.column("split").to_numpy(zero_copy_only=False), splits)
+        meta_table = meta_table.filter(pa.array(keep))
+    # Embeddings stream batch by batch into one preallocated array: peak memory stays ~1x the data.
+    emb = np.empty((meta_table.num_rows, dim), dtype=np.float32) if len(files) > 1 or keep is not None else None
+    at = src = 0
+    for f in files:
+        n_rows = pq.ParquetFile(f).metadata.num_rows
+        cached = _read_cache(f, (pq.read_schema(f).metadata or {}).get(DIGEST_KEY), n_rows, dim)
+        if cached is not None:
+            block = cached if keep is None else cached[keep[src: src + n_rows]]
+            src += n_rows
+            if emb is None:
+                emb = block  # one part, no filter: the memory-mapped array itself (zero copy)
+            else:
+                emb[at: at + len(block)] = block
+            at += len(block)
+            continue
+        if emb is None:
+            emb = np.empty((meta_table.num_rows, dim), dtype=np.float32)
+        try:
+            batches = pq.ParquetFile(f).iter_batches(batch_size=16384, columns=["embedding"])
+            for batch in batches:
+                block = batch.column(0).flatten().to_numpy(zero_copy_only=False).reshape(-1, dim)
+                if keep is not None:
+                    block = block[keep[src: src + len(block)]]
+                src += batch.num_rows
+                emb[at: at + len(block)] = block
+                at += len(block)
+        except (pa.ArrowException, OSError) as e:
+            raise LatmosDataError(f"{f}: unreadable embedding column ({e})") from None
+    meta = meta_table.to_pandas()
     for c in ("step_unique_id",):
         meta[c] = meta[c].astype("Int32")
     return SegmentTable(meta, emb, provs[0])

@@ -65,3 +65,23 @@ def test_bad_tables(tmp_path):
         read_provenance(tmp_path / "plain.parquet")
     with pytest.raises(LatmosDataError, match="not found"):
         read_segment_table(tmp_path / "nope.parquet")
+
+
+def test_embedding_cache(tmp_path):
+    from pipeline.store import cache_path
+
+    meta = _meta(2, 3)
+    emb = np.random.default_rng(2).standard_normal((len(meta), 8)).astype(np.float32)
+    p = write_segment_table(tmp_path / "t.parquet", meta, emb, {"source": "x"})
+    c = cache_path(p)
+    assert c.is_file()
+    t = read_segment_table(p)
+    assert np.array_equal(t.embeddings, emb) and not t.embeddings.flags.writeable  # memory-mapped cache
+    c.unlink()  # no cache: decode Parquet
+    assert np.array_equal(read_segment_table(p).embeddings, emb)
+    write_segment_table(tmp_path / "t.parquet", meta, emb, {"source": "x"})
+    emb2 = emb + 1
+    write_segment_table(tmp_path / "u.parquet", meta, emb2, {"source": "x"})
+    cache_path(tmp_path / "u.parquet").replace(c)  # a stale cache (other digest) is ignored
+    assert np.array_equal(read_segment_table(p).embeddings, emb)
+    assert np.array_equal(read_segment_table(p, splits=["train"]).embeddings, emb)
