@@ -37,6 +37,8 @@ class TakeResult:
         embeddings: ``float32 [len(segment_positions), D]``, finite.
         skipped: ``(segment position, reason)`` for segments left out.
         error: reason the whole take failed (then ``embeddings`` is empty), or None.
+        notes: ``(segment position, note)`` for kept segments worth counting (e.g. clamped at
+            the feature end).
     """
 
     take: Take
@@ -44,6 +46,7 @@ class TakeResult:
     embeddings: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32))
     skipped: list[tuple[int, str]] = field(default_factory=list)
     error: str | None = None
+    notes: list[tuple[int, str]] = field(default_factory=list)
 
 
 class Extractor(ABC):
@@ -63,6 +66,14 @@ class Extractor(ABC):
     @abstractmethod
     def extract(self, root: Path, takes: list[Take]) -> Iterator[TakeResult]:
         """Yield one :class:`TakeResult` per take of ``takes`` (any order)."""
+
+    def extract_groups(self, root: Path, groups: list[list[Take]]) -> Iterator[TakeResult]:
+        """Like :meth:`extract` over all takes of ``groups``, with one guarantee: work is never batched
+        across two groups, so a group's embeddings do not depend on the other groups processed in the
+        same call (the job resumes and shards by group). The default runs :meth:`extract` per group;
+        sources that batch across takes override it to keep one worker pool for all groups."""
+        for takes in groups:
+            yield from self.extract(root, takes)
 
 
 _REGISTRY: dict[str, type[Extractor]] = {}
