@@ -145,7 +145,7 @@ def _extend_hash(h: np.ndarray, step: np.ndarray) -> np.ndarray:
 
 
 def synthesize(meta: pd.DataFrame, split: str, k: int = 1, mode: str = "uniform", seed: int = 0,
-               max_redraws: int = 20, include_positives: bool = True) -> SequenceSet:
+               max_redraws: int = 20, include_positives: bool = True, swap_prob: float = 0.0) -> SequenceSet:
     """Positives of ``split`` plus ``k`` negatives per take and deviation step.
 
     Args:
@@ -156,6 +156,12 @@ def synthesize(meta: pd.DataFrame, split: str, k: int = 1, mode: str = "uniform"
         seed: seed of the numpy Generator.
         max_redraws: rejection rounds for replacements that would be valid continuations.
         include_positives: put the positives first in the set.
+        swap_prob: instance swapping (training only): each *real* segment (every segment of a
+            positive, the kept prefix of a negative) is replaced, with this probability, by another
+            segment of the same step from the split. Step sequences and labels are unchanged, so
+            validity is preserved, but a model can no longer tell positives from negatives by
+            memorising instances or by the take-style consistency that real prefixes have and
+            random replacements lack.
 
     Returns:
         :class:`SequenceSet`: positives first (in take order), then negatives ordered by
@@ -241,6 +247,8 @@ def synthesize(meta: pd.DataFrame, split: str, k: int = 1, mode: str = "uniform"
     else:
         keep_neg = None
     rep_rows = draw_rows(rep_step)
+    if not 0.0 <= swap_prob <= 1.0:
+        raise LatmosConfigError(f"swap_prob must be in [0, 1], got {swap_prob}")
 
     # Assemble: kept prefix rows then replacements, per negative.
     neg_offsets = np.concatenate([[0], np.cumsum(neg_len)]).astype(np.int64)
@@ -254,12 +262,21 @@ def synthesize(meta: pd.DataFrame, split: str, k: int = 1, mode: str = "uniform"
     neg = SequenceSet(neg_rows, neg_offsets, neg_dev.astype(np.int32), neg_take.astype(np.int64), pos.take_uids, split)
     if keep_neg is not None:
         neg = neg.select(np.flatnonzero(keep_neg))
-    if not include_positives:
-        return neg
-    rows = np.concatenate([pos.rows, neg.rows])
-    offsets = np.concatenate([pos.offsets, neg.offsets[1:] + pos.offsets[-1]])
-    return SequenceSet(rows, offsets, np.concatenate([pos.deviation, neg.deviation]),
-                       np.concatenate([pos.take, neg.take]), pos.take_uids, split)
+    if include_positives:
+        rows = np.concatenate([pos.rows, neg.rows])
+        offsets = np.concatenate([pos.offsets, neg.offsets[1:] + pos.offsets[-1]])
+        out = SequenceSet(rows, offsets, np.concatenate([pos.deviation, neg.deviation]),
+                          np.concatenate([pos.take, neg.take]), pos.take_uids, split)
+    else:
+        out = neg
+    if swap_prob > 0:
+        row_step = np.full(len(meta), -1, np.int64)
+        row_step[pos.rows] = step_idx_of_row
+        real = step_labels(out.lengths, out.deviation).astype(bool)  # real segments: before the deviation
+        swap = real & (rng.random(len(out.rows)) < swap_prob)
+        out.rows = out.rows.copy()
+        out.rows[swap] = draw_rows(row_step[out.rows[swap]])
+    return out
 
 
 def write_sequences(path: str | Path, seqs: SequenceSet, meta: dict[str, str] | None = None) -> Path:

@@ -122,13 +122,18 @@ class AttentionBackbone(nn.Module):
         ff_dim: feed-forward width (default ``2 * dim``).
         dropout: dropout inside the layers (off in eval mode).
         max_len: longest sequence the position table covers.
+        positions: ``sinusoidal`` (added after the input projection) or ``none`` (NoPE: the causal
+            mask alone orders the sequence, so no absolute-position prior can be learnt).
     """
 
     def __init__(self, dim: int, num_layers: int = 4, num_heads: int = 4, ff_dim: int | None = None,
-                 dropout: float = 0.1, max_len: int = 1024) -> None:
+                 dropout: float = 0.1, max_len: int = 1024, positions: str = "sinusoidal") -> None:
         super().__init__()
+        if positions not in ("sinusoidal", "none"):
+            raise ValueError(f"positions must be 'sinusoidal' or 'none', got {positions!r}")
         self.dim, self.max_len = dim, max_len
-        self.register_buffer("pos", sinusoidal_positions(max_len, dim), persistent=False)
+        pe = sinusoidal_positions(max_len, dim) if positions == "sinusoidal" else torch.zeros(max_len, dim)
+        self.register_buffer("pos", pe, persistent=False)
         self.layers = nn.ModuleList(
             _AttentionLayer(dim, num_heads, ff_dim or 2 * dim, dropout) for _ in range(num_layers)
         )
@@ -263,10 +268,10 @@ class SSMBackbone(nn.Module):
 
 
 def build_backbone(name: str, dim: int, num_layers: int, num_heads: int, ff_dim: int | None,
-                   dropout: float, max_len: int, ssm_state: int = 16) -> nn.Module:
+                   dropout: float, max_len: int, ssm_state: int = 16, positions: str = "sinusoidal") -> nn.Module:
     """Build a backbone by name (``attention`` | ``gru`` | ``ssm``)."""
     if name == "attention":
-        return AttentionBackbone(dim, num_layers, num_heads, ff_dim, dropout, max_len)
+        return AttentionBackbone(dim, num_layers, num_heads, ff_dim, dropout, max_len, positions)
     if name == "gru":
         return GRUBackbone(dim, num_layers, dropout)
     if name == "ssm":

@@ -33,7 +33,7 @@ def _cmd_extract(args: argparse.Namespace) -> int:
 def _cmd_augment(args: argparse.Namespace) -> int:
     from pipeline.run import augment_stage
 
-    _print(augment_stage(args.features, args.out, args.k_train, args.k_val, args.mode, args.seed))
+    _print(augment_stage(args.features, args.out, args.k_train, args.k_val, args.mode, args.seed, args.swap_prob))
     return 0
 
 
@@ -123,6 +123,8 @@ def add_subparser(sub) -> None:
     p.add_argument("--k-train", type=int, default=2, help="negatives per take and step (train)")
     p.add_argument("--k-val", type=int, default=1, help="negatives per take and step (val, fixed)")
     p.add_argument("--mode", default="uniform", choices=["uniform", "scenario"])
+    p.add_argument("--swap-prob", type=float, default=0.5,
+                   help="training only: probability of swapping a real segment for another of the same step")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_cmd_augment)
 

@@ -20,7 +20,7 @@ A batch is a dict::
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import lightning as L
 import numpy as np
@@ -150,20 +150,27 @@ class SequenceDataModule(L.LightningDataModule):
     """
 
     def __init__(self, embeddings: np.ndarray | torch.Tensor, train: SequenceSet, val: SequenceSet,
-                 batch_size: int = 64, seed: int = 0, num_workers: int = 0) -> None:
+                 batch_size: int = 64, seed: int = 0, num_workers: int = 0,
+                 resample_train: Callable[[int], SequenceSet] | None = None) -> None:
         super().__init__()
         self.embeddings = as_tensor_readonly(embeddings)
         self.train_set, self.val_set = train, val
         self.batch_size, self.seed, self.num_workers = batch_size, seed, num_workers
+        self.resample_train = resample_train
 
-    def _loader(self, seqs: SequenceSet, train: bool) -> DataLoader:
+    def _loader(self, seqs: SequenceSet, train: bool, epoch: int = 0) -> DataLoader:
         sampler = BucketBatchSampler(seqs.lengths, self.batch_size if train else self.batch_size * 2, shuffle=train,
-                                     seed=self.seed, pad_to_equal=train)
+                                     seed=self.seed + 7919 * epoch, pad_to_equal=train)
         return DataLoader(SequenceDataset(seqs), batch_sampler=sampler, collate_fn=collate_sequences(self.embeddings),
-                          num_workers=self.num_workers, persistent_workers=self.num_workers > 0)
+                          num_workers=self.num_workers, persistent_workers=False)
 
     def train_dataloader(self) -> DataLoader:
-        return self._loader(self.train_set, train=True)
+        """Epoch 0 uses the augment stage's training set; with ``resample_train`` (and the Trainer's
+        ``reload_dataloaders_every_n_epochs=1``) every later epoch draws fresh negatives, seeded by
+        the epoch, so a resumed run sees the same data as an uninterrupted one."""
+        epoch = self.trainer.current_epoch if self.trainer is not None else 0
+        seqs = self.train_set if self.resample_train is None or epoch == 0 else self.resample_train(epoch)
+        return self._loader(seqs, train=True, epoch=epoch)
 
     def val_dataloader(self) -> DataLoader:
         return self._loader(self.val_set, train=False)

@@ -168,7 +168,7 @@ def fit_head(x: np.ndarray, y: np.ndarray, groups: np.ndarray, num_classes: int,
     opt = torch.optim.AdamW(head.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     gen = torch.Generator().manual_seed(seed)
     best, best_state, bad, epoch = -1.0, None, 0, 0
-    for epoch in range(1, config.max_epochs + 1):
+    for epoch in range(1, config.max_epochs + 1):  # noqa: B007 - the count is returned
         head.train()
         perm = torch.randperm(len(xt), generator=gen)
         for i in range(0, len(xt), config.batch_size):

@@ -50,6 +50,7 @@ class TaskModelConfig:
         dropout: dropout in backbone and heads.
         max_len: longest sequence (attention positions).
         ssm_state: SSM state size per channel.
+        positions: attention position encoding, ``sinusoidal`` or ``none`` (NoPE).
         encoder: task-specific encoder spec or ``None``: ``{"type": "mlp", "out_dim": 64,
             "hidden": 128}`` for vectors, ``{"type": "cnn", "out_dim": 64, "channels": [16, 32, 64]}``
             for images ``[C, H, W]`` (uint8 0..255 or float 0..1).
@@ -69,6 +70,7 @@ class TaskModelConfig:
     dropout: float = 0.1
     max_len: int = 1024
     ssm_state: int = 16
+    positions: str = "sinusoidal"
     encoder: dict[str, Any] | None = None
     encoder_concat: bool = True
     input_norm: bool = True
@@ -167,7 +169,7 @@ class TaskModel(nn.Module):
         self.input_norm = nn.LayerNorm(in_dim) if c.input_norm else nn.Identity()
         self.input_proj = nn.Linear(in_dim, c.hidden_dim)
         self.backbone = build_backbone(c.backbone, c.hidden_dim, c.num_layers, c.num_heads, c.ff_dim,
-                                       c.dropout, c.max_len, c.ssm_state)
+                                       c.dropout, c.max_len, c.ssm_state, c.positions)
         h = c.hidden_dim
         self.accept_head = nn.Sequential(nn.Linear(h, max(1, h // 2)), nn.LeakyReLU(), nn.Dropout(c.dropout),
                                          nn.Linear(max(1, h // 2), 2))
@@ -230,7 +232,7 @@ class TaskModel(nn.Module):
         """Write ``config.json`` and ``model.safetensors`` to ``directory`` (atomically per file)."""
         from safetensors.torch import save_file
 
-        from pipeline.io import atomic_write_text, atomic_path
+        from pipeline.io import atomic_path, atomic_write_text
 
         d = Path(directory)
         d.mkdir(parents=True, exist_ok=True)

@@ -69,7 +69,7 @@ def plot_accept_curves(seqs: SequenceSet, p: np.ndarray, path: Path, n_takes: in
     fig, axes = plt.subplots(1, len(chosen), figsize=(4.2 * len(chosen), 3.2), squeeze=False)
     for ax, j in zip(axes[0], chosen):
         take = seqs.take[j]
-        ax.plot(p[seqs.offsets[j]: seqs.offsets[j + 1]], "k-o", ms=3, label="real take")
+        ax.plot(p[seqs.offsets[j]: seqs.offsets[j + 1]], "k-o", ms=4, lw=2.2, label="real take", zorder=5)
         negs = np.flatnonzero((seqs.take == take) & (seqs.deviation >= 0))
         for q in rng.choice(negs, size=min(n_neg, len(negs)), replace=False) if len(negs) else []:
             line, = ax.plot(p[seqs.offsets[q]: seqs.offsets[q + 1]], "-o", ms=2, alpha=0.8)
@@ -104,7 +104,8 @@ def plot_confusion(keystep_dir: Path, names: dict[int, str], path: Path) -> tupl
     if not pairs:
         return None, []
     plt = _plt()
-    fig, axes = plt.subplots(2, len(pairs), figsize=(3.2 * len(pairs), 6), squeeze=False)
+    fig, axes = plt.subplots(2, len(pairs), figsize=(3.4 * len(pairs), 7), squeeze=False)
+    fig.subplots_adjust(hspace=0.6, wspace=0.6)
     rows = []
     for col, (a, b, _) in enumerate(pairs):
         sel = np.isin(y, [a, b])

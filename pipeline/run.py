@@ -30,8 +30,16 @@ from pipeline.egoexo import SkipLog, benchmark_dir, load_benchmark_segments, loa
 from pipeline.errors import LatmosConfigError, LatmosDataError
 from pipeline.evaluate import acceptance_metrics, acceptance_scores
 from pipeline.io import atomic_write_json, atomic_write_text, read_json
-from pipeline.keystep import (KeystepConfig, LabelSpace, fit_head, latent_features, match_benchmark_rows,
-                              predict_proba, topk_accuracy, write_predictions)
+from pipeline.keystep import (
+    KeystepConfig,
+    LabelSpace,
+    fit_head,
+    latent_features,
+    match_benchmark_rows,
+    predict_proba,
+    topk_accuracy,
+    write_predictions,
+)
 from pipeline.model import TaskModel, TaskModelConfig
 from pipeline.store import SegmentTable, read_segment_table, write_segment_table
 from pipeline.train import TrainConfig, fit_acceptance
@@ -56,6 +64,7 @@ class AugmentConfig:
     k_train: int = 2
     k_val: int = 1
     mode: str = "uniform"
+    swap_prob: float = 0.5  # training only: same-step instance swapping (see pipeline.augment.synthesize)
 
 
 @dataclass
@@ -67,6 +76,7 @@ class ModelSection:
     ff_dim: int | None = None
     dropout: float = 0.1
     max_len: int = 512
+    positions: str = "sinusoidal"
     encoder: dict[str, Any] | None = None
 
 
@@ -159,29 +169,33 @@ def extract_stage(source: str, root: str | Path, out: str | Path, progress: bool
 
 
 def augment_stage(features: str | Path, out_dir: str | Path, k_train: int = 2, k_val: int = 1,
-                  mode: str = "uniform", seed: int = 0) -> dict[str, Any]:
+                  mode: str = "uniform", seed: int = 0, swap_prob: float = 0.5) -> dict[str, Any]:
     """Synthesize negatives for the train and val splits of a segment table.
 
     Training negatives use ``seed``; validation negatives use a fixed derived seed (``seed + 10007``)
     so validation metrics are reproducible and never share draws with training. Each split draws
-    only from its own pool.
+    only from its own pool. ``swap_prob`` (same-step instance swapping) applies to training only;
+    validation sequences are the real takes and their negatives.
     """
     table = read_segment_table(features)
     out_dir = Path(out_dir)
     stats = {}
-    for split, k, s in (("train", k_train, seed), ("val", k_val, seed + 10007)):
-        seqs = synthesize(table.meta, split, k=k, mode=mode, seed=s)
-        write_sequences(out_dir / f"{split}.parquet", seqs, {"k": str(k), "mode": mode, "seed": str(s)})
+    for split, k, s, swap in (("train", k_train, seed, swap_prob), ("val", k_val, seed + 10007, 0.0)):
+        seqs = synthesize(table.meta, split, k=k, mode=mode, seed=s, swap_prob=swap)
+        write_sequences(out_dir / f"{split}.parquet", seqs, {"k": str(k), "mode": mode, "seed": str(s),
+                                                             "swap_prob": str(swap)})
         stats[split] = {"sequences": len(seqs), "positives": int((seqs.deviation < 0).sum()),
                         "steps": int(seqs.lengths.sum()), "seed": s}
-    atomic_write_json(out_dir / "augment_summary.json", {"k_train": k_train, "k_val": k_val, "mode": mode, **stats})
+    atomic_write_json(out_dir / "augment_summary.json", {"k_train": k_train, "k_val": k_val, "mode": mode,
+                                                         "swap_prob": swap_prob, **stats})
     return stats
 
 
 def _model_config(section: ModelSection, dim: int, provenance: dict[str, Any]) -> TaskModelConfig:
     return TaskModelConfig(obs_shape=[dim], hidden_dim=section.hidden_dim, backbone=section.backbone,
                            num_layers=section.num_layers, num_heads=section.num_heads, ff_dim=section.ff_dim,
-                           dropout=section.dropout, max_len=section.max_len, encoder=section.encoder,
+                           dropout=section.dropout, max_len=section.max_len, positions=section.positions,
+                           encoder=section.encoder,
                            meta={"feature_source": provenance.get("source"), "modality": provenance.get("modality"),
                                  "feature_model": provenance.get("model")})
 
@@ -197,8 +211,14 @@ def train_stage(features: str | Path, augment_dir: str | Path, out_dir: str | Pa
     for name, s in (("train", tr), ("val", va)):
         if len(s.rows) and (s.rows.max() >= n or s.rows.min() < 0):
             raise LatmosDataError(f"{augment_dir}/{name}.parquet: row indices do not fit {features} ({n} rows); rerun augment")
+    aug = read_json(Path(augment_dir) / "augment_summary.json") if (Path(augment_dir) / "augment_summary.json").is_file() else {}
+    k, mode, swap = int(aug.get("k_train", 2)), str(aug.get("mode", "uniform")), float(aug.get("swap_prob", 0.0))
+
+    def resample(epoch: int):
+        return synthesize(table.meta, "train", k=k, mode=mode, seed=seed + 1_000_003 * epoch, swap_prob=swap)
+
     res = fit_acceptance(table.embeddings, tr, va, _model_config(model, table.dim, table.provenance), train,
-                         out_dir, seed=seed, ckpt_path=ckpt_path, progress=progress)
+                         out_dir, seed=seed, ckpt_path=ckpt_path, progress=progress, resample_train=resample)
     return {"model_dir": str(res.model_dir), "val": res.val_metrics, "epochs": res.epochs,
             "fit_seconds": round(res.seconds, 1), "train_sequences_per_second": round(res.train_sequences_per_second, 1)}
 
@@ -272,7 +292,8 @@ def keystep_stage(features: str | Path, model_dir: str | Path, out_dir: str | Pa
 
     # (b) the official benchmark label space
     bench_info: dict[str, Any] = {"available": False}
-    if root is not None and (benchmark_dir(root) / "label_mapping.csv").is_file():
+    needed = ("label_mapping.csv", "keystep_segment_train.json", "keystep_segment_val.json")
+    if root is not None and all((benchmark_dir(root) / f).is_file() for f in needed):
         bspace = LabelSpace.from_benchmark(load_label_mapping(root))
         bspace.write_csv(out_dir / "benchmark_label_mapping.csv")
         rows_by_split, labels_by_split, bench_frames = {}, {}, {}
@@ -290,6 +311,8 @@ def keystep_stage(features: str | Path, model_dir: str | Path, out_dir: str | Pa
         test_info = _benchmark_test_predictions(root, table, model, bheads["latent"][0].head, bspace, out_dir, progress)
         bench_info.update(test_info)
         results["keystep_benchmark"] = {"val": bres}
+    else:
+        bench_info["note"] = f"no {'/'.join(needed)} under annotations/keystep_benchmark"
     results["keystep_benchmark_info"] = bench_info
     results["keystep_skips"] = skips.as_dict()
     atomic_write_json(out_dir / "keystep_summary.json", results)
@@ -400,7 +423,8 @@ def run_pipeline(config: RunConfig, out: str | Path, progress: bool = True,
         atomic_write_json(out / "features" / "extract_summary.json", summary)
         timings["extract"] = time.perf_counter() - t
     t = time.perf_counter()
-    augment_stage(features, out / "augment", cfg.augment.k_train, cfg.augment.k_val, cfg.augment.mode, cfg.seed)
+    augment_stage(features, out / "augment", cfg.augment.k_train, cfg.augment.k_val, cfg.augment.mode, cfg.seed,
+                  cfg.augment.swap_prob)
     timings["augment"] = time.perf_counter() - t
     t = time.perf_counter()
     tr = train_stage(features, out / "augment", out / "train", cfg.model, cfg.train, cfg.seed, progress=progress)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -53,6 +54,8 @@ class TrainConfig:
     num_workers: int = 0
     log_every_n_steps: int = 10
     deterministic: bool = True
+    resample_negatives: bool = True  # fresh training negatives every epoch (validation stays fixed)
+    feature_noise: float = 0.0  # training only: add N(0, (feature_noise * per-dim std)^2) to observations
 
 
 @dataclass
@@ -87,9 +90,12 @@ class AcceptanceModule(L.LightningModule):
     """
 
     def __init__(self, model_config: dict[str, Any], lr: float = 1e-3, weight_decay: float = 0.01,
-                 warmup_steps: int = 100, total_steps: int = 1000) -> None:
+                 warmup_steps: int = 100, total_steps: int = 1000, feature_noise: float = 0.0,
+                 feature_std: list[float] | None = None) -> None:
         super().__init__()
-        self.save_hyperparameters()
+        self.save_hyperparameters(ignore=["feature_std"])
+        dim = int(TaskModelConfig.from_dict(model_config).obs_shape[-1])
+        self.register_buffer("feature_std", torch.tensor(feature_std if feature_std is not None else [1.0] * dim))
         self.model = TaskModel(TaskModelConfig.from_dict(model_config))
         self.train_metrics = _stage_metrics("train", auroc=False)
         self.val_metrics = _stage_metrics("val")
@@ -102,6 +108,9 @@ class AcceptanceModule(L.LightningModule):
         return out, loss
 
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
+        if self.hparams.feature_noise > 0 and batch["obs"].dim() == 3:
+            noise = torch.randn_like(batch["obs"]) * (self.hparams.feature_noise * self.feature_std)
+            batch = {**batch, "obs": batch["obs"] + noise * batch["mask"][..., None]}
         out, loss = self._shared(batch)
         m = batch["mask"]
         self.train_metrics.update(out.p_accept.detach()[m], batch["accept"][m])
@@ -152,7 +161,7 @@ def _merge_resumed_log(log_csv: Path, previous: pd.DataFrame) -> None:
 
 def fit_acceptance(embeddings: np.ndarray, train: SequenceSet, val: SequenceSet, model_config: TaskModelConfig,
                    config: TrainConfig, out_dir: str | Path, seed: int = 0, ckpt_path: str | Path | None = None,
-                   progress: bool = True) -> TrainResult:
+                   progress: bool = True, resample_train: Callable[[int], SequenceSet] | None = None) -> TrainResult:
     """Train the acceptance model and write it to ``out_dir/model`` (``save_pretrained``).
 
     Args:
@@ -164,6 +173,8 @@ def fit_acceptance(embeddings: np.ndarray, train: SequenceSet, val: SequenceSet,
         seed: seeds Lightning, torch, numpy and the batch order.
         ckpt_path: a Lightning checkpoint to resume from (``out_dir/checkpoints/last.ckpt``).
         progress: show Lightning's progress bar.
+        resample_train: ``epoch -> SequenceSet`` drawing fresh training negatives for epochs ≥ 1
+            (used when ``config.resample_negatives``); ``train`` serves epoch 0.
 
     Returns:
         :class:`TrainResult` (on every rank; only rank 0 writes the model).
@@ -174,11 +185,14 @@ def fit_acceptance(embeddings: np.ndarray, train: SequenceSet, val: SequenceSet,
         raise LatmosConfigError("training needs non-empty train and val sequence sets")
     out_dir = Path(out_dir)
     L.seed_everything(seed, workers=True, verbose=False)
-    dm = SequenceDataModule(embeddings, train, val, config.batch_size, seed, config.num_workers)
+    resample = resample_train if config.resample_negatives else None
+    dm = SequenceDataModule(embeddings, train, val, config.batch_size, seed, config.num_workers, resample)
     world = config.devices if isinstance(config.devices, int) else 1
     steps_per_epoch = math.ceil(math.ceil(len(train) / config.batch_size) / max(1, world))
+    feature_std = embeddings.std(axis=0).astype(np.float64).tolist() if config.feature_noise > 0 else None
     module = AcceptanceModule(model_config.__dict__ | {"meta": dict(model_config.meta)}, config.lr,
-                              config.weight_decay, config.warmup_steps, steps_per_epoch * config.max_epochs)
+                              config.weight_decay, config.warmup_steps, steps_per_epoch * config.max_epochs,
+                              config.feature_noise, feature_std)
     ckpt_cb = ModelCheckpoint(dirpath=out_dir / "checkpoints", filename="best", monitor=config.monitor,
                               mode="min" if config.monitor.endswith("loss") else "max", save_last=True)
     early = EarlyStopping(monitor=config.monitor, mode=ckpt_cb.mode, patience=config.patience)
@@ -188,7 +202,8 @@ def fit_acceptance(embeddings: np.ndarray, train: SequenceSet, val: SequenceSet,
                         callbacks=[ckpt_cb, early], gradient_clip_val=config.gradient_clip,
                         log_every_n_steps=config.log_every_n_steps, deterministic=config.deterministic,
                         enable_progress_bar=progress, enable_model_summary=False, use_distributed_sampler=False,
-                        default_root_dir=out_dir, num_sanity_val_steps=0)
+                        default_root_dir=out_dir, num_sanity_val_steps=0,
+                        reload_dataloaders_every_n_epochs=1 if resample else 0)
     log_csv = out_dir / "logs" / "metrics.csv"
     previous = pd.read_csv(log_csv) if ckpt_path and log_csv.is_file() else None
     t0 = time.perf_counter()
@@ -201,8 +216,8 @@ def fit_acceptance(embeddings: np.ndarray, train: SequenceSet, val: SequenceSet,
     evaluator = L.Trainer(accelerator=config.accelerator, devices=config.devices, strategy=config.strategy,
                           precision=config.precision, logger=False, enable_progress_bar=False,
                           enable_model_summary=False, use_distributed_sampler=False, default_root_dir=out_dir)
-    val = evaluator.validate(module, datamodule=dm, ckpt_path=str(best) if best else None, verbose=False)[0]
-    metrics = {k: float(v) for k, v in val.items()}
+    final = evaluator.validate(module, datamodule=dm, ckpt_path=str(best) if best else None, verbose=False)[0]
+    metrics = {k: float(v) for k, v in final.items()}
     epochs_run = trainer.current_epoch
     seq_per_s = len(train) * max(1, epochs_run) / max(fit_seconds, 1e-9)
     model_dir = out_dir / "model"

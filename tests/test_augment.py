@@ -77,3 +77,17 @@ def test_bad_arguments(table):
         synthesize(table.meta, "val", mode="nope")
     with pytest.raises(Exception, match="no segments"):
         synthesize(table.meta, "test")
+
+
+def test_instance_swapping_keeps_steps_and_split(table):
+    m = table.meta
+    steps = m["step_unique_id"].to_numpy(dtype=np.int64)
+    plain = synthesize(m, "train", k=1, seed=3)
+    swapped = synthesize(m, "train", k=1, seed=3, swap_prob=0.5)
+    assert np.array_equal(plain.offsets, swapped.offsets) and np.array_equal(plain.deviation, swapped.deviation)
+    real = step_labels(plain.lengths, plain.deviation).astype(bool)
+    assert np.array_equal(steps[plain.rows[real]], steps[swapped.rows[real]])  # same steps before the deviation
+    assert (plain.rows[real] != swapped.rows[real]).mean() > 0.2  # but other instances
+    assert (m["split"].to_numpy()[swapped.rows] == "train").all()
+    with pytest.raises(LatmosConfigError):
+        synthesize(m, "train", swap_prob=1.5)

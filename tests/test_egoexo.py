@@ -7,8 +7,15 @@ import shutil
 
 import pytest
 
-from pipeline.egoexo import (SkipLog, load_benchmark_segments, load_benchmark_takes, load_keystep_takes,
-                             load_label_mapping, load_splits, load_vocabulary)
+from pipeline.egoexo import (
+    SkipLog,
+    load_benchmark_segments,
+    load_benchmark_takes,
+    load_keystep_takes,
+    load_label_mapping,
+    load_splits,
+    load_vocabulary,
+)
 from pipeline.errors import LatmosDataError
 
 

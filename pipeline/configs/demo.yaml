@@ -10,6 +10,7 @@ augment:
   k_train: 2          # negatives per take and deviation step
   k_val: 1
   mode: uniform       # uniform over step ids | scenario (hard negatives)
+  swap_prob: 0.5      # training: swap real segments for other instances of the same step
 model:
   hidden_dim: 128
   backbone: attention # the paper's choice
