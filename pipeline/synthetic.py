@@ -292,7 +292,7 @@ def is_valid_order(scenario: ScenarioDef | str, step_uids: list[int], complete: 
 class SynthConfig:
     """Sizes and noise levels of the synthetic world (defaults = the embedded default)."""
 
-    takes_per_scenario: int = 55
+    takes_per_scenario: int = 100
     split_fractions: tuple[float, float, float] = (0.6, 0.2, 0.2)  # train, val, test
     dim: int = DIM
     proto_rank: int = 24

@@ -260,7 +260,7 @@ def test_benchmark_consistent(world):
 def test_default_world_plan():
     cfg = SynthConfig()
     w = build_world(0, cfg)
-    assert 200 <= len(w.takes) <= 300
+    assert 350 <= len(w.takes) <= 450
     nseg = [len(t.segments) for t in w.takes]
     assert 5 <= min(nseg) and max(nseg) <= 15
     steps = {sg.step.uid for t in w.takes for sg in t.segments}
@@ -273,7 +273,7 @@ def test_default_world_plan():
     assert d.min() < 1.0 and d.max() >= 30 and 2.0 < np.median(d) < 15
     assert 100 <= min(steps) and max(steps) < 10000  # step_unique_ids in the hundreds/thousands
     total_windows = sum(num_feature_windows(t.frames) for t in w.takes)
-    assert total_windows * 1536 * 4 < 300e6  # the default stays small
+    assert total_windows * 1536 * 4 < 400e6  # the default stays small (about 350 MB of features)
 
 
 def test_rendered_windows_follow_segments():

@@ -16,13 +16,15 @@ model:
   backbone: attention # the paper's choice
   num_layers: 4
   num_heads: 4
-  dropout: 0.1
+  dropout: 0.2
 train:
   max_epochs: 20
   batch_size: 64
   lr: 0.001
   patience: 5
   monitor: val/loss
+  feature_noise: 0.5  # training: Gaussian noise at half the per-dimension feature std
+  resample_negatives: true
   accelerator: cpu
   devices: 1
 keystep:
