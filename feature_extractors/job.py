@@ -50,7 +50,7 @@ from pipeline.progress import progress_bar
 from pipeline.store import read_segment_table, write_segment_table
 
 __all__ = ["ExtractSummary", "extract_features", "results_to_table", "add_extract_arguments", "extract_kwargs",
-           "plan_parts", "MANIFEST_DIR"]
+           "run_extract_from_args", "plan_parts", "MANIFEST_DIR"]
 
 MANIFEST_DIR = "_manifests"
 MANIFEST_VERSION = 1
@@ -173,7 +173,7 @@ def _read_manifests(work: Path) -> list[tuple[Path, dict[str, Any]]]:
 
 
 def _clear(work: Path) -> None:
-    for p in work.glob("part-*.parquet"):
+    for p in [*work.glob("part-*.parquet"), *work.glob(".part-*.embeddings.arrow")]:
         p.unlink()
     shutil.rmtree(work / MANIFEST_DIR, ignore_errors=True)
 
@@ -186,6 +186,9 @@ def _take_record(r: TakeResult) -> dict[str, Any]:
         rec["status"] = "done" if r.segment_positions else "empty"
     if r.skipped:
         rec["skipped"] = [[int(p), s] for p, s in r.skipped]
+    notes = getattr(r, "notes", None)
+    if notes:
+        rec["notes"] = [[int(p), s] for p, s in notes]
     return rec
 
 
@@ -326,6 +329,8 @@ def extract_features(source: str, root: str | Path, out: str | Path, splits: tup
                 n_empty += 1
             for _, reason in tr.get("skipped", []):
                 skips.add(f"segments skipped: {reason}", uid)
+            for _, note in tr.get("notes", []):
+                skips.add(note, uid)  # counted, not skipped (e.g. segments clamped at the video end)
     n_takes = sum(len(parts[c]) for c in mine)
     if n_takes and n_rows == 0:
         if single_file:
@@ -355,8 +360,9 @@ def _finish_part(work: Path, c: int, results: list[TakeResult], prov: dict[str, 
         write_segment_table(f, meta, emb, prov)
         rec.update(file=f.name, sha256=_file_sha256(f))
     else:
-        if f.exists():
-            f.unlink()
+        for stale in (f, work / f".{f.stem}.embeddings.arrow"):
+            if stale.exists():
+                stale.unlink()
         rec.update(file=None, sha256=None)
     manifest["parts"][str(c)] = rec
     manifest["parts"] = dict(sorted(manifest["parts"].items(), key=lambda kv: int(kv[0])))
@@ -422,3 +428,17 @@ def extract_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     if getattr(args, "splits", None):
         kw["splits"] = tuple(args.splits)
     return kw
+
+
+def run_extract_from_args(args: argparse.Namespace) -> ExtractSummary:
+    """Run :func:`extract_features` from a ``latmos extract`` namespace (``--source``, ``--root``,
+    ``--out``, ``--split``/``splits``, ``--no-progress`` and the options of :func:`add_extract_arguments`);
+    prints :meth:`ExtractSummary.report` to stderr and returns the summary."""
+    import sys
+
+    kw = extract_kwargs(args)
+    splits = kw.pop("splits", None) or tuple(getattr(args, "split", None) or ("train", "val"))
+    summary = extract_features(kw.pop("source"), kw.pop("root"), kw.pop("out"), tuple(splits),
+                               progress=not getattr(args, "no_progress", False), **kw)
+    print(summary.report(), file=sys.stderr)
+    return summary
