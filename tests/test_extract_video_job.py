@@ -350,3 +350,18 @@ def test_table_plugs_into_augment(video_run, tmp_path):
     _, out = video_run
     stats = augment_stage(out, tmp_path / "aug")  # the directory of parts, as `latmos augment --features OUT`
     assert stats["train"]["positives"] == 3 and stats["val"]["positives"] == 2
+
+
+def test_latmos_run_trains_on_the_video_table(video_run, tmp_path, tiny_config_yaml, capsys):
+    """Done-when of the video issue: `latmos run --features OUT` trains on an XCLIP table unchanged."""
+    import json
+
+    from pipeline.cli import main
+
+    _, out = video_run
+    run = tmp_path / "run"
+    assert main(["run", "--features", str(out), "--source", "xclip", "--config", str(tiny_config_yaml),
+                 "--out", str(run), "--no-progress"]) == 0
+    m = json.loads((run / "metrics.json").read_text())
+    assert m["data"]["provenance"]["source"] == "xclip"
+    assert 0 <= m["acceptance"]["val"]["step_accuracy"] <= 1 and "top1_latent" in m["keystep"]["val"]
