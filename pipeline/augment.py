@@ -208,7 +208,7 @@ def synthesize(meta: pd.DataFrame, split: str, k: int = 1, mode: str = "uniform"
 
     def draw_steps(take_idx: np.ndarray) -> np.ndarray:
         """Indices into pool_steps, uniform over the split's (or the take's scenario's) steps."""
-        if mode == "uniform":
+        if mode == "uniform":  # only the count matters
             return rng.integers(0, len(pool_steps), size=len(take_idx))
         s = take_scen_id[take_idx]
         return pair[scen_first[s] + (rng.random(len(take_idx)) * scen_count[s]).astype(np.int64), 1]
@@ -216,12 +216,17 @@ def synthesize(meta: pd.DataFrame, split: str, k: int = 1, mode: str = "uniform"
     def draw_rows(step_idx: np.ndarray) -> np.ndarray:
         return pool_rows[step_first[step_idx] + (rng.random(len(step_idx)) * step_count[step_idx]).astype(np.int64)]
 
-    # Replaced positions j >= i of every negative, flat.
-    rep_counts = neg_len - neg_dev
-    rep_neg = np.repeat(np.arange(n_neg), rep_counts)
-    rep_take = neg_take[rep_neg]
-    rep_step = draw_steps(rep_take)
-    is_first = _ragged_arange(rep_counts) == 0
+    if not 0.0 <= swap_prob <= 1.0:
+        raise LatmosConfigError(f"swap_prob must be in [0, 1], got {swap_prob}")
+
+    # Flat layout of all negatives: position j of negative n sits at neg_offsets[n] + j. A
+    # replacement is drawn for every position (cheaper than masking out the kept ones) and the kept
+    # prefix is gathered from the real take; np.where picks per position.
+    neg_offsets = np.concatenate([[0], np.cumsum(neg_len)]).astype(np.int64)
+    pos_in_seq = _ragged_arange(neg_len)
+    real_rows = pos.rows[np.repeat(pos.offsets[neg_take], neg_len) + pos_in_seq]
+    neg_of_pos = np.repeat(np.arange(n_neg), neg_len)
+    rep_step = draw_steps(neg_take[neg_of_pos] if mode == "scenario" else neg_of_pos)
 
     # Reject first replacements that continue a real prefix of the split.
     hashes = _prefix_hashes(steps, pos.offsets)
@@ -230,35 +235,23 @@ def synthesize(meta: pd.DataFrame, split: str, k: int = 1, mode: str = "uniform"
     def is_valid(h: np.ndarray) -> np.ndarray:
         at = np.minimum(np.searchsorted(valid, h), len(valid) - 1)
         return valid[at] == h
+
     base = pos.offsets[:-1] + np.arange(n_take)  # index of the empty-prefix hash of each take
-    first_idx = np.flatnonzero(is_first)
+    first_idx = neg_offsets[:-1] + neg_dev  # flat position of each negative's first replaced step
     prefix_h = hashes[base[neg_take] + neg_dev]  # hash of s_0..s_{i-1} per negative
     bad = is_valid(_extend_hash(prefix_h, pool_steps[rep_step[first_idx]]))
     rounds = 0
     while bad.any() and rounds < max_redraws:
         redo = first_idx[bad]
-        rep_step[redo] = draw_steps(rep_take[redo])
+        rep_step[redo] = draw_steps(neg_take[bad])
         bad[bad] = is_valid(_extend_hash(prefix_h[bad], pool_steps[rep_step[redo]]))
         rounds += 1
+    keep_neg = None
     if bad.any():
         # every allowed step continues some real prefix here (tiny scenario): drop those negatives
         keep_neg = np.ones(n_neg, bool)
         keep_neg[bad.nonzero()[0]] = False
-    else:
-        keep_neg = None
-    rep_rows = draw_rows(rep_step)
-    if not 0.0 <= swap_prob <= 1.0:
-        raise LatmosConfigError(f"swap_prob must be in [0, 1], got {swap_prob}")
-
-    # Assemble: kept prefix rows then replacements, per negative.
-    neg_offsets = np.concatenate([[0], np.cumsum(neg_len)]).astype(np.int64)
-    pos_in_seq = _ragged_arange(neg_len)
-    src_take = np.repeat(neg_take, neg_len)
-    dev_rep = np.repeat(neg_dev, neg_len)
-    neg_rows = np.empty(int(neg_len.sum()), dtype=np.int64)
-    keep_mask = pos_in_seq < dev_rep
-    neg_rows[keep_mask] = pos.rows[pos.offsets[src_take[keep_mask]] + pos_in_seq[keep_mask]]
-    neg_rows[~keep_mask] = rep_rows
+    neg_rows = np.where(pos_in_seq < np.repeat(neg_dev, neg_len), real_rows, draw_rows(rep_step))
     neg = SequenceSet(neg_rows, neg_offsets, neg_dev.astype(np.int32), neg_take.astype(np.int64), pos.take_uids, split)
     if keep_neg is not None:
         neg = neg.select(np.flatnonzero(keep_neg))
