@@ -26,7 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
         try:
             module = importlib.import_module(mod)
         except ModuleNotFoundError as e:
-            if e.name == mod:  # the group is not part of this build
+            if e.name and (mod == e.name or mod.startswith(e.name + ".")):  # group not part of this build
                 continue
             raise
         module.add_subparser(sub)
