@@ -71,12 +71,15 @@ def bench_augment(n_takes: int) -> dict:
     from pipeline.augment import synthesize
 
     meta = synthetic_meta(n_takes)
-    t = time.perf_counter()
-    v = synthesize(meta, "train", k=2, seed=0)
-    t_vec = time.perf_counter() - t
-    t = time.perf_counter()
-    loop = loop_synthesize(meta, 2, 0)
-    t_loop = time.perf_counter() - t
+    synthesize(meta.iloc[:50], "train", k=2, seed=0)  # warm-up (first-call import and allocation costs)
+    t_vec = t_loop = float("inf")
+    for _ in range(3):  # best of 3 for both
+        t = time.perf_counter()
+        v = synthesize(meta, "train", k=2, seed=0)
+        t_vec = min(t_vec, time.perf_counter() - t)
+        t = time.perf_counter()
+        loop = loop_synthesize(meta, 2, 0)
+        t_loop = min(t_loop, time.perf_counter() - t)
     assert len(loop) == len(v)
     return {"takes": n_takes, "sequences": len(v), "vectorised_s": round(t_vec, 4), "loop_s": round(t_loop, 3),
             "speedup": round(t_loop / t_vec, 1)}
