@@ -1,0 +1,146 @@
+"""Training data from positive demonstrations on DoorKey layouts (paper §III-A, LATMOS rule).
+
+For every training layout (an env seed) we enumerate the states reachable from the env's start,
+compute the exact cost-to-go by BFS, and draw random start states. From each start:
+
+* **positive**: an optimal plan (BFS, ties broken at random) to the goal; every prefix is labelled 1;
+* **negatives** (the LATMOS rule): keep the prefix ``s_0..s_k`` (labels 1) and continue with random
+  feasible actions (labels 0). Unlike the reference (its §8 item 18), the first deviating action is
+  drawn only among actions that are *not* optimal, so a "negative" step is never an optimal one.
+  Every later step is labelled 0 too: once a step fails to decrease the cost-to-go, no prefix that
+  contains it is a prefix of an optimal plan. So ``P(accept | prefix)`` is trained to mean "this
+  prefix is the beginning of an optimal plan", which is what the planner's heuristic needs.
+
+Sequences are stored as indices into an observation table of unique (layout, state) pairs, so the
+image encoder only runs once per distinct frame in a batch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.planning.env import (
+    Layout,
+    TaskState,
+    distances_to_goal,
+    is_goal,
+    load_layout,
+    make_env,
+    reachable_states,
+    successors,
+)
+from pipeline.planning.observations import ObservationFn
+
+__all__ = ["DemoDataset", "build_dataset", "load_layouts", "demo_paths"]
+
+
+@dataclass
+class DemoDataset:
+    """Index sequences over an observation table.
+
+    Attributes:
+        table: ``[N, *obs_shape]`` observations of the distinct (layout, state) pairs.
+        sequences: list of int64 arrays of table indices (one observation per step, start included).
+        labels: list of int64 0/1 arrays (per-prefix acceptance labels), same lengths.
+        is_positive: bool per sequence (a whole positive demonstration).
+        obs_shape: the model's ``obs_shape``.
+    """
+
+    table: np.ndarray
+    sequences: list[np.ndarray]
+    labels: list[np.ndarray]
+    is_positive: np.ndarray
+    obs_shape: list[int]
+
+    def __len__(self) -> int:
+        return len(self.sequences)
+
+    @property
+    def num_steps(self) -> int:
+        return int(sum(len(s) for s in self.sequences))
+
+
+def load_layouts(env_id: str, seeds: list[int]) -> list[Layout]:
+    env = make_env(env_id)
+    return [load_layout(env_id, s, env) for s in seeds]
+
+
+def demo_paths(layout: Layout, num_starts: int, rng: np.random.Generator, max_neg_len: int | None = None,
+               negatives_per_demo: int | None = None) -> list[tuple[list[TaskState], list[int], bool]]:
+    """Positive and negative state paths with labels for one layout.
+
+    Args:
+        num_starts: random start states (uniform over reachable non-goal states, the env's own start
+            always included).
+        max_neg_len: random continuation length after the deviation point, including the deviating
+            step (default: the rest of the demonstration's length, as in the paper).
+        negatives_per_demo: deviation points per demonstration (default: every prefix).
+
+    Returns:
+        ``(states, labels, is_positive)`` triples.
+    """
+    states = reachable_states(layout)
+    dist = distances_to_goal(layout, states)
+    pool = [s for s in states if s in dist and not is_goal(layout, s)]
+    picks = [layout.start] + [pool[i] for i in rng.choice(len(pool), size=max(0, num_starts - 1), replace=True)]
+    out: list[tuple[list[TaskState], list[int], bool]] = []
+    for s0 in picks:
+        path = [s0]
+        s = s0
+        while not is_goal(layout, s):
+            best = [n for _, n, _ in successors(layout, s) if dist.get(n, -1) == dist[s] - 1]
+            s = best[int(rng.integers(len(best)))]
+            path.append(s)
+        out.append((path, [1] * len(path), True))
+        ks = np.arange(len(path))
+        if negatives_per_demo is not None and negatives_per_demo < len(ks):
+            ks = np.sort(rng.choice(ks, size=negatives_per_demo, replace=False))
+        for k in ks:
+            sk = path[int(k)]
+            wrong = [n for _, n, _ in successors(layout, sk) if dist.get(n, -1) != dist[sk] - 1]
+            if not wrong:  # the goal (no successors) or every action optimal
+                continue
+            n_new = len(path) - int(k) - 1 if max_neg_len is None else int(rng.integers(1, max_neg_len + 1))
+            n_new = max(1, n_new)
+            neg = list(path[: int(k) + 1])
+            cur = wrong[int(rng.integers(len(wrong)))]
+            neg.append(cur)
+            while len(neg) < int(k) + 1 + n_new:
+                succ = successors(layout, cur)
+                if not succ:
+                    break
+                cur = succ[int(rng.integers(len(succ)))][1]
+                neg.append(cur)
+            out.append((neg, [1] * (int(k) + 1) + [0] * (len(neg) - int(k) - 1), False))
+    return out
+
+
+def build_dataset(layouts: list[Layout], obs_type: str, num_starts: int = 40, seed: int = 0,
+                  max_neg_len: int | None = 4, negatives_per_demo: int | None = None,
+                  tile_size: int | None = None) -> DemoDataset:
+    """The augmented demonstration set over ``layouts`` (see the module docstring)."""
+    rng = np.random.default_rng(seed)
+    index: dict[tuple[int, TaskState], int] = {}
+    rows: list[np.ndarray] = []
+    seqs, labs, pos = [], [], []
+    obs_shape: list[int] | None = None
+    for li, layout in enumerate(layouts):
+        obs_fn = ObservationFn(layout, obs_type, tile_size)
+        if obs_shape is None:
+            obs_shape = obs_fn.shape
+        for path, labels, positive in demo_paths(layout, num_starts, rng, max_neg_len, negatives_per_demo):
+            ids = []
+            for s in path:
+                key = (li, s)
+                i = index.get(key)
+                if i is None:
+                    i = index[key] = len(rows)
+                    rows.append(obs_fn(s))
+                ids.append(i)
+            seqs.append(np.asarray(ids, dtype=np.int64))
+            labs.append(np.asarray(labels, dtype=np.int64))
+            pos.append(positive)
+    table = np.stack(rows)
+    return DemoDataset(table, seqs, labs, np.asarray(pos, dtype=bool), list(obs_shape or []))

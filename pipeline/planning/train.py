@@ -1,0 +1,245 @@
+"""Train a LATMOS planner model (LATMOS-x or LATMOS-v) on DoorKey demonstrations.
+
+A plain, seeded PyTorch loop (same config and seed → same weights on the same machine): Adam with
+a cosine schedule, the paper's per-sequence mean cross-entropy (eq. 1/3), random batches of padded
+index sequences. The image encoder (LATMOS-v) is trained jointly with the sequence model; it is
+run once per *distinct* frame in a batch (:func:`sequence_logits`), which equals
+``TaskModel.forward`` on the padded batch at every real step (a test checks it). The model is saved
+with :meth:`TaskModel.save_pretrained`; ``config.meta`` records the observation type, env id,
+training seeds and image size so that ``plan eval`` can check them.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from pipeline.errors import LatmosConfigError
+from pipeline.model import TaskModel, TaskModelConfig
+from pipeline.planning.demos import DemoDataset, build_dataset, load_layouts
+from pipeline.planning.env import check_env_id
+from pipeline.planning.observations import OBS_TYPES, default_tile_size
+from pipeline.progress import progress_bar
+
+__all__ = ["PlannerTrainConfig", "TrainResult", "train_planner", "build_model", "sequence_logits", "PLANNER_KIND"]
+
+PLANNER_KIND = "latmos-planner"
+
+
+@dataclass
+class PlannerTrainConfig:
+    """Everything that determines a trained planner model.
+
+    Attributes:
+        env_id, obs_type (``vector`` = LATMOS-x, ``image`` = LATMOS-v), train_seeds (env seeds of
+        the training layouts; default 0-149 — the paper used 36, which generalises measurably worse
+        to held-out layouts, see docs/planning.md).
+        num_starts: random start states per layout (one positive demonstration each).
+        max_neg_len: random steps after each deviation point (deviation included).
+        image_size: target frame width in pixels (LATMOS-v); the tile size is ``image_size / width``.
+        hidden_dim, backbone, num_layers, num_heads, dropout: the sequence model.
+        cnn_channels, cnn_out: the task-specific CNN encoder (LATMOS-v). Default channels: enough
+            stride-2 layers (16, 32, 64, 64, ...) to bring the frame down to 1×1, because the model's CNN
+            encoder ends in a global mean pool that would otherwise discard *where* the agent, key and
+            door are — the very information the task needs.
+        epochs, batch_size, lr, weight_decay, seed: optimisation.
+    """
+
+    env_id: str = "MiniGrid-DoorKey-8x8-v0"
+    obs_type: str = "vector"
+    train_seeds: list[int] = field(default_factory=lambda: list(range(150)))
+    num_starts: int = 15
+    max_neg_len: int = 4
+    image_size: int = 32
+    hidden_dim: int = 64
+    backbone: str = "gru"
+    num_layers: int = 2
+    num_heads: int = 4
+    dropout: float = 0.0
+    image_encoder: str = "cnn"
+    cnn_channels: list[int] | None = None
+    cnn_out: int = 64
+    epochs: int = 14
+    batch_size: int = 128
+    lr: float = 2e-3
+    weight_decay: float = 0.0
+    seed: int = 0
+
+    def validate(self) -> None:
+        check_env_id(self.env_id)
+        if self.obs_type not in OBS_TYPES:
+            raise LatmosConfigError(f"unknown --obs {self.obs_type!r}; choose vector or image")
+        if self.image_encoder not in ("cnn", "linear"):
+            raise LatmosConfigError(f"unknown image encoder {self.image_encoder!r}; choose cnn or linear")
+        if not self.train_seeds:
+            raise LatmosConfigError("no training seeds")
+        for name in ("num_starts", "max_neg_len", "hidden_dim", "num_layers", "epochs", "batch_size", "image_size"):
+            if int(getattr(self, name)) < 1:
+                raise LatmosConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+
+@dataclass
+class TrainResult:
+    model: TaskModel
+    out_dir: Path | None
+    train_seconds: float
+    data_seconds: float
+    history: list[dict[str, float]]
+    num_sequences: int
+    num_steps: int
+
+
+def build_model(cfg: PlannerTrainConfig, obs_shape: list[int], tile_size: int | None) -> TaskModel:
+    """The TaskModel of ``cfg`` with planning metadata in ``config.meta``."""
+    meta: dict[str, Any] = {
+        "kind": PLANNER_KIND,
+        "obs_type": cfg.obs_type,
+        "env_id": cfg.env_id,
+        "train_seeds": [int(s) for s in cfg.train_seeds],
+        "tile_size": tile_size,
+        "image_size": list(obs_shape[1:]) if cfg.obs_type == "image" else None,
+        "train_config": asdict(cfg),
+    }
+    common = dict(obs_shape=list(obs_shape), hidden_dim=cfg.hidden_dim, backbone=cfg.backbone,
+                  num_layers=cfg.num_layers, num_heads=cfg.num_heads, dropout=cfg.dropout, max_len=512, meta=meta)
+    if cfg.obs_type == "image" and cfg.image_encoder == "linear":
+        # no conv encoder: the LayerNorm + input projection of the flattened frame is a jointly trained
+        # one-layer full-frame encoder that keeps every pixel's position
+        mc = TaskModelConfig(**common, encoder=None, input_norm=True)
+    elif cfg.obs_type == "image":
+        mc = TaskModelConfig(**common, encoder={"type": "cnn", "out_dim": cfg.cnn_out,
+                                                "channels": list(cfg.cnn_channels or cnn_channels_for(obs_shape))},
+                             encoder_concat=False, input_norm=True)
+    else:  # LATMOS-x: the explicit vector goes straight into the sequence model
+        mc = TaskModelConfig(**common, encoder=None, input_norm=False)
+    return TaskModel(mc)
+
+
+def cnn_channels_for(obs_shape: list[int]) -> list[int]:
+    """Channels of stride-2 conv layers that bring a ``[C, H, W]`` frame down to 1×1."""
+    n = max(1, math.ceil(math.log2(max(obs_shape[1:]))))
+    return [min(64, 16 * 2 ** i) for i in range(n)]
+
+
+def sequence_logits(model: TaskModel, table: torch.Tensor, idx: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Acceptance logits ``[B, T, 2]`` of index sequences ``idx [B, T]`` over an observation table.
+
+    Encodes each distinct observation of the batch once, then runs the backbone and head; equal to
+    ``model(table[idx], mask).accept_logits`` at real steps (padding is on the right, the backbone
+    is causal).
+    """
+    uniq, inv = torch.unique(idx[mask], return_inverse=True)
+    emb = model.embed_obs(table[uniq])
+    x = emb.new_zeros(*idx.shape, emb.shape[-1])
+    x[mask] = emb[inv]
+    latent = model.backbone(x) * mask[..., None].to(emb.dtype)
+    return model.accept_head(latent)
+
+
+def _batches(data: DemoDataset, order: np.ndarray, batch_size: int):
+    for i in range(0, len(order), batch_size):
+        sel = order[i:i + batch_size]
+        t = max(len(data.sequences[j]) for j in sel)
+        idx = torch.zeros(len(sel), t, dtype=torch.long)
+        lab = torch.zeros(len(sel), t, dtype=torch.long)
+        mask = torch.zeros(len(sel), t, dtype=torch.bool)
+        for r, j in enumerate(sel):
+            n = len(data.sequences[j])
+            idx[r, :n] = torch.from_numpy(data.sequences[j])
+            lab[r, :n] = torch.from_numpy(data.labels[j])
+            mask[r, :n] = True
+        yield idx, lab, mask
+
+
+def _bucketed_order(data: DemoDataset, rng: np.random.Generator, batch_size: int, pool: int = 32) -> np.ndarray:
+    """A random order whose consecutive ``batch_size`` chunks hold sequences of similar length
+    (sorted within random pools of ``pool`` batches, batch order shuffled): less padding."""
+    order = rng.permutation(len(data))
+    lengths = np.array([len(s) for s in data.sequences])
+    chunks = []
+    for i in range(0, len(order), pool * batch_size):
+        part = order[i:i + pool * batch_size]
+        part = part[np.argsort(lengths[part], kind="stable")]
+        chunks += [part[j:j + batch_size] for j in range(0, len(part), batch_size)]
+    return np.concatenate([chunks[i] for i in rng.permutation(len(chunks))])
+
+
+def _loss(logits: torch.Tensor, lab: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    ce = F.cross_entropy(logits.reshape(-1, 2), lab.reshape(-1), reduction="none").view_as(lab)
+    m = mask.float()
+    per_seq = (ce * m).sum(1) / m.sum(1).clamp(min=1)  # 1/K_j sum_k H(.), then the mean over sequences
+    correct = ((logits.argmax(-1) == lab) & mask).sum()
+    return per_seq.mean(), correct
+
+
+def train_planner(cfg: PlannerTrainConfig, out_dir: str | Path | None = None, progress: bool = False,
+                  log=None, threads: int | None = 1) -> TrainResult:
+    """Build the demonstration set of ``cfg``, train the model, save it to ``out_dir`` (if given).
+
+    ``threads`` sets ``torch.set_num_threads`` (default 1: these models are small, and on a shared
+    2-core machine two threads were measured 3–10× slower than one).
+    """
+    cfg.validate()
+    if threads:
+        torch.set_num_threads(int(threads))
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    t0 = time.perf_counter()
+    layouts = load_layouts(cfg.env_id, list(cfg.train_seeds))
+    widths = {la.width for la in layouts}
+    tile = default_tile_size(layouts[0].width, cfg.image_size) if cfg.obs_type == "image" else None
+    if len(widths) != 1:
+        raise LatmosConfigError(f"training layouts have different sizes {sorted(widths)}")
+    data = build_dataset(layouts, cfg.obs_type, cfg.num_starts, cfg.seed, cfg.max_neg_len, tile_size=tile)
+    data_seconds = time.perf_counter() - t0
+    if log:
+        log(f"data: {len(cfg.train_seeds)} layouts, {len(data)} sequences ({int(data.is_positive.sum())} positive), "
+            f"{data.num_steps} steps, {len(data.table)} distinct observations ({data_seconds:.1f} s)")
+    model = build_model(cfg, data.obs_shape, tile)
+    table = torch.from_numpy(data.table)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    n_batches = math.ceil(len(data) / cfg.batch_size)
+    total = cfg.epochs * n_batches
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda i: 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(i, total) / max(1, total))))
+    history: list[dict[str, float]] = []
+    t1 = time.perf_counter()
+    model.train()
+    with progress_bar(total, desc=f"train {cfg.obs_type}", unit="batch", enable=progress) as bar:
+        for epoch in range(cfg.epochs):
+            order = _bucketed_order(data, rng, cfg.batch_size)
+            tot_loss, tot_correct, tot_steps = 0.0, 0, 0
+            for idx, lab, mask in _batches(data, order, cfg.batch_size):
+                logits = sequence_logits(model, table, idx, mask)
+                loss, correct = _loss(logits, lab, mask)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+                opt.step()
+                sched.step()
+                tot_loss += float(loss.detach()) * len(idx)
+                tot_correct += int(correct)
+                tot_steps += int(mask.sum())
+                bar.update(1)
+            rec = {"epoch": epoch + 1, "loss": tot_loss / len(data), "step_accuracy": tot_correct / tot_steps,
+                   "seconds": time.perf_counter() - t1}
+            history.append(rec)
+            if log:
+                log(f"epoch {epoch + 1}/{cfg.epochs}: loss {rec['loss']:.4f}, step accuracy {rec['step_accuracy']:.4f}, "
+                    f"{rec['seconds']:.0f} s")
+    model.eval()
+    train_seconds = time.perf_counter() - t1
+    model.config.meta["training"] = {"train_seconds": round(train_seconds, 2), "data_seconds": round(data_seconds, 2),
+                                     "torch_threads": torch.get_num_threads(), "final": history[-1] if history else None,
+                                     "num_sequences": len(data), "num_steps": data.num_steps}
+    out = None
+    if out_dir is not None:
+        out = model.save_pretrained(out_dir)
+    return TrainResult(model, out, train_seconds, data_seconds, history, len(data), data.num_steps)
