@@ -52,8 +52,8 @@ class TaskModelConfig:
         ssm_state: SSM state size per channel.
         positions: attention position encoding, ``sinusoidal`` or ``none`` (NoPE).
         encoder: task-specific encoder spec or ``None``: ``{"type": "mlp", "out_dim": 64,
-            "hidden": 128}`` for vectors, ``{"type": "cnn", "out_dim": 64, "channels": [16, 32, 64]}``
-            for images ``[C, H, W]`` (uint8 0..255 or float 0..1).
+            "hidden": 128}`` for vectors, ``{"type": "cnn", "out_dim": 64, "channels": [16, 32, 64],
+            "pool": "mean" | "flatten"}`` for images ``[C, H, W]`` (uint8 0..255 or float 0..1).
         encoder_concat: concatenate the encoder output to the flattened observation (eq. 3) instead
             of replacing it.
         input_norm: LayerNorm the (encoded) observation before the input projection; evens out the
@@ -113,22 +113,32 @@ class _MLPEncoder(nn.Module):
 
 
 class _CNNEncoder(nn.Module):
-    """Small conv net for images ``[N, C, H, W]``; uint8 input is scaled to [0, 1]."""
+    """Small conv net for images ``[N, C, H, W]``; uint8 input is scaled to [0, 1].
 
-    def __init__(self, in_channels: int, out_dim: int, channels: list[int] | None = None) -> None:
+    ``pool="mean"`` averages the last feature map (translation invariant: it cannot say *where*
+    things are); ``pool="flatten"`` keeps the spatial layout (for grid worlds, where positions are
+    the task state).
+    """
+
+    def __init__(self, in_shape: list[int], out_dim: int, channels: list[int] | None = None,
+                 pool: str = "mean") -> None:
         super().__init__()
+        if pool not in ("mean", "flatten"):
+            raise LatmosModelError(f"cnn encoder pool must be 'mean' or 'flatten', got {pool!r}")
         layers: list[nn.Module] = []
-        c = in_channels
-        for w in channels or [16, 32, 64]:
-            layers += [nn.Conv2d(c, w, 3, stride=2, padding=1), nn.GroupNorm(1, w), nn.LeakyReLU()]
-            c = w
+        c, h, w = in_shape
+        for width in channels or [16, 32, 64]:
+            layers += [nn.Conv2d(c, width, 3, stride=2, padding=1), nn.GroupNorm(1, width), nn.LeakyReLU()]
+            c, h, w = width, (h + 1) // 2, (w + 1) // 2
         self.conv = nn.Sequential(*layers)
-        self.fc = nn.Linear(c, out_dim)
+        self.pool = pool
+        self.fc = nn.Linear(c if pool == "mean" else c * h * w, out_dim)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.dtype == torch.uint8:
             x = x.float() / 255.0
-        return self.fc(self.conv(x).mean(dim=(2, 3)))
+        y = self.conv(x)
+        return self.fc(y.mean(dim=(2, 3)) if self.pool == "mean" else y.flatten(1))
 
 
 def build_encoder(spec: dict[str, Any] | None, obs_shape: list[int]) -> tuple[nn.Module | None, int]:
@@ -146,7 +156,7 @@ def build_encoder(spec: dict[str, Any] | None, obs_shape: list[int]) -> tuple[nn
     if kind == "cnn":
         if len(obs_shape) != 3:
             raise LatmosModelError(f"cnn encoder needs image observations [C, H, W], got {obs_shape}")
-        return _CNNEncoder(obs_shape[0], out_dim, spec.get("channels")), out_dim
+        return _CNNEncoder(list(obs_shape), out_dim, spec.get("channels"), spec.get("pool", "mean")), out_dim
     raise LatmosModelError(f"unknown encoder type {kind!r}; choose mlp or cnn")
 
 

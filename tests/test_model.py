@@ -94,3 +94,15 @@ def test_obs_shape_mismatch():
     m = TaskModel(TaskModelConfig(obs_shape=[4], hidden_dim=8, num_layers=1, num_heads=2))
     with pytest.raises(LatmosModelError, match="does not match"):
         m(torch.randn(1, 3, 5))
+
+
+def test_cnn_flatten_pool_sees_position():
+    """pool=flatten keeps the layout: the same blob at two places gives different codes."""
+    torch.manual_seed(4)
+    cfg = TaskModelConfig(obs_shape=[1, 8, 8], hidden_dim=8, num_layers=1, num_heads=2, encoder_concat=False,
+                          encoder={"type": "cnn", "out_dim": 8, "channels": [4], "pool": "flatten"})
+    m = TaskModel(cfg).eval()
+    a, b = torch.zeros(1, 1, 8, 8), torch.zeros(1, 1, 8, 8)
+    a[0, 0, 1, 1] = b[0, 0, 5, 5] = 1.0
+    with torch.no_grad():
+        assert not torch.allclose(m.encoder(a), m.encoder(b), atol=1e-4)
