@@ -1,0 +1,77 @@
+"""Check the automata benchmark's goals (issue 4) against a results.json written by
+``latmos automata --preset paper``; prints a Markdown section.
+
+    python benchmarks/automata_goals.py runs/automata/results.json
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections import defaultdict
+
+import numpy as np
+
+
+def _mean(vals):
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def main(path: str) -> int:
+    res = json.loads(open(path).read())
+    cells = res["cells"]
+    lat = [c for c in cells if str(c.get("model", "")).startswith("latmos")]
+    out = ["## Goals (issue 4)", ""]
+
+    def sel(**kw):
+        return [c for c in lat if all(c.get(k) == v for k, v in kw.items())]
+
+    base = sel(model="latmos-attention", variant="base", protocol="paper", hidden_factor=12)
+    per_task = defaultdict(list)
+    for c in base:
+        per_task[c["task"]].append(c["accuracy"])
+    secs = [c["train_seconds"] for c in lat]
+    acc = _mean([c["accuracy"] for c in base])
+    out.append(f"- Base, LATMOS attention (hidden factor 12) ≥ 0.99 in ≤ 60 s: mean {acc:.3f} "
+               f"({', '.join(f'{t} {_mean(v):.3f} (n={len(v)})' for t, v in sorted(per_task.items()))}); "
+               f"train seconds of all LATMOS cells: max {max(secs):.1f}, median {np.median(secs):.1f} — "
+               f"**{'met' if acc >= 0.99 and max(secs) <= 60 else 'missed'}**")
+    for variant, goal in (("noisy-0.1", 0.95), ("noisy-0.2", 0.90), ("novel", 0.95)):
+        cs = sel(model="latmos-attention", variant=variant, protocol="paper", hidden_factor=12)
+        a = _mean([c["accuracy"] for c in cs])
+        by = defaultdict(list)
+        for c in cs:
+            by[c["task"]].append(c["accuracy"])
+        out.append(f"- Table II {variant}, LATMOS attention ≥ {goal}: mean {a:.3f} "
+                   f"({', '.join(f'{t} {_mean(v):.3f}' for t, v in sorted(by.items()))}) — "
+                   f"**{'met' if a >= goal else 'missed'}**")
+    rp = {(c["task"], c["seed"]): c["accuracy"] for c in cells
+          if c.get("model") == "rpni" and c.get("protocol") == "positive" and c.get("symbolize") == "exact"}
+    pos = [c for c in lat if c["protocol"] == "positive"]
+    lines, ok = [], True
+    for task in sorted({c["task"] for c in pos}):
+        best = {}
+        for c in pos:
+            if c["task"] == task:
+                best.setdefault(c["model"], []).append(c["accuracy"])
+        r = _mean([v for (t, _), v in rp.items() if t == task])
+        m, a = max(((k, _mean(v)) for k, v in best.items()), key=lambda kv: kv[1])
+        ok &= a >= r - 0.02
+        lines.append(f"{task}: {m} {a:.3f} vs RPNI {r:.3f}")
+    out.append(f"- Positive-only LATMOS within 0.02 of RPNI (true liveness labels): {'; '.join(lines)} — "
+               f"**{'met' if ok and lines else 'missed'}**")
+    ex = [c for c in lat if "extraction" in c and c["protocol"] == "paper" and c["variant"] == "base"]
+    ag = [c["extraction"]["agreement"] for c in ex]
+    parts = []
+    for c in ex:
+        e = c["extraction"]
+        parts.append(f"{c['task']} {c['model']} s{c['seed']}: {e['agreement']:.3f} "
+                     f"({e['n_states']} vs {e['n_states_true']} states)")
+    verdict = "met" if ag and min(ag) >= 0.99 else "missed"
+    out.append(f"- Extracted automata ≥ 0.99 agreement on base tasks: {', '.join(parts)} — **{verdict}**")
+    print("\n".join(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1] if len(sys.argv) > 1 else "runs/automata/results.json"))

@@ -1,0 +1,510 @@
+"""The automata benchmark: one cell (:func:`run_cell`, :func:`run_baselines`) or whole presets (:func:`run_benchmark`).
+
+A *cell* is (task, variant, protocol, model, factor, seed). :func:`run_benchmark` runs a preset's
+grid, caches every finished cell as ``DIR/cells/<id>.json`` (a rerun with the same ``DIR`` skips
+them), and writes ``results.json``, ``table1.md`` (base), ``table2.md`` (noisy / novel),
+``table_positive.md`` (positive-only vs RPNI), ``table_extraction.md`` and ``accuracy_vs_hidden.png``.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import json
+import platform
+import time
+from collections import defaultdict
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.automata.baselines import run_alergia, run_rpni, run_spectral, symbolize
+from pipeline.automata.data import BenchmarkData, make_dataset
+from pipeline.automata.dfa import DFA, load_dfa, load_task
+from pipeline.automata.extract import agreement, extract_best, label_dfa
+from pipeline.automata.train import TrainConfig, build_model, model_config, predict_proba, sequence_metrics, train_model
+from pipeline.errors import LatmosConfigError
+from pipeline.io import atomic_write_json, atomic_write_text
+
+__all__ = ["run_cell", "run_baselines", "run_benchmark", "reextract", "PRESETS", "resolve_task", "DEFAULTS"]
+
+#: data and training defaults of a cell (the paper preset uses these)
+DEFAULTS: dict[str, Any] = {"n_train": 1000, "n_test": 1000, "max_len": 12}
+#: positive protocol: loss weight of synthesized-negative steps (tuned on random-8-2 DFAs, seeds 100+,
+#: never on the benchmark tasks)
+POSITIVE_NEG_WEIGHT = 0.3
+#: dropout of the LATMOS cells on noisy variants
+NOISY_DROPOUT = 0.1
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {
+        "tasks": ["ltl0", "ltl1", "ltl2"],
+        "backbones": ["gru", "attention", "ssm"],
+        "hidden_factors": [0.5, 1, 4, 12],
+        "rank_factors": [0.5, 1, 4, 12],
+        "table2_variants": ["noisy-0.1", "noisy-0.2", "novel"],
+        "table2_hidden_factor": 12,
+        "table2_rank_factor": 1,
+        "positive_tasks": ["ltl0", "ltl1", "ltl2", "random-10-2-s0", "random-10-2-s1", "random-10-2-s2"],
+        "positive_backbones": ["gru", "attention"],
+        "positive_hidden_factor": 4,
+        "extract": True,
+        "data": dict(DEFAULTS),
+        "train": {},
+    },
+    "quick": {
+        "tasks": ["ltl1"],
+        "backbones": ["gru", "attention"],
+        "hidden_factors": [4],
+        "rank_factors": [4],
+        "table2_variants": ["noisy-0.1"],
+        "table2_hidden_factor": 4,
+        "table2_rank_factor": 1,
+        "positive_tasks": ["ltl1"],
+        "positive_backbones": ["gru"],
+        "positive_hidden_factor": 4,
+        "extract": True,
+        "data": {"n_train": 200, "n_test": 200, "max_len": 8},
+        "train": {"epochs": 4, "max_seconds": 10.0},
+    },
+}
+
+
+def resolve_task(task: str | DFA | None = None, task_file: str | Path | None = None) -> DFA:
+    """A DFA from a shipped/random task name, a task file, or a DFA object."""
+    if isinstance(task, DFA):
+        return task
+    if task_file is not None:
+        return load_dfa(task_file)
+    if task is None:
+        raise LatmosConfigError("give a task name or a task file")
+    return load_task(task)
+
+
+def _cell_data(dfa: DFA, variant: str, protocol: str, seed: int, data_kw: dict[str, Any]) -> BenchmarkData:
+    kw = {**DEFAULTS, **data_kw}
+    return make_dataset(dfa, variant, protocol, seed=seed, **kw)
+
+
+def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str = "attention",
+             hidden_factor: float = 12, seed: int = 0, protocol: str = "paper", task_file: str | Path | None = None,
+             data: dict[str, Any] | None = None, train: dict[str, Any] | None = None, extract: bool = False,
+             out_dir: str | Path | None = None, progress: bool = False) -> dict[str, Any]:
+    """Train and test LATMOS on one cell.
+
+    Args:
+        task: shipped task name (``ltl0``..), ``random-<states>-<atoms>-s<seed>``, or a :class:`DFA`.
+        variant: ``base``, ``noisy-<var>``, ``novel``.
+        backbone: ``attention``, ``gru``, ``ssm``.
+        hidden_factor: hidden size / number of DFA states.
+        seed: seeds data, initialisation and training.
+        protocol: ``paper`` or ``positive``.
+        task_file: a task JSON instead of ``task``.
+        data: overrides of ``n_train``, ``n_test``, ``max_len``, ``novel_frac``, ``neg_cuts``.
+        train: overrides of :class:`TrainConfig` fields.
+        extract: also extract a DFA from the trained model and compare it with the ground truth.
+        out_dir: where to write the model and the extracted DFA (DOT + JSON); nothing written if None.
+
+    Returns:
+        The cell's result: ``accuracy`` (sequence-level acceptance accuracy on the test set),
+        ``step_accuracy``, ``protocol``, ``n_train``, ``n_test``, ``train_seconds`` and more.
+    """
+    dfa = resolve_task(task, task_file)
+    t0 = time.perf_counter()
+    bd = _cell_data(dfa, variant, protocol, seed, data or {})
+    tcfg = TrainConfig(seed=seed)
+    if protocol == "positive":
+        tcfg = replace(tcfg, neg_weight=POSITIVE_NEG_WEIGHT)
+    tcfg = replace(tcfg, **(train or {}))
+    # noisy training observations: dropout 0.1 (noise-free variants fit to zero loss without it)
+    dropout = NOISY_DROPOUT if variant.startswith("noisy") else 0.0
+    mcfg = model_config(dfa.n_atoms, dfa.n_states, backbone, hidden_factor, bd.train.symbols.shape[1], dropout)
+    model = build_model(mcfg, seed)
+    fit = train_model(model, bd.train.obs, bd.train.mask, bd.train.labels, tcfg, progress=progress)
+    p = predict_proba(model, bd.test.obs, bd.test.mask)
+    metrics = sequence_metrics(p > 0.5, bd.test.labels, bd.test.mask)
+    result: dict[str, Any] = {
+        "task": dfa.name, "variant": variant, "protocol": protocol, "model": f"latmos-{backbone}",
+        "backbone": backbone, "hidden_factor": hidden_factor, "hidden_dim": mcfg.hidden_dim, "dropout": dropout,
+        "n_params": model.num_parameters(), "seed": seed, **metrics,
+        "n_train": len(bd.train), "n_test": len(bd.test), "n_states": dfa.n_states,
+        "train_seconds": fit["train_seconds"], "epochs": fit["epochs"], "stopped": fit["stopped"],
+        "final_loss": fit["final_loss"], **{k: v for k, v in bd.info.items()},
+        "train_config": tcfg.to_dict(), "data": {**DEFAULTS, **(data or {})},
+    }
+    if out_dir is not None:
+        model.save_pretrained(Path(out_dir) / "model")
+    if extract:
+        symbols = bd.train.symbols
+        ex, scores = extract_best(model, dfa.atoms, symbols, seed=seed, name=f"{dfa.name}-extracted")
+        truth = label_dfa(dfa, "accept" if protocol == "paper" else "live")
+        ag = agreement(ex.dfa, bd.test.labels, bd.test.symbols)
+        result["extraction"] = {"n_states": ex.dfa.n_states, "n_states_true": truth.n_states,
+                                "n_clusters": ex.n_clusters, "model_agreement_train": ex.model_agreement,
+                                "method": max(scores, key=lambda k: (scores[k], k == "latent")),
+                                "model_agreement_by_method": scores,
+                                "equivalent": bool(ex.dfa.equivalent(truth)), **ag}
+        if out_dir is not None:
+            ex.dfa.save_dot(Path(out_dir) / "extracted.dot")
+            ex.dfa.save_json(Path(out_dir) / "extracted.json")
+            result["extraction"]["dot"] = str(Path(out_dir) / "extracted.dot")
+    result["cell_seconds"] = time.perf_counter() - t0
+    return result
+
+
+def run_baselines(task: str | DFA | None = None, variant: str = "base", seed: int = 0, protocol: str = "paper",
+                  rank_factors: list[float] | tuple[float, ...] = (1,), task_file: str | Path | None = None,
+                  data: dict[str, Any] | None = None, symbolize_modes: tuple[str, ...] = ("exact", "threshold"),
+                  methods: tuple[str, ...] = ("alergia", "spectral", "rpni")) -> list[dict[str, Any]]:
+    """ALERGIA, spectral learning (one row per rank factor) and RPNI on the same data as :func:`run_cell`.
+
+    ``symbolize_modes``: ``exact`` (symbols = exact observation vectors, the paper's setting) and/or
+    ``threshold`` (bits = obs > 0.5; only differs on noisy data, so skipped elsewhere).
+    """
+    dfa = resolve_task(task, task_file)
+    bd = _cell_data(dfa, variant, protocol, seed, data or {})
+    label_kind = "accept" if protocol == "paper" else "live"
+    true_train = dfa.prefix_labels(bd.train.symbols, label_kind).astype(np.float32)
+    rows = []
+    for mode in symbolize_modes:
+        if mode == "threshold" and bd.info.get("noise_var", 0) == 0:
+            continue
+        tr, te, vocab = symbolize(bd.train.obs, bd.train.mask, bd.test.obs, bd.test.mask, mode)
+        base = {"task": dfa.name, "variant": variant, "protocol": protocol, "seed": seed, "symbolize": mode,
+                "n_train": len(bd.train), "n_test": len(bd.test), "vocab": vocab,
+                "test_overlap_raw": bd.info.get("test_overlap_raw")}
+        runs: list[tuple[str, dict[str, Any], dict[str, Any]]] = []
+        if "alergia" in methods:
+            runs.append(("alergia", {}, run_alergia(tr, bd.train.labels, te, vocab, protocol)))
+        if "spectral" in methods:
+            for rf in rank_factors:
+                rank = max(1, int(round(rf * dfa.n_states)))
+                runs.append(("spectral", {"rank_factor": rf, "rank": rank},
+                             run_spectral(tr, bd.train.labels, te, vocab, rank)))
+        if "rpni" in methods:
+            runs.append(("rpni", {"labels": f"true {label_kind}"}, run_rpni(tr, true_train, te, vocab)))
+        for name, extra, r in runs:
+            m = sequence_metrics(r["pred"], bd.test.labels, bd.test.mask)
+            row = {**base, "model": name, **extra, **m, "train_seconds": r["fit_seconds"]}
+            for k in ("n_states", "note", "threshold"):
+                if r.get(k) is not None:
+                    row[k] = r[k]
+            rows.append(row)
+    return rows
+
+
+# ---------------------------------------------------------------------------------------------
+# whole benchmark
+
+
+def _cell_id(kind: str, **kw: Any) -> str:
+    import re
+
+    raw = kind + "_" + "_".join(f"{k}={kw[k]}" for k in sorted(kw))
+    return re.sub(r"[^A-Za-z0-9=._+-]+", "", raw.replace(", ", "+").replace("/", "-"))
+
+
+def _cached(out: Path, cid: str, fn, force: bool = False):
+    path = out / "cells" / f"{cid}.json"
+    if path.is_file() and not force:
+        try:
+            return json.loads(path.read_text())
+        except json.JSONDecodeError:
+            pass
+    res = fn()
+    atomic_write_json(path, res)
+    return res
+
+
+def _plan(preset: dict[str, Any], seeds: list[int]) -> list[tuple[str, dict[str, Any]]]:
+    jobs: list[tuple[str, dict[str, Any]]] = []
+    for seed in seeds:
+        for task in preset["tasks"]:
+            jobs.append(("baselines", dict(task=task, variant="base", seed=seed, protocol="paper",
+                                           rank_factors=tuple(preset["rank_factors"]))))
+            for v in preset["table2_variants"]:
+                jobs.append(("baselines", dict(task=task, variant=v, seed=seed, protocol="paper",
+                                               rank_factors=(preset["table2_rank_factor"],))))
+            for bb in preset["backbones"]:
+                for hf in preset["hidden_factors"]:
+                    jobs.append(("cell", dict(task=task, variant="base", backbone=bb, hidden_factor=hf, seed=seed,
+                                              protocol="paper",
+                                              extract=bool(preset["extract"]) and hf == max(preset["hidden_factors"]))))
+                for v in preset["table2_variants"]:
+                    jobs.append(("cell", dict(task=task, variant=v, backbone=bb,
+                                              hidden_factor=preset["table2_hidden_factor"], seed=seed,
+                                              protocol="paper", extract=False)))
+        for task in preset["positive_tasks"]:
+            jobs.append(("baselines", dict(task=task, variant="base", seed=seed, protocol="positive",
+                                           rank_factors=(preset["table2_rank_factor"],))))
+            for bb in preset["positive_backbones"]:
+                jobs.append(("cell", dict(task=task, variant="base", backbone=bb,
+                                          hidden_factor=preset["positive_hidden_factor"], seed=seed,
+                                          protocol="positive", extract=bool(preset["extract"]))))
+    return jobs
+
+
+def run_benchmark(preset: str | dict[str, Any] = "quick", seeds: int | list[int] = 1, out: str | Path = "automata-out",
+                  force: bool = False, progress: bool = True, only: str | list[str] | None = None,
+                  train: dict[str, Any] | None = None, cached_only: bool = False) -> dict[str, Any]:
+    """Run a preset's grid and write the tables, ``results.json`` and the plot into ``out``.
+
+    Args:
+        preset: ``paper``, ``quick`` or a dict shaped like :data:`PRESETS` entries.
+        seeds: number of seeds (``0..n-1``) or explicit seeds.
+        out: output directory (cells are cached under ``out/cells``).
+        force: recompute cached cells.
+        progress: show a progress bar.
+        only: run only jobs whose id contains this substring (e.g. ``protocol=positive``); a
+            comma-separated string requires all its parts; a list means any of its entries.
+        train: extra :class:`TrainConfig` overrides for every LATMOS cell.
+        cached_only: compute nothing; build the tables from the cells already in ``out/cells``
+            (missing cells are counted in ``results.json["missing_cells"]``).
+
+    Returns:
+        The ``results.json`` object (``{"preset", "seeds", "cells": [...], "tables": {...}}``).
+    """
+    if isinstance(preset, str):
+        if preset not in PRESETS:
+            raise LatmosConfigError(f"preset {preset!r}: choose {', '.join(PRESETS)}")
+        name, spec = preset, PRESETS[preset]
+    else:
+        name, spec = "custom", preset
+    seed_list = list(range(seeds)) if isinstance(seeds, int) else list(seeds)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    data_kw = spec.get("data", {})
+    train_kw = {**spec.get("train", {}), **(train or {})}
+    jobs = _plan(spec, seed_list)
+    if only:
+        alts = [only] if isinstance(only, str) else list(only)
+        jobs = [j for j in jobs if any(all(part in _cell_id(j[0], **j[1]) for part in alt.split(","))
+                                       for alt in alts)]
+    cells: list[dict[str, Any]] = []
+    missing = 0
+    from pipeline.progress import progress_bar
+
+    t0 = time.perf_counter()
+    with progress_bar(len(jobs), f"automata {name}", unit="cell", enable=progress) as bar:
+        for kind, kw in jobs:
+            cid = _cell_id(kind, **kw, **({"data": data_kw} if data_kw != DEFAULTS else {}))
+            cid = cid if len(cid) < 200 else cid[:200]
+            if cached_only and not (out / "cells" / f"{cid}.json").is_file():
+                missing += 1
+                bar.update(1)
+                continue
+            if kind == "cell":
+                cell_dir = out / "models" / cid
+                res = _cached(out, cid, lambda kw=kw, d=cell_dir: run_cell(**kw, data=data_kw, train=train_kw,
+                                                                           out_dir=d if kw.get("extract") else None),
+                              force)
+                cells.append(res)
+            else:
+                rows = _cached(out, cid, lambda kw=kw: run_baselines(**kw, data=data_kw), force)
+                cells.extend(rows)
+            bar.update(1)
+    tables = write_tables(cells, spec, out)
+    result = {"preset": name, "seeds": seed_list, "spec": spec, "wall_seconds": time.perf_counter() - t0,
+              "machine": {"platform": platform.platform(), "processor": platform.processor()},
+              "missing_cells": missing, "tables": tables, "cells": cells}
+    atomic_write_json(out / "results.json", result)
+    return result
+
+
+# ---------------------------------------------------------------------------------------------
+# tables and plot
+
+
+def _ms(values: list[float]) -> str:
+    if not values:
+        return "–"
+    a = np.asarray(values, dtype=float)
+    return f"{a.mean():.3f} ± {a.std():.3f}" if len(a) > 1 else f"{a.mean():.3f}"
+
+
+def _avg_over_tasks(cells: list[dict[str, Any]], key: str = "accuracy") -> list[float]:
+    """Per seed, the mean over tasks (the paper's tables average the formulas); one value per seed."""
+    by_seed: dict[int, list[float]] = defaultdict(list)
+    for c in cells:
+        by_seed[c["seed"]].append(c[key])
+    return [float(np.mean(v)) for _, v in sorted(by_seed.items())]
+
+
+def _select(cells, **kw):
+    return [c for c in cells if all(c.get(k) == v for k, v in kw.items())]
+
+
+def write_tables(cells: list[dict[str, Any]], spec: dict[str, Any], out: Path) -> dict[str, str]:
+    """Write the Markdown tables and the plot; return the tables' Markdown by name."""
+    tables: dict[str, str] = {}
+    hfs, rfs = spec["hidden_factors"], spec["rank_factors"]
+    tasks = spec["tasks"]
+    # ---- Table I: base, paper protocol
+    lines = [f"Table I — base, paper protocol: sequence-level acceptance accuracy, mean over tasks "
+             f"({', '.join(tasks)}), mean ± std over seeds.", "",
+             "| model | " + " | ".join(f"factor {f}" for f in hfs) + " |", "|---" * (len(hfs) + 1) + "|"]
+    base = _select(cells, variant="base", protocol="paper")
+    al = _select(base, model="alergia", symbolize="exact")
+    lines.append("| ALERGIA (aalpy, MDP) | " + " | ".join([_ms(_avg_over_tasks(al))] * len(hfs)) + " |")
+    row = []
+    for rf in hfs:
+        row.append(_ms(_avg_over_tasks(_select(base, model="spectral", rank_factor=rf, symbolize="exact"))))
+    lines.append("| Sp-Learn (scikit-splearn), rank factor | " + " | ".join(row) + " |")
+    rp = _select(base, model="rpni", symbolize="exact")
+    lines.append("| RPNI (aalpy, true labels; reference) | " + " | ".join([_ms(_avg_over_tasks(rp))] * len(hfs)) + " |")
+    for bb in spec["backbones"]:
+        row = [_ms(_avg_over_tasks(_select(base, model=f"latmos-{bb}", hidden_factor=hf))) for hf in hfs]
+        lines.append(f"| LATMOS ({bb}), hidden factor | " + " | ".join(row) + " |")
+    secs = [c["train_seconds"] for c in base if c["model"].startswith("latmos")]
+    if secs:
+        lines += ["", f"LATMOS train seconds per cell: median {np.median(secs):.1f}, max {np.max(secs):.1f} "
+                  f"(CPU, {len(secs)} cells)."]
+    ov = [c["test_overlap_raw"] for c in base if c.get("test_overlap_raw") is not None and c["model"] == "alergia"]
+    if ov:
+        lines.append(f"Sampled test walks already in training (removed from the test set): "
+                     f"{100 * np.mean(ov):.1f} % on average; the test sets have 0 % overlap.")
+    tables["table1"] = "\n".join(lines) + "\n"
+    # per-task breakdown
+    lines = ["Table I per task (sequence-level accuracy, mean ± std over seeds).", "",
+             "| model | factor | " + " | ".join(tasks) + " |", "|---|---" + "|---" * len(tasks) + "|"]
+    for bb in spec["backbones"]:
+        for hf in hfs:
+            vals = [_ms([c["accuracy"] for c in _select(base, model=f"latmos-{bb}", hidden_factor=hf, task=t)])
+                    for t in tasks]
+            lines.append(f"| LATMOS ({bb}) | {hf} | " + " | ".join(vals) + " |")
+    for rf in rfs:
+        vals = [_ms([c["accuracy"] for c in _select(base, model="spectral", rank_factor=rf, task=t, symbolize="exact")])
+                for t in tasks]
+        lines.append(f"| Sp-Learn | {rf} | " + " | ".join(vals) + " |")
+    for m in ("alergia", "rpni"):
+        vals = [_ms([c["accuracy"] for c in _select(base, model=m, task=t, symbolize="exact")]) for t in tasks]
+        lines.append(f"| {m.upper()} | – | " + " | ".join(vals) + " |")
+    tables["table1_per_task"] = "\n".join(lines) + "\n"
+    # ---- Table II
+    variants = spec["table2_variants"]
+    hf2, rf2 = spec["table2_hidden_factor"], spec["table2_rank_factor"]
+    lines = [f"Table II — noisy / novel, paper protocol: sequence-level accuracy, mean over tasks, "
+             f"mean ± std over seeds (LATMOS hidden factor {hf2}, Sp-Learn rank factor {rf2}).", "",
+             "| model | " + " | ".join(variants) + " |", "|---" * (len(variants) + 1) + "|"]
+    paper_cells = _select(cells, protocol="paper")
+    for label, sel in [("ALERGIA", dict(model="alergia", symbolize="exact")),
+                       ("ALERGIA, thresholded obs", dict(model="alergia", symbolize="threshold")),
+                       ("Sp-Learn", dict(model="spectral", symbolize="exact", rank_factor=rf2)),
+                       ("Sp-Learn, thresholded obs", dict(model="spectral", symbolize="threshold", rank_factor=rf2)),
+                       ("RPNI (true labels)", dict(model="rpni", symbolize="exact")),
+                       ("RPNI (true labels), thresholded obs", dict(model="rpni", symbolize="threshold"))]:
+        vals = [_ms(_avg_over_tasks(_select(paper_cells, variant=v, **sel))) for v in variants]
+        if any(v != "–" for v in vals):
+            lines.append(f"| {label} | " + " | ".join(vals) + " |")
+    for bb in spec["backbones"]:
+        vals = [_ms(_avg_over_tasks(_select(paper_cells, variant=v, model=f"latmos-{bb}", hidden_factor=hf2)))
+                for v in variants]
+        lines.append(f"| LATMOS ({bb}) | " + " | ".join(vals) + " |")
+    lines += ["", "Thresholded rows: the baselines given a hand-made denoiser (bit = obs > 0.5); "
+              "the plain rows match symbols exactly, as the paper's baselines do."]
+    tables["table2"] = "\n".join(lines) + "\n"
+    # ---- positive-only
+    ptasks = spec["positive_tasks"]
+    pos = _select(cells, protocol="positive")
+    lines = ["Positive-only protocol — test labels = liveness; sequence-level accuracy (mean ± std over seeds).", "",
+             "| model | " + " | ".join(ptasks) + " |", "|---" * (len(ptasks) + 1) + "|"]
+    for bb in spec["positive_backbones"]:
+        vals = [_ms([c["accuracy"] for c in _select(pos, model=f"latmos-{bb}", task=t)]) for t in ptasks]
+        lines.append(f"| LATMOS ({bb}), positives + synthesized negatives | " + " | ".join(vals) + " |")
+    for label, sel in [("RPNI, true liveness labels (upper reference)", dict(model="rpni")),
+                       ("ALERGIA (MC on positives; live = non-zero probability)", dict(model="alergia")),
+                       (f"Sp-Learn rank factor {rf2}", dict(model="spectral"))]:
+        vals = [_ms([c["accuracy"] for c in _select(pos, task=t, symbolize="exact", **sel)]) for t in ptasks]
+        lines.append(f"| {label} | " + " | ".join(vals) + " |")
+    noise = [c.get("train_label_noise") for c in pos if c.get("train_label_noise") is not None]
+    if noise:
+        lines += ["", f"Share of synthesized 0-labels that are in fact live prefixes: {100 * np.mean(noise):.0f} % "
+                  "on average (the label noise positive-only training has to live with)."]
+    tables["table_positive"] = "\n".join(lines) + "\n"
+    # ---- extraction
+    ex = [c for c in cells if "extraction" in c]
+    lines = ["Automaton extraction from trained LATMOS models (agreement with the ground-truth labels on the "
+             "held-out test sequences).", "",
+             "| task | protocol | model | seed | agreement (seq) | agreement (step) | extracted states | true states | equivalent |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for c in sorted(ex, key=lambda c: (c["protocol"], c["task"], c["model"], c["seed"])):
+        e = c["extraction"]
+        lines.append(f"| {c['task']} | {c['protocol']} | {c['model']} | {c['seed']} | {e['agreement']:.3f} | "
+                     f"{e['step_agreement']:.3f} | {e['n_states']} | {e['n_states_true']} | {e['equivalent']} |")
+    tables["table_extraction"] = "\n".join(lines) + "\n"
+    for k, v in tables.items():
+        atomic_write_text(out / f"{k}.md", v)
+    _plot(base, spec, out / "accuracy_vs_hidden.png")
+    return tables
+
+
+def _plot(base: list[dict[str, Any]], spec: dict[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.4))
+    hfs = spec["hidden_factors"]
+    for bb in spec["backbones"]:
+        means, stds = [], []
+        for hf in hfs:
+            v = _avg_over_tasks(_select(base, model=f"latmos-{bb}", hidden_factor=hf))
+            means.append(np.mean(v) if v else np.nan)
+            stds.append(np.std(v) if v else 0.0)
+        ax.errorbar(hfs, means, yerr=stds, marker="o", capsize=3, label=f"LATMOS ({bb})")
+    sp = [np.mean(_avg_over_tasks(_select(base, model="spectral", rank_factor=rf, symbolize="exact")) or [np.nan])
+          for rf in hfs]
+    ax.plot(hfs, sp, "k--", marker="s", label="Sp-Learn (rank factor)")
+    ax.set_xscale("log")
+    ax.set_xticks(hfs)
+    ax.set_xticklabels([str(h) for h in hfs])
+    ax.set_xlabel("hidden / rank factor")
+    ax.set_ylabel("sequence-level accuracy")
+    ax.set_ylim(-0.02, 1.02)
+    ax.legend(fontsize=7)
+    ax.set_title("Base tasks, paper protocol")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    from pipeline.io import atomic_path
+
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=120, format="png")
+    plt.close(fig)
+
+
+def reextract(out: str | Path, pattern: str = "*") -> int:
+    """Redo the automaton extraction of every cached extraction cell from its saved model.
+
+    Data are regenerated from the cell's seed (deterministic), so only the extraction changes.
+    ``pattern`` narrows the cells (a glob on the cell id). Returns the number of cells updated.
+    """
+    from pipeline.model import TaskModel
+
+    out = Path(out)
+    n = 0
+    for path in sorted((out / "cells").glob("cell_*extract=True*.json")):
+        if not fnmatch.fnmatch(path.stem, pattern):
+            continue
+        cell = json.loads(path.read_text())
+        model_dir = out / "models" / path.stem / "model"
+        if "extraction" not in cell or not model_dir.is_dir():
+            continue
+        dfa = resolve_task(cell["task"])
+        bd = _cell_data(dfa, cell["variant"], cell["protocol"], cell["seed"], cell.get("data", DEFAULTS))
+        model = TaskModel.from_pretrained(model_dir)
+        ex, scores = extract_best(model, dfa.atoms, bd.train.symbols, seed=cell["seed"], name=f"{dfa.name}-extracted")
+        truth = label_dfa(dfa, "accept" if cell["protocol"] == "paper" else "live")
+        cell["extraction"] = {"n_states": ex.dfa.n_states, "n_states_true": truth.n_states,
+                              "n_clusters": ex.n_clusters, "model_agreement_train": ex.model_agreement,
+                              "method": max(scores, key=lambda k: (scores[k], k == "latent")),
+                              "model_agreement_by_method": scores,
+                              "equivalent": bool(ex.dfa.equivalent(truth)),
+                              **agreement(ex.dfa, bd.test.labels, bd.test.symbols),
+                              "dot": str(model_dir.parent / "extracted.dot")}
+        ex.dfa.save_dot(model_dir.parent / "extracted.dot")
+        ex.dfa.save_json(model_dir.parent / "extracted.json")
+        atomic_write_json(path, cell)
+        n += 1
+    return n

@@ -1,0 +1,136 @@
+"""``latmos automata``: the automata benchmark from the command line (a thin layer over benchmark.py).
+
+Examples::
+
+    latmos automata --preset paper --seeds 3 --out runs/automata      # Tables I, II + results.json + plot
+    latmos automata --preset quick --out /tmp/q                         # CI-sized
+    latmos automata --task ltl0 --variant noisy-0.1 --backbone attention --hidden-factor 12 --seed 0 --json
+    latmos automata --task-file my_dfa.json --protocol positive --json
+    latmos automata --formula "F(a & X F b)" --save-task b_after_a.json  # LTLf -> DFA (needs mona)
+    latmos automata --list-tasks
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def add_subparser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "automata", help="automata benchmark: LATMOS vs ALERGIA / spectral / RPNI (paper Tables I, II)",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    g = p.add_argument_group("whole benchmark")
+    g.add_argument("--preset", choices=["paper", "quick"], help="run a preset grid and write tables into --out")
+    g.add_argument("--seeds", type=int, default=1, help="number of seeds (0..n-1) for --preset (default 1)")
+    g.add_argument("--out", type=Path, help="output directory (--preset: required; a cell: model + extracted DFA)")
+    g.add_argument("--only", action="append",
+                   help="--preset: run only cells whose id contains this text (comma = and; repeat = or), "
+                        "e.g. protocol=positive or backbone=attention,hidden_factor=12")
+    g.add_argument("--cached-only", action="store_true",
+                   help="--preset: compute nothing, build the tables from the cells already in --out")
+    g.add_argument("--force", action="store_true", help="--preset: recompute cached cells")
+    c = p.add_argument_group("one cell")
+    src = c.add_mutually_exclusive_group()
+    src.add_argument("--task", help="shipped task (ltl0, ltl1, ltl2) or random-<states>-<atoms>-s<seed>")
+    src.add_argument("--task-file", type=Path, help="a DFA JSON file in the task format")
+    src.add_argument("--formula", help="an LTLf formula (Spot syntax) translated with ltlf2dfa + mona")
+    c.add_argument("--variant", default="base", help="base, noisy-<variance> (e.g. noisy-0.1) or novel")
+    c.add_argument("--protocol", default="paper", choices=["paper", "positive"])
+    c.add_argument("--backbone", default="attention", choices=["attention", "gru", "ssm"])
+    c.add_argument("--model", default="latmos", choices=["latmos", "baselines"],
+                   help="latmos (default) or the baselines ALERGIA / Sp-Learn / RPNI on the same data")
+    c.add_argument("--hidden-factor", type=float, default=12.0, help="hidden size / number of DFA states")
+    c.add_argument("--rank-factor", type=float, action="append", help="Sp-Learn rank factor(s) (default 1)")
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--n-train", type=int, help="training walks (default 1000)")
+    c.add_argument("--n-test", type=int, help="test sequences (default 1000)")
+    c.add_argument("--max-len", type=int, help="longest walk (default 12)")
+    c.add_argument("--epochs", type=int, help="maximum training epochs")
+    c.add_argument("--max-seconds", type=float, help="training wall-clock cap")
+    c.add_argument("--extract", action="store_true", help="extract a DFA from the trained model (DOT/JSON into --out)")
+    c.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    o = p.add_argument_group("tasks")
+    o.add_argument("--list-tasks", action="store_true", help="list the shipped tasks")
+    o.add_argument("--save-task", type=Path, help="write the selected task as JSON (with --formula/--task)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=handle)
+
+
+def _data_kw(args) -> dict:
+    kw = {}
+    for name, key in (("n_train", "n_train"), ("n_test", "n_test"), ("max_len", "max_len")):
+        v = getattr(args, name)
+        if v is not None:
+            kw[key] = v
+    return kw
+
+
+def _train_kw(args) -> dict:
+    kw = {}
+    if args.epochs is not None:
+        kw["epochs"] = args.epochs
+    if args.max_seconds is not None:
+        kw["max_seconds"] = args.max_seconds
+    return kw
+
+
+def handle(args) -> int:
+    from pipeline.automata import benchmark
+    from pipeline.automata.dfa import load_task, shipped_tasks
+    from pipeline.errors import LatmosConfigError
+
+    if args.list_tasks:
+        for name in shipped_tasks():
+            d = load_task(name)
+            print(f"{name}\t{d.n_states} states\t{d.n_atoms} atoms\t{d.formula}")
+        return 0
+    if args.preset:
+        if args.out is None:
+            raise LatmosConfigError("--preset needs --out DIR")
+        res = benchmark.run_benchmark(args.preset, args.seeds, args.out, force=args.force,
+                                      progress=not args.no_progress, only=args.only, train=_train_kw(args) or None,
+                                      cached_only=args.cached_only)
+        for name in ("table1", "table2", "table_positive", "table_extraction"):
+            print(res["tables"][name])
+        print(f"wrote {args.out}/results.json, table*.md and accuracy_vs_hidden.png")
+        return 0
+    if args.formula:
+        from pipeline.automata.ltlf import formula_to_dfa
+
+        dfa = formula_to_dfa(args.formula, name=args.save_task.stem if args.save_task else "formula")
+    else:
+        if args.task is None and args.task_file is None:
+            raise LatmosConfigError("give --preset, --task, --task-file or --formula (see latmos automata -h)")
+        dfa = benchmark.resolve_task(args.task, args.task_file)
+    if args.save_task:
+        dfa.save_json(args.save_task)
+        print(f"wrote {args.save_task} ({dfa.n_states} states, atoms {dfa.atoms})", file=sys.stderr)
+        if not args.json and args.task is None and args.task_file is None:
+            return 0
+    if args.model == "baselines":
+        rows = benchmark.run_baselines(dfa, args.variant, args.seed, args.protocol,
+                                       tuple(args.rank_factor or [1.0]), data=_data_kw(args))
+        if args.json:
+            print(json.dumps(rows))
+        else:
+            for r in rows:
+                extra = f" rank {r['rank']}" if "rank" in r else ""
+                print(f"{r['model']}{extra} [{r['symbolize']}]: accuracy {r['accuracy']:.3f}  "
+                      f"step {r['step_accuracy']:.3f}  ({r['train_seconds']:.2f} s)")
+        return 0
+    res = benchmark.run_cell(dfa, args.variant, args.backbone, args.hidden_factor, args.seed, args.protocol,
+                             data=_data_kw(args), train=_train_kw(args), extract=args.extract,
+                             out_dir=args.out, progress=not args.no_progress and not args.json)
+    if args.json:
+        print(json.dumps(res, default=float))
+    else:
+        print(f"{res['task']} {res['variant']} {res['protocol']} {res['model']} hidden {res['hidden_dim']}: "
+              f"accuracy {res['accuracy']:.3f}  step {res['step_accuracy']:.3f}  "
+              f"train {res['train_seconds']:.1f} s  (n_train {res['n_train']}, n_test {res['n_test']})")
+        if "extraction" in res:
+            e = res["extraction"]
+            print(f"extracted DFA: {e['n_states']} states (true {e['n_states_true']}), agreement {e['agreement']:.3f}")
+    return 0

@@ -1,0 +1,322 @@
+"""Benchmark data: random walks on a DFA, the base / noisy / novel variants and the two protocols.
+
+Sequences are int arrays ``[N, T]`` of symbols (valuation indices, ``-1`` = padding); the
+observations the models see are the valuation vectors ``[N, T, n_atoms]`` (plus Gaussian noise on
+the training side of the noisy variants). Every non-empty prefix carries a label:
+
+* ``paper`` protocol: the DFA state after the prefix is accepting (the paper's labels).
+* ``positive`` protocol (the LATMOS claim): training sees only accepted traces, every prefix
+  labelled 1, plus negatives made by :func:`synthesize_negatives` (keep a real prefix, replace the
+  rest by symbols drawn uniformly from the alphabet, label those steps 0). What such a model can
+  learn is whether a prefix can still be completed to an accepted trace, so the test labels are the
+  *liveness* of the DFA state; the test set is held-out walks plus uniformly random sequences,
+  none of which appear in training.
+
+Variants: ``base``; ``noisy-<var>`` (training observations + N(0, var), test exact); ``novel``
+(a seeded set of (state, valuation) transitions never occurs in training and every test sequence
+takes at least one of them; each held-out valuation belongs to a state-to-state edge that keeps
+other valuations in training, so the test asks the model to generalise an edge's guard).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from pipeline.automata.dfa import DFA
+from pipeline.errors import LatmosConfigError
+
+__all__ = ["Split", "BenchmarkData", "parse_variant", "random_walks", "random_sequences", "novel_holdout",
+           "synthesize_negatives", "make_dataset", "sequence_keys"]
+
+PROTOCOLS = ("paper", "positive")
+
+
+@dataclass
+class Split:
+    """One data split. ``labels``/``mask``: ``[N, T]``; ``obs``: ``[N, T, n_atoms]`` float32."""
+
+    symbols: np.ndarray
+    labels: np.ndarray
+    obs: np.ndarray
+
+    @property
+    def mask(self) -> np.ndarray:
+        return self.symbols >= 0
+
+    @property
+    def lengths(self) -> np.ndarray:
+        return self.mask.sum(1)
+
+    def __len__(self) -> int:
+        return int(self.symbols.shape[0])
+
+
+@dataclass
+class BenchmarkData:
+    """Train and test splits of one cell plus what was done to make them (``info``)."""
+
+    dfa: DFA
+    variant: str
+    protocol: str
+    train: Split
+    test: Split
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+def parse_variant(variant: str) -> tuple[str, float]:
+    """``base`` → (base, 0); ``noisy-0.1`` → (noisy, 0.1); ``novel`` → (novel, 0)."""
+    if variant in ("base", "novel"):
+        return variant, 0.0
+    if variant.startswith("noisy-"):
+        try:
+            var = float(variant[6:])
+        except ValueError:
+            var = -1.0
+        if var > 0:
+            return "noisy", var
+    raise LatmosConfigError(f"variant {variant!r}: choose base, novel or noisy-<variance> (e.g. noisy-0.1)")
+
+
+def _walk_table(dfa: DFA, allowed: np.ndarray | None) -> np.ndarray:
+    """``[S, V]`` probabilities: successor state uniform, then a valuation uniform on that edge's guard."""
+    ok = np.ones(dfa.delta.shape, dtype=bool) if allowed is None else allowed
+    p = np.zeros(dfa.delta.shape)
+    for s in range(dfa.n_states):
+        targets = dfa.delta[s][ok[s]]
+        if len(targets) == 0:
+            continue
+        succ, counts = np.unique(targets, return_counts=True)
+        per = dict(zip(succ.tolist(), (1.0 / (len(succ) * counts)).tolist()))
+        for v in np.flatnonzero(ok[s]):
+            p[s, v] = per[int(dfa.delta[s, v])]
+    return p
+
+
+def random_walks(dfa: DFA, n: int, max_len: int, rng: np.random.Generator, min_len: int = 1,
+                 allowed: np.ndarray | None = None) -> np.ndarray:
+    """``n`` random walks from the initial state, lengths uniform in ``[min_len, max_len]``.
+
+    Each step picks a successor state uniformly, then a valuation uniformly among those leading
+    there (the paper's generator); ``allowed [S, V]`` bool restricts the transitions. A walk stops
+    early in a state without allowed transitions. Returns symbols ``[n, max_len]``, ``-1`` padded.
+    """
+    table = _walk_table(dfa, allowed)
+    totals = table.sum(1)
+    cum = np.cumsum(table, axis=1) / np.where(totals > 0, totals, 1)[:, None]
+    lengths = rng.integers(min_len, max_len + 1, size=n)
+    out = -np.ones((n, max_len), dtype=np.int64)
+    state = np.full(n, dfa.initial)
+    alive = np.ones(n, dtype=bool)
+    for t in range(max_len):
+        alive &= (t < lengths) & (totals[state] > 0)
+        u = rng.random(n)
+        v = np.minimum((cum[state] < u[:, None]).sum(1), dfa.n_symbols - 1)
+        out[:, t] = np.where(alive, v, -1)
+        state = np.where(alive, dfa.delta[state, v], state)
+    return out
+
+
+def random_sequences(n_symbols: int, n: int, max_len: int, rng: np.random.Generator, min_len: int = 1) -> np.ndarray:
+    """``n`` sequences of uniformly random symbols, lengths uniform in ``[min_len, max_len]``."""
+    lengths = rng.integers(min_len, max_len + 1, size=n)
+    seq = rng.integers(0, n_symbols, size=(n, max_len))
+    return np.where(np.arange(max_len)[None, :] < lengths[:, None], seq, -1)
+
+
+def sequence_keys(symbols: np.ndarray) -> list[bytes]:
+    """Hashable identity of every row (padding included, so equal keys mean equal sequences)."""
+    arr = np.ascontiguousarray(np.asarray(symbols, dtype=np.int16))
+    return [row.tobytes() for row in arr]
+
+
+def synthesize_negatives(seqs: np.ndarray, pool_size: int, rng: np.random.Generator,
+                         cuts_per_seq: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Negative synthesis for positive-only training (paper §IV-A), vectorised and seeded.
+
+    For every sequence ``j`` and every cut ``k`` in ``0..L_j-1`` (or ``cuts_per_seq`` cuts drawn
+    uniformly), copy the real prefix ``seqs[j, :k]`` and replace steps ``k..L_j-1`` by indices drawn
+    uniformly from ``range(pool_size)`` (the alphabet here; a pool of observations in the main job).
+
+    Args:
+        seqs: ``[N, T]`` int indices, ``-1`` padded on the right.
+        pool_size: number of symbols / pool entries to draw replacements from.
+        rng: numpy Generator (the only randomness).
+        cuts_per_seq: ``None`` = every cut (``sum L_j`` negatives, the paper's choice), else that many
+            random cuts per sequence.
+
+    Returns:
+        ``(negatives [M, T] int, labels [M, T] float32)``: labels are 1 on the kept prefix, 0 on the
+        replaced steps and on padding.
+    """
+    seqs = np.asarray(seqs)
+    n, t = seqs.shape
+    lengths = (seqs >= 0).sum(1)
+    if cuts_per_seq is None:
+        src = np.repeat(np.arange(n), lengths)
+        starts = np.cumsum(lengths) - lengths
+        cut = np.arange(len(src)) - np.repeat(starts, lengths)
+    else:
+        src = np.repeat(np.arange(n), cuts_per_seq)
+        cut = np.floor(rng.random(len(src)) * lengths[src]).astype(np.int64)
+    steps = np.arange(t)[None, :]
+    valid = steps < lengths[src][:, None]
+    keep = steps < cut[:, None]
+    rand = rng.integers(0, pool_size, size=(len(src), t))
+    neg = np.where(keep, seqs[src], np.where(valid, rand, -1))
+    labels = (keep & valid).astype(np.float32)
+    return neg, labels
+
+
+def novel_holdout(dfa: DFA, rng: np.random.Generator, frac: float = 0.25) -> np.ndarray:
+    """``[S, V]`` bool: the transitions allowed in training for the ``novel`` variant.
+
+    Up to ``frac`` of the reachable (state, valuation) pairs are held out, in random order, keeping
+    only pairs whose edge ``s → δ(s, v)`` still has another allowed valuation and whose removal
+    keeps every reachable state reachable through allowed transitions.
+    """
+    reach = dfa.reachable()
+    allowed = np.ones(dfa.delta.shape, dtype=bool)
+    cand = np.argwhere(reach[:, None] & allowed)
+    order = rng.permutation(len(cand))
+    budget = int(frac * len(cand))
+    held = 0
+    for i in order:
+        if held >= budget:
+            break
+        s, v = (int(x) for x in cand[i])
+        target = dfa.delta[s, v]
+        if ((dfa.delta[s] == target) & allowed[s]).sum() < 2:
+            continue
+        allowed[s, v] = False
+        if not (_reachable_with(dfa, allowed) >= reach).all():
+            allowed[s, v] = True
+            continue
+        held += 1
+    return allowed
+
+
+def _reachable_with(dfa: DFA, allowed: np.ndarray) -> np.ndarray:
+    seen = np.zeros(dfa.n_states, dtype=bool)
+    seen[dfa.initial] = True
+    frontier = [dfa.initial]
+    while frontier:
+        nxt = set()
+        for s in frontier:
+            nxt.update(int(x) for x in dfa.delta[s][allowed[s]])
+        frontier = [s for s in nxt if not seen[s]]
+        seen[frontier] = True
+    return seen
+
+
+def _obs(dfa: DFA, symbols: np.ndarray, noise_var: float, rng: np.random.Generator) -> np.ndarray:
+    bits = dfa.symbol_vectors()
+    obs = bits[np.maximum(symbols, 0)]
+    if noise_var > 0:
+        obs = obs + rng.normal(0.0, math.sqrt(noise_var), size=obs.shape).astype(np.float32)
+    return (obs * (symbols >= 0)[..., None]).astype(np.float32)
+
+
+def _dedup(symbols: np.ndarray, exclude: set[bytes]) -> tuple[np.ndarray, int]:
+    keys = sequence_keys(symbols)
+    keep = np.array([k not in exclude for k in keys], dtype=bool)
+    return symbols[keep], int((~keep).sum())
+
+
+def _uses_heldout(dfa: DFA, symbols: np.ndarray, allowed: np.ndarray) -> np.ndarray:
+    states = dfa.run(symbols)[:, :-1]
+    valid = symbols >= 0
+    return (valid & ~allowed[states, np.maximum(symbols, 0)]).any(1)
+
+
+def make_dataset(dfa: DFA, variant: str = "base", protocol: str = "paper", n_train: int = 1000,
+                 n_test: int = 1000, max_len: int = 12, seed: int = 0, novel_frac: float = 0.25,
+                 random_test_frac: float = 0.5, neg_cuts: int | None = None) -> BenchmarkData:
+    """Build the train/test splits of one benchmark cell.
+
+    Args:
+        dfa: the task.
+        variant: ``base``, ``noisy-<var>`` or ``novel``.
+        protocol: ``paper`` (every prefix labelled accepting/not) or ``positive`` (accepted traces
+            only + synthesized negatives; test labels = liveness).
+        n_train: training walks (positive protocol: accepted traces) — the paper uses 1000.
+        n_test: test sequences (after removing any that occur in training).
+        max_len: longest walk (lengths uniform in 1..max_len; the paper's is |S|).
+        seed: seeds everything (walks, noise, held-out transitions, negatives).
+        novel_frac: share of transitions held out for ``novel``.
+        random_test_frac: positive protocol: share of uniformly random test sequences.
+        neg_cuts: positive protocol: negatives per accepted trace (``None`` = one per step, the paper's).
+    """
+    kind, var = parse_variant(variant)
+    if protocol not in PROTOCOLS:
+        raise LatmosConfigError(f"protocol {protocol!r}: choose {' or '.join(PROTOCOLS)}")
+    if n_train < 1 or n_test < 1 or max_len < 1:
+        raise LatmosConfigError("n_train, n_test and max_len must be positive")
+    rng = np.random.default_rng(seed)
+    allowed = novel_holdout(dfa, rng, novel_frac) if kind == "novel" else None
+    info: dict[str, Any] = {"max_len": max_len, "noise_var": var}
+    if allowed is not None:
+        info["heldout_transitions"] = int((dfa.reachable()[:, None] & ~allowed).sum())
+
+    if protocol == "paper":
+        train_sym = random_walks(dfa, n_train, max_len, rng, allowed=allowed)
+        train_lab = dfa.prefix_labels(train_sym, "accept").astype(np.float32)
+        info["n_train_sequences"] = n_train
+    else:
+        live = dfa.live_states()
+        ok = live[dfa.delta] if allowed is None else (allowed & live[dfa.delta])
+        pos_parts, got, tries = [], 0, 0
+        while got < n_train and tries < 50:
+            walks = random_walks(dfa, 2 * n_train, max_len, rng, allowed=ok)
+            ends = dfa.run(walks)[np.arange(len(walks)), (walks >= 0).sum(1)]
+            walks = walks[dfa.accepting[ends] & ((walks >= 0).sum(1) > 0)]
+            pos_parts.append(walks)
+            got += len(walks)
+            tries += 1
+        pos = np.concatenate(pos_parts)[:n_train]
+        if len(pos) < n_train:
+            raise LatmosConfigError(f"{dfa.name}: could not sample {n_train} accepted walks of length <= {max_len}")
+        neg, neg_lab = synthesize_negatives(pos, dfa.n_symbols, rng, neg_cuts)
+        train_sym = np.concatenate([pos, neg])
+        train_lab = np.concatenate([(pos >= 0).astype(np.float32), neg_lab])
+        info["n_train_positive"] = int(len(pos))
+        info["n_train_negative"] = int(len(neg))
+        info["n_train_sequences"] = int(len(train_sym))
+        info["train_label_noise"] = float(  # synthesized 0-labels that are in fact live prefixes
+            ((dfa.prefix_labels(neg, "live") > 0) & (neg_lab == 0) & (neg >= 0)).sum() / max(1, ((neg_lab == 0) & (neg >= 0)).sum()))
+
+    seen = set(sequence_keys(train_sym))
+    test_parts, dup, raw, tries = [], 0, 0, 0
+    need = n_test
+    while need > 0 and tries < 50:
+        m = 2 * need + 16
+        if protocol == "paper":
+            cand = random_walks(dfa, m, max_len, rng)
+        else:
+            n_rand = int(round(m * random_test_frac))
+            cand = np.concatenate([random_walks(dfa, m - n_rand, max_len, rng),
+                                   random_sequences(dfa.n_symbols, n_rand, max_len, rng)])
+            cand = cand[rng.permutation(len(cand))]
+        if allowed is not None:
+            cand = cand[_uses_heldout(dfa, cand, allowed)]
+        raw += len(cand)
+        cand, d = _dedup(cand, seen)
+        dup += d
+        test_parts.append(cand[:need])
+        need -= len(test_parts[-1])
+        tries += 1
+    test_sym = np.concatenate(test_parts) if test_parts else np.zeros((0, max_len), dtype=np.int64)
+    if len(test_sym) < n_test:
+        info["test_shortfall"] = n_test - len(test_sym)
+    info["test_overlap_raw"] = dup / max(1, raw)  # share of sampled test candidates already in training
+    info["test_overlap"] = 0.0
+    label_kind = "accept" if protocol == "paper" else "live"
+    info["label_kind"] = label_kind
+    test_lab = dfa.prefix_labels(test_sym, label_kind).astype(np.float32)
+    train = Split(train_sym, train_lab, _obs(dfa, train_sym, var, rng))
+    test = Split(test_sym, test_lab, _obs(dfa, test_sym, 0.0, rng))
+    info["test_positive_rate"] = float(test_lab[test.mask].mean()) if test.mask.any() else 0.0
+    return BenchmarkData(dfa, variant, protocol, train, test, info)

@@ -1,0 +1,281 @@
+"""Automaton extraction from a trained LATMOS model (beyond the paper).
+
+1. Run the model over the training sequences (exact valuations) and collect the latent state after
+   every prefix.
+2. Cluster the latents (k-means) for several ``k``; every cluster is a candidate DFA state, plus one
+   state for the empty prefix.
+3. Read transitions by majority vote over the observed (cluster, symbol) → cluster steps; a pair
+   never observed is asked of the model (a representative prefix of the cluster + the symbol). A
+   cluster is accepting when the model accepts the majority of its prefixes.
+4. Keep the smallest ``k`` whose DFA agrees with the model's own predictions on the training data
+   within 0.002 of the best ``k`` — no ground truth is used — and minimise it.
+
+The result exports as DOT (``aalpy.utils.load_automaton_from_file(path, 'dfa')`` reads it) and as
+the task JSON format.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from pipeline.automata.dfa import DFA, valuation_bits
+from pipeline.automata.train import predict_proba
+from pipeline.model import TaskModel
+
+__all__ = ["ExtractionResult", "extract_dfa", "extract_dfa_signature", "extract_best", "label_dfa", "agreement"]
+
+DEFAULT_KS = (2, 3, 4, 5, 6, 8, 10, 12, 16, 20, 24, 32)
+#: agreements within this of the best count as ties (the smaller k wins)
+TIE = 0.002
+
+
+@dataclass
+class ExtractionResult:
+    dfa: DFA
+    n_clusters: int
+    model_agreement: float  # step agreement with the model's predictions on the training prefixes
+    candidates: dict[int, float]
+
+
+def label_dfa(dfa: DFA, kind: str = "accept") -> DFA:
+    """The minimal DFA of the non-empty-prefix labels of ``dfa`` (``accept`` or ``live``).
+
+    A fresh, rejecting initial state is added (the empty prefix carries no label), so sizes of true
+    and extracted automata compare on the same footing.
+    """
+    acc = dfa.accepting if kind == "accept" else dfa.live_states()
+    delta = np.vstack([dfa.delta, dfa.delta[dfa.initial][None]])
+    return DFA(list(dfa.atoms), delta, dfa.n_states, np.append(acc, False), dfa.name, dfa.formula).minimize()
+
+
+def _kmeans(z: np.ndarray, k: int, seed: int) -> np.ndarray:
+    from sklearn.cluster import KMeans
+
+    km = KMeans(n_clusters=k, n_init=3, random_state=seed, max_iter=200)
+    km.fit(z)
+    return km.cluster_centers_
+
+
+def _assign(z: np.ndarray, centers: np.ndarray) -> np.ndarray:
+    d = (centers**2).sum(1)[None, :] - 2.0 * z @ centers.T  # + |z|² (constant per row)
+    return d.argmin(1)
+
+
+@torch.no_grad()
+def extract_dfa(model: TaskModel, atoms: list[str], symbols: np.ndarray, ks: tuple[int, ...] = DEFAULT_KS,
+                seed: int = 0, threshold: float = 0.5, max_points: int = 20000, name: str = "extracted") -> ExtractionResult:
+    """Extract a DFA from ``model`` using the training ``symbols [N, T]`` (``-1`` padded).
+
+    Args:
+        model: a trained :class:`TaskModel` on valuation observations of ``atoms``.
+        atoms: atom names (valuation bit order).
+        symbols: sequences whose latent states are clustered.
+        ks: cluster counts to try.
+        seed: k-means seed.
+        threshold: P(accept) above which the model accepts.
+        max_points: latents used to fit k-means (subsampled, seeded).
+    """
+    k_atoms = len(atoms)
+    bits = valuation_bits(k_atoms)
+    n_sym = 2**k_atoms
+    mask = symbols >= 0
+    obs = bits[np.maximum(symbols, 0)] * mask[..., None]
+    p, lat = predict_proba(model, obs, mask, return_latent=True)
+    z = lat[mask].astype(np.float64)
+    acc_model = p[mask] > threshold
+    rng = np.random.default_rng(seed)
+    fit_idx = rng.choice(len(z), size=min(max_points, len(z)), replace=False)
+    # previous cluster of every step: -1 = empty prefix
+    rows, cols = np.nonzero(mask)
+    sym = symbols[rows, cols]
+    best: tuple[float, int, DFA] | None = None
+    cand: dict[int, float] = {}
+    results: dict[int, tuple[float, DFA]] = {}
+    n_distinct = len(np.unique(z[fit_idx].round(5), axis=0))
+    for k in ks:
+        if k > n_distinct:
+            continue
+        centers = _kmeans(z[fit_idx], k, seed)
+        cl = _assign(z, centers)
+        cl_grid = -np.ones(mask.shape, dtype=np.int64)
+        cl_grid[mask] = cl
+        prev = np.where(cols > 0, cl_grid[rows, np.maximum(cols - 1, 0)], k)  # k = initial state
+        counts = np.zeros((k + 1, n_sym, k), dtype=np.int64)
+        np.add.at(counts, (prev, sym, cl), 1)
+        delta = counts.argmax(-1)
+        missing = counts.sum(-1) == 0
+        if missing.any():
+            delta = _fill_missing(model, bits, centers, z, cl, rows, cols, symbols, delta, missing, k)
+        # sink-free completion of the initial row is included above (k = initial)
+        accepting = np.zeros(k + 1, dtype=bool)
+        for c in range(k):
+            sel = cl == c
+            accepting[c] = acc_model[sel].mean() > 0.5 if sel.any() else False
+        full_delta = np.vstack([delta[:k], delta[k][None]])
+        dfa = DFA(list(atoms), full_delta, k, accepting, name)
+        agree = float((dfa.prefix_labels(symbols, "accept")[mask] == acc_model).mean())
+        cand[k] = agree
+        results[k] = (agree, dfa)
+    if not results:
+        raise ValueError("no latent states to cluster")
+    top = max(cand.values())
+    k_best = min(k for k, a in cand.items() if a >= top - TIE)
+    agree, dfa = results[k_best]
+    best = (agree, k_best, dfa.minimize())
+    return ExtractionResult(best[2], best[1], best[0], cand)
+
+
+def _fill_missing(model: TaskModel, bits: np.ndarray, centers: np.ndarray, z: np.ndarray, cl: np.ndarray,
+                  rows: np.ndarray, cols: np.ndarray, symbols: np.ndarray, delta: np.ndarray,
+                  missing: np.ndarray, k: int) -> np.ndarray:
+    """Ask the model where a representative prefix of each cluster goes under each unseen symbol."""
+    delta = delta.copy()
+    max_len = int(getattr(model.config, "max_len", 1 << 30))
+    queries: list[tuple[int, int, np.ndarray]] = []
+    for c, v in np.argwhere(missing):
+        if c == k:
+            prefix = np.zeros(0, dtype=np.int64)
+        else:
+            sel = np.flatnonzero((cl == c) & (cols + 2 <= max_len))  # prefix + symbol must fit the model
+            if len(sel) == 0:
+                delta[c, v] = c
+                continue
+            j = sel[((z[sel] - centers[c]) ** 2).sum(1).argmin()]
+            prefix = symbols[rows[j], : cols[j] + 1]
+        queries.append((int(c), int(v), np.append(prefix, v)))
+    if queries:
+        t = max(len(q[2]) for q in queries)
+        seq = -np.ones((len(queries), t), dtype=np.int64)
+        for i, q in enumerate(queries):
+            seq[i, : len(q[2])] = q[2]
+        m = seq >= 0
+        _, lat = predict_proba(model, bits[np.maximum(seq, 0)] * m[..., None], m, return_latent=True)
+        last = lat[np.arange(len(queries)), m.sum(1) - 1]
+        targets = _assign(last.astype(np.float64), centers)
+        for (c, v, _), tgt in zip(queries, targets):
+            delta[c, v] = tgt
+    return delta
+
+
+def agreement(extracted: DFA, truth_labels: np.ndarray, symbols: np.ndarray) -> dict[str, Any]:
+    """Sequence- and step-level agreement of an extracted DFA with ground-truth prefix labels."""
+    mask = symbols >= 0
+    pred = extracted.prefix_labels(symbols, "accept")
+    lab = truth_labels > 0.5
+    right = (pred == lab) | ~mask
+    return {"agreement": float(right.all(1)[mask.any(1)].mean()),
+            "step_agreement": float(((pred == lab) & mask).sum() / max(1, mask.sum()))}
+
+
+def _suffix_set(n_sym: int, rng: np.random.Generator, n_random: int = 16, max_len: int = 3) -> list[np.ndarray]:
+    """All one-step suffixes, all two-step ones when there are ≤ 64 of them, plus seeded random ones."""
+    suffixes = [np.array([v]) for v in range(n_sym)]
+    if n_sym * n_sym <= 64:
+        suffixes += [np.array([a, b]) for a in range(n_sym) for b in range(n_sym)]
+    for _ in range(n_random):
+        length = int(rng.integers(2, max_len + 1))
+        suffixes.append(rng.integers(0, n_sym, size=length))
+    return suffixes
+
+
+def _batch_accept(model: TaskModel, bits: np.ndarray, seqs: list[np.ndarray], threshold: float,
+                  batch: int = 4096) -> np.ndarray:
+    """Model acceptance of the *last* step of each sequence."""
+    out = np.zeros(len(seqs), dtype=bool)
+    for i in range(0, len(seqs), batch):
+        chunk = seqs[i:i + batch]
+        t = max(len(s) for s in chunk)
+        arr = -np.ones((len(chunk), t), dtype=np.int64)
+        for j, s in enumerate(chunk):
+            arr[j, :len(s)] = s
+        m = arr >= 0
+        p = predict_proba(model, bits[np.maximum(arr, 0)] * m[..., None], m, batch_size=batch)
+        out[i:i + len(chunk)] = p[np.arange(len(chunk)), m.sum(1) - 1] > threshold
+    return out
+
+
+@torch.no_grad()
+def extract_dfa_signature(model: TaskModel, atoms: list[str], symbols: np.ndarray, seed: int = 0,
+                          threshold: float = 0.5, max_prefixes: int = 800, reps: int = 3,
+                          name: str = "extracted") -> ExtractionResult:
+    """Extraction by behaviour: prefixes are grouped by the model's verdicts on a fixed suffix set.
+
+    The "state" of an attention model is its whole key/value cache, not the last latent vector, so
+    clustering latents can mix states. Here the state of a training prefix ``u`` is the boolean
+    signature (model accepts ``u``? accepts ``u·s`` for each suffix ``s`` in a set of one-step, all
+    two-step (small alphabets) and random short suffixes) — Myhill–Nerode classes as far as the
+    suffix set tells them apart. Transitions are read by asking the model where ``rep·v`` goes for
+    up to ``reps`` representatives per class (majority; an unseen signature goes to the nearest
+    class in Hamming distance); the DFA is minimised.
+    """
+    k_atoms = len(atoms)
+    bits = valuation_bits(k_atoms)
+    n_sym = 2**k_atoms
+    rng = np.random.default_rng(seed)
+    suffixes = _suffix_set(n_sym, rng)
+    s_max = max(len(s) for s in suffixes)
+    max_len = int(getattr(model.config, "max_len", 1 << 30))
+    # unique training prefixes short enough for prefix + symbol + suffix to fit the model
+    seen: dict[bytes, np.ndarray] = {}
+    for r in symbols:
+        r = r[r >= 0]
+        for t in range(1, min(len(r), max_len - s_max - 1) + 1):
+            seen.setdefault(r[:t].astype(np.int16).tobytes(), r[:t])
+    prefixes = list(seen.values())
+    if len(prefixes) > max_prefixes:
+        prefixes = [prefixes[i] for i in rng.choice(len(prefixes), size=max_prefixes, replace=False)]
+
+    def signatures(us: list[np.ndarray]) -> np.ndarray:
+        seqs = [u for u in us] + [np.concatenate([u, s]) for u in us for s in suffixes]
+        acc = _batch_accept(model, bits, seqs, threshold)
+        head, rest = acc[:len(us)], acc[len(us):].reshape(len(us), len(suffixes))
+        return np.concatenate([head[:, None], rest], axis=1)
+
+    sig = signatures(prefixes)
+    classes, cls = np.unique(sig, axis=0, return_inverse=True)
+    cls = cls.ravel()
+    n_cls = len(classes)
+
+    def nearest(rows: np.ndarray) -> np.ndarray:
+        return (rows[:, None, :] != classes[None, :, :]).sum(-1).argmin(1)
+
+    # initial state: the empty prefix (signature of the single symbols decides where each goes)
+    init_targets = nearest(signatures([np.array([v]) for v in range(n_sym)]))
+    delta = np.zeros((n_cls + 1, n_sym), dtype=np.int64)
+    delta[n_cls] = init_targets
+    rep_list: list[tuple[int, np.ndarray]] = []
+    for c in range(n_cls):
+        members = np.flatnonzero(cls == c)
+        pick = members[np.argsort([len(prefixes[i]) for i in members], kind="stable")[:reps]]
+        rep_list += [(c, prefixes[i]) for i in pick]
+    ext = [np.append(u, v) for _, u in rep_list for v in range(n_sym)]
+    tgt = nearest(signatures(ext)).reshape(len(rep_list), n_sym)
+    votes = np.zeros((n_cls, n_sym, n_cls), dtype=np.int64)
+    for (c, _), row in zip(rep_list, tgt):
+        votes[c, np.arange(n_sym), row] += 1
+    delta[:n_cls] = votes.argmax(-1)
+    accepting = np.append(classes[:, 0], False)
+    dfa = DFA(list(atoms), delta, n_cls, accepting, name)
+    mask = symbols >= 0
+    obs = bits[np.maximum(symbols, 0)] * mask[..., None]
+    p = predict_proba(model, obs, mask)
+    agree = float((dfa.prefix_labels(symbols, "accept")[mask] == (p[mask] > threshold)).mean())
+    return ExtractionResult(dfa.minimize(), n_cls, agree, {n_cls: agree})
+
+
+def extract_best(model: TaskModel, atoms: list[str], symbols: np.ndarray, seed: int = 0,
+                 name: str = "extracted") -> tuple[ExtractionResult, dict[str, float]]:
+    """Run both extractions (latent k-means, behaviour signature) and keep the one that agrees
+    better with the model's own predictions on ``symbols`` (no ground truth involved).
+
+    Returns:
+        (the chosen result, ``{"latent": agreement, "signature": agreement}`` with the model).
+    """
+    lat = extract_dfa(model, atoms, symbols, seed=seed, name=name)
+    sig = extract_dfa_signature(model, atoms, symbols, seed=seed, name=name)
+    scores = {"latent": lat.model_agreement, "signature": sig.model_agreement}
+    return (sig if sig.model_agreement > lat.model_agreement else lat), scores

@@ -1,0 +1,311 @@
+"""Automata benchmark: DFA format and validation, LTLf translation, data, training, baselines,
+extraction, benchmark driver and CLI. Tiny settings throughout (the whole file runs in well under a minute)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from pipeline.automata.dfa import DFA, load_dfa, load_task, random_dfa, shipped_tasks, valuation_bits
+from pipeline.errors import LatmosConfigError, LatmosDataError
+
+TINY_TRAIN = {"epochs": 30, "max_seconds": 15.0, "batch_size": 32, "lr": 1e-2}
+
+
+def parity_dfa() -> DFA:
+    """Accept iff p0 was true an odd number of times (2 states, 1 atom)."""
+    return DFA(["p0"], np.array([[0, 1], [1, 0]]), 0, np.array([False, True]), "parity")
+
+
+def write(tmp_path, obj, name="t.json"):
+    p = tmp_path / name
+    p.write_text(json.dumps(obj))
+    return p
+
+
+GOOD = {"name": "t", "atoms": ["a"], "initial": 0, "accepting": [1],
+        "transitions": {"0": {"0": 0, "1": 1}, "1": {"0": 1, "1": 1}}}
+
+
+# -- DFA file format --------------------------------------------------------------------------
+
+def test_dfa_file_roundtrip(tmp_path):
+    d = load_dfa(write(tmp_path, GOOD))
+    assert d.n_states == 2 and d.atoms == ["a"]
+    d.save_json(tmp_path / "again.json")
+    d2 = load_dfa(tmp_path / "again.json")
+    assert d2.equivalent(d)
+    assert d.prefix_labels(np.array([[0, 1, 0, -1]])).tolist() == [[False, True, True, False]]
+
+
+@pytest.mark.parametrize("mutate, needle", [
+    (lambda o: o["transitions"]["1"].pop("1"), "state '1' has no transition for key '1'"),
+    (lambda o: o["transitions"]["0"].update({"1": 7}), "state '0', key '1' references unknown state 7"),
+    (lambda o: o["transitions"]["0"].update({"01": 1}), "state '0', key '01': valuation keys must be 1 bits"),
+    (lambda o: o.update({"accepting": [2]}), "'accepting' references unknown state 2"),
+    (lambda o: o.update({"initial": 5}), "'initial' references unknown state 5"),
+    (lambda o: o.pop("atoms"), "missing key 'atoms'"),
+])
+def test_dfa_file_errors_name_state_and_key(tmp_path, mutate, needle):
+    obj = json.loads(json.dumps(GOOD))
+    mutate(obj)
+    with pytest.raises(LatmosDataError) as e:
+        load_dfa(write(tmp_path, obj))
+    msg = str(e.value)
+    assert needle in msg and "\n" not in msg and "t.json" in msg
+
+
+def test_dfa_unreachable_accepting_set(tmp_path):
+    obj = {"atoms": ["a"], "initial": 0, "accepting": [1],
+           "transitions": {"0": {"0": 0, "1": 0}, "1": {"0": 1, "1": 1}}}
+    with pytest.raises(LatmosDataError, match="no accepting state is reachable from initial state '0'"):
+        load_dfa(write(tmp_path, obj))
+
+
+def test_malformed_json_is_one_line(tmp_path):
+    p = tmp_path / "bad.json"
+    p.write_text("{not json")
+    with pytest.raises(LatmosDataError, match="malformed JSON"):
+        load_dfa(p)
+
+
+# -- shipped tasks, LTLf ------------------------------------------------------------------------
+
+def test_shipped_tasks_semantics():
+    assert shipped_tasks() == ["ltl0", "ltl1", "ltl2"]
+    d = load_task("ltl0")  # (p0 U p1) & GF p2 & GF p3, LTLf: p0 until p1, last step has p2 & p3
+    assert d.atoms == ["p0", "p1", "p2", "p3"] and d.n_states == 4
+    v = {s: i for i, s in enumerate(d.valuation_strings())}
+    seq = np.array([[v["1000"], v["0100"], v["0011"], v["0000"]]])
+    assert d.prefix_labels(seq).tolist() == [[False, False, True, False]]
+    dead = np.array([[v["0011"], v["1111"]]])  # p0 U p1 violated at step 0: dead from there on
+    assert d.prefix_labels(dead, "live").tolist() == [[False, False]]
+    for name in shipped_tasks():
+        t = load_task(name)
+        assert t.minimize().n_states == t.n_states  # shipped minimal
+
+
+@pytest.mark.skipif(shutil.which("mona") is None, reason="needs the mona binary (apt-get install mona)")
+def test_ltlf_translation_matches_shipped_json():
+    from pipeline.automata.ltlf import PAPER_FORMULAS, formula_to_dfa
+
+    for name, f in PAPER_FORMULAS.items():
+        assert formula_to_dfa(f).equivalent(load_task(name)), name
+    # G p0 xor X p1 over finite traces: p0 p0 (no second step with p1 needed) -> G p0 true, X p1 false
+    d = formula_to_dfa("G p0 xor X p1")
+    v = {s: i for i, s in enumerate(d.valuation_strings())}
+    assert d.prefix_labels(np.array([[v["10"], v["10"]]])).tolist() == [[True, True]]
+    assert d.prefix_labels(np.array([[v["10"], v["11"]]])).tolist() == [[True, False]]  # both hold
+
+
+def test_formula_without_mona_says_so(monkeypatch):
+    from pipeline.automata import ltlf
+
+    monkeypatch.setattr(ltlf.shutil, "which", lambda name: None)
+    with pytest.raises(LatmosConfigError, match="'mona' binary is not on PATH"):
+        ltlf.formula_to_dfa("F p0")
+
+
+def test_formula_parse_error():
+    from pipeline.automata.ltlf import to_ltlf2dfa_syntax
+
+    assert to_ltlf2dfa_syntax("a xor b") == "!((a) <-> (b))"
+    assert to_ltlf2dfa_syntax("a W b") == "(((a) U (b)) | G(a))"
+    assert to_ltlf2dfa_syntax("G a xor X b") == "!((G(a)) <-> (X(b)))"  # unary binds tighter, as in Spot
+    with pytest.raises(LatmosConfigError, match="formula"):
+        to_ltlf2dfa_syntax("a & (b")
+
+
+def test_random_dfa_seeded_minimal():
+    a, b = random_dfa(10, 2, seed=3), random_dfa(10, 2, seed=3)
+    assert (a.delta == b.delta).all() and (a.accepting == b.accepting).all()
+    assert a.minimize().n_states == 10 and a.reachable().all()
+    assert a.live_states().sum() == 9  # the sink is the only dead state
+    assert not (random_dfa(10, 2, seed=4).delta == a.delta).all()
+
+
+# -- data -----------------------------------------------------------------------------------------
+
+def test_negative_synthesis_vectorised_and_seeded():
+    from pipeline.automata.data import synthesize_negatives
+
+    seqs = np.array([[1, 2, 3, -1], [0, 1, -1, -1]])
+    neg, lab = synthesize_negatives(seqs, 4, np.random.default_rng(0))
+    assert neg.shape == (5, 4) and lab.shape == (5, 4)  # one negative per step
+    assert lab.tolist()[:3] == [[0, 0, 0, 0], [1, 0, 0, 0], [1, 1, 0, 0]]
+    assert (neg[1, :1] == seqs[0, :1]).all() and (neg[2, :2] == seqs[0, :2]).all()
+    assert ((neg >= 0) == np.array([[1, 1, 1, 0]] * 3 + [[1, 1, 0, 0]] * 2, bool)).all()
+    neg2, _ = synthesize_negatives(seqs, 4, np.random.default_rng(0))
+    assert (neg == neg2).all()
+
+
+def test_dataset_variants_and_no_overlap():
+    from pipeline.automata.data import make_dataset, sequence_keys
+
+    d = load_task("ltl2")
+    paper = make_dataset(d, "novel", "paper", n_train=300, n_test=200, max_len=8, seed=1)
+    allowed_states = d.run(paper.train.symbols)[:, :-1]
+    assert "heldout_transitions" in paper.info and paper.info["heldout_transitions"] > 0
+    train_keys = set(sequence_keys(paper.train.symbols))
+    assert not any(k in train_keys for k in sequence_keys(paper.test.symbols))
+    # every test sequence takes a transition no training sequence takes
+    used = set(zip(allowed_states[paper.train.mask].tolist(), paper.train.symbols[paper.train.mask].tolist()))
+    test_states = d.run(paper.test.symbols)[:, :-1]
+    for s_row, v_row, m in zip(test_states, paper.test.symbols, paper.test.mask):
+        assert any((s, v) not in used for s, v in zip(s_row[m], v_row[m]))
+    noisy = make_dataset(d, "noisy-0.2", "paper", n_train=200, n_test=50, seed=0)
+    assert not np.isin(noisy.train.obs[noisy.train.mask], [0.0, 1.0]).all()
+    assert np.isin(noisy.test.obs, [0.0, 1.0]).all()
+    pos = make_dataset(d, "base", "positive", n_train=100, n_test=100, max_len=8, seed=0)
+    n_pos = pos.info["n_train_positive"]
+    # positives are accepted traces with every prefix labelled 1
+    ends = d.run(pos.train.symbols[:n_pos])[np.arange(n_pos), pos.train.lengths[:n_pos]]
+    assert d.accepting[ends].all() and (pos.train.labels[:n_pos][pos.train.mask[:n_pos]] == 1).all()
+    assert np.array_equal(pos.test.labels > 0, d.prefix_labels(pos.test.symbols, "live"))
+    with pytest.raises(LatmosConfigError, match="variant"):
+        make_dataset(d, "noisy-x")
+
+
+# -- model, baselines, extraction ---------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def trained_parity():
+    from pipeline.automata.data import make_dataset
+    from pipeline.automata.train import TrainConfig, build_model, model_config, train_model
+
+    d = parity_dfa()
+    data = make_dataset(d, "base", "paper", n_train=200, n_test=200, max_len=8, seed=0)
+    model = build_model(model_config(1, 2, "gru", 8, 8), seed=0)
+    fit = train_model(model, data.train.obs, data.train.mask, data.train.labels, TrainConfig(**TINY_TRAIN))
+    return d, data, model, fit
+
+
+def test_latmos_learns_parity_beats_chance(trained_parity):
+    from pipeline.automata.train import predict_proba, sequence_metrics
+
+    d, data, model, fit = trained_parity
+    m = sequence_metrics(predict_proba(model, data.test.obs, data.test.mask) > 0.5, data.test.labels, data.test.mask)
+    # chance on a sequence of up to 8 steps is far below 0.1; a constant predictor gets ~0
+    assert m["step_accuracy"] > 0.95 and m["accuracy"] > 0.9, (m, fit)
+
+
+def test_extraction_exports_aalpy_dot(trained_parity, tmp_path):
+    from aalpy.utils import load_automaton_from_file
+
+    from pipeline.automata.extract import agreement, extract_dfa, label_dfa
+
+    d, data, model, _ = trained_parity
+    ex = extract_dfa(model, d.atoms, data.train.symbols, ks=(2, 3, 4, 6))
+    ag = agreement(ex.dfa, data.test.labels, data.test.symbols)
+    assert ag["step_agreement"] > 0.95
+    ex.dfa.save_dot(tmp_path / "x.dot")
+    ex.dfa.save_json(tmp_path / "x.json")
+    aut = load_automaton_from_file(str(tmp_path / "x.dot"), "dfa")
+    assert len(aut.states) == ex.dfa.n_states
+    assert sorted(aut.get_input_alphabet()) == ["v0", "v1"]
+    # the aalpy automaton computes the same labels as ours
+    seq = data.test.symbols[0][data.test.symbols[0] >= 0]
+    aut.reset_to_initial()
+    outs = [aut.step(f"v{int(s)}") for s in seq]
+    assert outs == ex.dfa.prefix_labels(seq[None])[0].tolist()
+    assert load_dfa(tmp_path / "x.json").equivalent(ex.dfa)
+    assert label_dfa(d).n_states == 2  # the fresh rejecting initial merges with parity state 0
+
+
+def test_signature_extraction_recovers_parity(trained_parity):
+    from pipeline.automata.extract import agreement, extract_best, extract_dfa_signature, label_dfa
+
+    d, data, model, _ = trained_parity
+    ex = extract_dfa_signature(model, d.atoms, data.train.symbols, max_prefixes=200)
+    assert ex.dfa.equivalent(label_dfa(d)) and ex.model_agreement > 0.99
+    best, scores = extract_best(model, d.atoms, data.train.symbols)
+    assert set(scores) == {"latent", "signature"} and best.model_agreement == max(scores.values())
+    assert agreement(best.dfa, data.test.labels, data.test.symbols)["agreement"] > 0.9
+
+
+def test_baselines_run_and_rpni_is_exact():
+    from pipeline.automata.benchmark import run_baselines
+
+    rows = run_baselines(parity_dfa(), "base", 0, "paper", rank_factors=(1,),
+                         data={"n_train": 200, "n_test": 100, "max_len": 6})
+    by = {r["model"]: r for r in rows}
+    assert set(by) == {"alergia", "spectral", "rpni"}
+    assert by["rpni"]["accuracy"] == 1.0
+    for r in rows:
+        assert 0.0 <= r["accuracy"] <= 1.0 and r["n_test"] == 100
+    noisy = run_baselines(parity_dfa(), "noisy-0.1", 0, "paper", rank_factors=(1,),
+                          data={"n_train": 200, "n_test": 50, "max_len": 6})
+    exact = [r for r in noisy if r["symbolize"] == "exact"]
+    assert exact and all("no test symbol was seen" in r.get("note", "") for r in exact)
+    assert any(r["symbolize"] == "threshold" for r in noisy)
+
+
+def test_splearn_numpy2_alias_only_inside_adapter():
+    from pipeline.automata.baselines import _splearn
+
+    Spectral, _ = _splearn()
+    assert Spectral is not None and hasattr(np, "float_")
+
+
+# -- cells, benchmark, CLI ------------------------------------------------------------------------
+
+def test_run_cell_same_seed_same_result():
+    from pipeline.automata.benchmark import run_cell
+
+    kw = dict(task="ltl1", variant="base", backbone="attention", hidden_factor=1, seed=3,
+              data={"n_train": 60, "n_test": 40, "max_len": 5}, train={"epochs": 2})
+    a, b = run_cell(**kw), run_cell(**kw)
+    for k in ("accuracy", "step_accuracy", "final_loss", "n_train", "n_test"):
+        assert a[k] == b[k], k
+    assert a["protocol"] == "paper" and a["hidden_dim"] == 7
+
+
+def test_benchmark_writes_tables(tmp_path):
+    from pipeline.automata.benchmark import run_benchmark
+
+    spec = {"tasks": ["ltl1"], "backbones": ["gru"], "hidden_factors": [1], "rank_factors": [1],
+            "table2_variants": ["noisy-0.1"], "table2_hidden_factor": 1, "table2_rank_factor": 1,
+            "positive_tasks": ["ltl1"], "positive_backbones": ["gru"], "positive_hidden_factor": 1,
+            "extract": True, "data": {"n_train": 40, "n_test": 30, "max_len": 5}, "train": {"epochs": 1}}
+    res = run_benchmark(spec, 1, tmp_path, progress=False)
+    for f in ("results.json", "table1.md", "table2.md", "table_positive.md", "table_extraction.md",
+              "accuracy_vs_hidden.png"):
+        assert (tmp_path / f).is_file(), f
+    assert "LATMOS (gru)" in res["tables"]["table1"]
+    assert json.loads((tmp_path / "results.json").read_text())["cells"]
+    n_cells = len(list((tmp_path / "cells").iterdir()))
+    run_benchmark(spec, 1, tmp_path, progress=False)  # cached: nothing recomputed
+    assert len(list((tmp_path / "cells").iterdir())) == n_cells
+    from pipeline.automata.benchmark import reextract
+
+    before = [c["extraction"] for c in res["cells"] if "extraction" in c]
+    assert reextract(tmp_path) == len(before) >= 1  # same models, same data -> same extraction
+    again = run_benchmark(spec, 1, tmp_path, progress=False, cached_only=True)
+    assert [c["extraction"]["agreement"] for c in again["cells"] if "extraction" in c] == \
+        [e["agreement"] for e in before]
+    assert again["missing_cells"] == 0
+
+
+def test_cli_cell_json_and_errors(tmp_path, capsys):
+    from pipeline.cli import main
+
+    rc = main(["automata", "--task", "ltl1", "--variant", "noisy-0.1", "--backbone", "gru", "--hidden-factor", "1",
+               "--seed", "0", "--n-train", "40", "--n-test", "20", "--max-len", "5", "--epochs", "1", "--json"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for k in ("accuracy", "step_accuracy", "protocol", "n_train", "n_test", "train_seconds"):
+        assert k in out
+    bad = write(tmp_path, {**GOOD, "transitions": {"0": {"0": 0}, "1": {"0": 1, "1": 1}}})
+    rc = main(["automata", "--task-file", str(bad), "--json"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "state '0' has no transition for key '1'" in err and err.count("\n") == 1
+    rc = main(["automata", "--task-file", str(write(tmp_path, GOOD, "good.json")), "--model", "baselines",
+               "--n-train", "40", "--n-test", "20", "--max-len", "4", "--json"])
+    assert rc == 0 and {r["model"] for r in json.loads(capsys.readouterr().out)} == {"alergia", "spectral", "rpni"}
+
+
+def test_valuation_bits_order():
+    assert valuation_bits(2).tolist() == [[0, 0], [0, 1], [1, 0], [1, 1]]
