@@ -57,7 +57,8 @@ class TaskModelConfig:
         encoder_concat: concatenate the encoder output to the flattened observation (eq. 3) instead
             of replacing it.
         input_norm: LayerNorm the (encoded) observation before the input projection; evens out the
-            scale differences between feature sources.
+            scale differences between feature sources. Turn it off for tiny observations (a
+            LayerNorm over a 2-atom valuation maps ``00`` and ``11`` to the same vector).
         meta: free-form metadata carried with the model (feature source, label space, obs type...).
     """
 
