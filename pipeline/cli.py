@@ -42,7 +42,7 @@ def _quiet_known_warnings() -> None:
     warnings.filterwarnings("ignore", message=r".*callbacks used to create the checkpoint need to be provided.*")
     warnings.filterwarnings("ignore", message=r".*does not have many workers.*")
     logging.getLogger("lightning.pytorch.utilities.rank_zero").addFilter(
-        lambda r: "litlogger" not in r.getMessage())
+        lambda r: "litlogger" not in r.getMessage() and "litmodels" not in r.getMessage())
 
 
 def main(argv: list[str] | None = None) -> int:
