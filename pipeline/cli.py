@@ -20,7 +20,7 @@ _GROUPS = ["pipeline.cli_main", "pipeline.automata.cli", "pipeline.planning.cli"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="latmos", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="latmos", description="LATMOS: latent automaton task models (main job, video extraction, automata benchmark, DoorKey planning).")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for mod in _GROUPS:
         try:
