@@ -29,7 +29,7 @@ from pipeline.augment import read_sequences, synthesize, take_sequences, write_s
 from pipeline.egoexo import SkipLog, benchmark_dir, load_benchmark_segments, load_benchmark_takes, load_label_mapping
 from pipeline.errors import LatmosConfigError, LatmosDataError
 from pipeline.evaluate import acceptance_metrics, acceptance_scores
-from pipeline.io import atomic_write_json, atomic_write_text, read_json
+from pipeline.io import atomic_path, atomic_write_json, atomic_write_text, read_json
 from pipeline.keystep import (
     KeystepConfig,
     LabelSpace,
@@ -239,9 +239,7 @@ def keystep_stage(features: str | Path, model_dir: str | Path, out_dir: str | Pa
     the official ``label_mapping.csv``; benchmark val/test predictions are written keyed by
     ``ego_segment_name``.
     """
-    import torch
-
-    from pipeline.keystep import KeystepHead  # noqa: F401  (documented head type)
+    from safetensors.torch import save_file
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -271,7 +269,8 @@ def keystep_stage(features: str | Path, model_dir: str | Path, out_dir: str | Pa
             heads[kind] = (fitted, proba)
             out[f"top1_{kind}"], out[f"top5_{kind}"] = m["top1"], m["top5"]
             out[f"epochs_{kind}"] = m["epochs"]
-            torch.save({k: v for k, v in fitted.head.state_dict().items()}, out_dir / f"{tag}_{kind}_head.pt")
+            with atomic_path(out_dir / f"{tag}_{kind}_head.safetensors") as tmp:  # no pickles
+                save_file({k: v.contiguous() for k, v in fitted.head.state_dict().items()}, str(tmp))
         out["num_train_segments"], out["num_val_segments"] = int(len(train_rows)), int(len(val_rows))
         out["num_classes"] = space.num_classes
         return out, heads
