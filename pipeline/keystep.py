@@ -73,9 +73,12 @@ class LabelSpace:
 
     def encode(self, step_ids: pd.Series | np.ndarray) -> np.ndarray:
         """Class index per step id; -1 for ids outside the space (or missing)."""
-        lut = dict(zip(self.frame["step_unique_id"].astype(int), self.frame["label_id"].astype(int)))
-        s = pd.Series(step_ids)
-        return s.map(lambda v: lut.get(int(v), -1) if pd.notna(v) else -1).to_numpy(dtype=np.int64)
+        ids = pd.array(pd.Series(step_ids), dtype="Int64").to_numpy(dtype=np.int64, na_value=np.iinfo(np.int64).min)
+        keys = self.frame["step_unique_id"].to_numpy(dtype=np.int64)
+        order = np.argsort(keys)
+        at = np.clip(np.searchsorted(keys[order], ids), 0, len(keys) - 1)
+        hit = keys[order][at] == ids
+        return np.where(hit, self.frame["label_id"].to_numpy(dtype=np.int64)[order][at], -1)
 
     def write_csv(self, path: str | Path) -> Path:
         with atomic_path(path) as tmp:

@@ -142,7 +142,8 @@ def plot_latent_pca(model: TaskModel, table: SegmentTable, path: Path, max_steps
     emb_z = PCA(2, random_state=0).fit_transform(table.embeddings[pos.rows][keep])
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
-    names = dict(zip(meta["step_unique_id"].dropna().astype(int), meta["step_name"]))
+    named = meta.dropna(subset=["step_unique_id"])
+    names = dict(zip(named["step_unique_id"].astype(int), named["step_name"]))
     for s in top:
         m = steps[keep] == s
         axes[0].scatter(emb_z[m, 0], emb_z[m, 1], s=6, alpha=0.6, label=str(names.get(int(s), s))[:22])
@@ -161,7 +162,6 @@ def write_report(run_dir: Path, metrics: dict[str, Any], table: SegmentTable, mo
     """Write ``run_dir/report.md`` and ``run_dir/plots/*.png``."""
     plots = run_dir / "plots"
     plots.mkdir(parents=True, exist_ok=True)
-    names = dict(zip(table.meta["step_unique_id"].dropna().astype(int), table.meta["step_name"]))
     keystep_dir = run_dir / "keystep"
     space = keystep_dir / "label_mapping.csv"
     label_names = {}
@@ -172,7 +172,6 @@ def write_report(run_dir: Path, metrics: dict[str, Any], table: SegmentTable, mo
     accept = plot_accept_curves(*scores["val"], plots / "p_accept_val.png")
     conf, conf_rows = plot_confusion(keystep_dir, label_names, plots / "keystep_confusion.png")
     pca = plot_latent_pca(model, table, plots / "latent_pca.png")
-    del names
     acc = metrics["acceptance"]
     lines = [f"# LATMOS run report: `{run_dir.name}`", "",
              f"Features: `{metrics['data']['provenance'].get('source')}` "

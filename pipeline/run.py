@@ -69,6 +69,8 @@ class AugmentConfig:
 
 @dataclass
 class ModelSection:
+    """The ``model`` section: a subset of :class:`pipeline.model.TaskModelConfig`'s fields."""
+
     hidden_dim: int = 256
     backbone: str = "attention"
     num_layers: int = 4
@@ -192,10 +194,8 @@ def augment_stage(features: str | Path, out_dir: str | Path, k_train: int = 2, k
 
 
 def _model_config(section: ModelSection, dim: int, provenance: dict[str, Any]) -> TaskModelConfig:
-    return TaskModelConfig(obs_shape=[dim], hidden_dim=section.hidden_dim, backbone=section.backbone,
-                           num_layers=section.num_layers, num_heads=section.num_heads, ff_dim=section.ff_dim,
-                           dropout=section.dropout, max_len=section.max_len, positions=section.positions,
-                           encoder=section.encoder,
+    # ModelSection's fields are TaskModelConfig fields (minus obs_shape/meta, which come from the data)
+    return TaskModelConfig(obs_shape=[dim], **asdict(section),
                            meta={"feature_source": provenance.get("source"), "modality": provenance.get("modality"),
                                  "feature_model": provenance.get("model")})
 
@@ -366,7 +366,7 @@ def evaluate_stage(features: str | Path, model_dir: str | Path, augment_dir: str
     if keystep is None and (run_dir / "keystep" / "keystep_summary.json").is_file():
         keystep = read_json(run_dir / "keystep" / "keystep_summary.json")
     if keystep:
-        metrics.update({k: v for k, v in keystep.items()})
+        metrics.update(keystep)
     summary_path = Path(train_dir or run_dir / "train") / "train_summary.json"
     if summary_path.is_file():
         ts = read_json(summary_path)
