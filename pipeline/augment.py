@@ -35,7 +35,7 @@ import pyarrow.parquet as pq
 from pipeline.errors import LatmosConfigError, LatmosDataError
 from pipeline.io import atomic_path
 
-__all__ = ["SequenceSet", "take_sequences", "synthesize", "write_sequences", "read_sequences", "step_labels"]
+__all__ = ["SequenceSet", "take_sequences", "synthesize", "plan_negatives", "NegativePlan", "write_sequences", "read_sequences", "step_labels"]
 
 _P = np.uint64(1_000_003)  # rolling-hash multiplier for step-id prefixes
 
@@ -144,6 +144,82 @@ def _extend_hash(h: np.ndarray, step: np.ndarray) -> np.ndarray:
         return h * _P + step.astype(np.uint64) + np.uint64(1)
 
 
+@dataclass
+class NegativePlan:
+    """Where the negatives of a set of positive step sequences deviate, and what replaces them.
+
+    Attributes:
+        take: ``[M]`` source positive of each negative.
+        deviation: ``[M]`` first replaced position (the kept real prefix is ``[0, deviation)``).
+        offsets: ``[M + 1]`` CSR offsets; a negative is as long as its source.
+        choice: flat ``[offsets[-1]]`` replacement per position, an index into ``pool_steps``
+            (positions before the deviation carry a draw too, to be ignored).
+        keep: ``[M]`` bool, or None when every negative is kept: False where no replacement was
+            found that leaves every real prefix (every choice continues one).
+    """
+
+    take: np.ndarray
+    deviation: np.ndarray
+    offsets: np.ndarray
+    choice: np.ndarray
+    keep: np.ndarray | None
+
+
+def plan_negatives(steps: np.ndarray, offsets: np.ndarray, pool_steps: np.ndarray, k: int, draw,
+                   max_redraws: int = 20) -> NegativePlan:
+    """The LATMOS negative rule on step-id sequences (shared by the main job and the automata benchmark).
+
+    For every positive ``t`` (``steps[offsets[t]:offsets[t+1]]``), every deviation step ``i`` and
+    ``k`` samples, a negative keeps ``s_0..s_{i-1}`` and replaces every later step by a draw. The
+    first replacement is redrawn (up to ``max_redraws`` rounds, vectorised with prefix hashes)
+    while ``s_0..s_{i-1}, x`` is the prefix of any positive — otherwise the "negative" is a valid
+    execution (the reference's bug #18).
+
+    Args:
+        steps: flat step ids of the positives; ``offsets`` their CSR offsets.
+        pool_steps: step id of each replacement choice.
+        k: negatives per (positive, deviation step).
+        draw: ``draw(take_idx) -> choice indices`` (one per entry of ``take_idx``, the source
+            positive of the position being drawn); the only randomness.
+        max_redraws: rejection rounds.
+    """
+    lengths = np.diff(offsets)
+    n_take = len(lengths)
+    neg_take = np.repeat(np.arange(n_take), lengths * k)
+    neg_dev = np.repeat(_ragged_arange(lengths), k) if k else np.zeros(0, np.int64)
+    neg_len = lengths[neg_take]
+    n_neg = len(neg_take)
+    # Flat layout of all negatives: position j of negative n sits at neg_offsets[n] + j. A
+    # replacement is drawn for every position (cheaper than masking out the kept ones).
+    neg_offsets = np.concatenate([[0], np.cumsum(neg_len)]).astype(np.int64)
+    neg_of_pos = np.repeat(np.arange(n_neg), neg_len)
+    choice = draw(neg_take[neg_of_pos])
+
+    # Reject first replacements that continue a real prefix.
+    hashes = _prefix_hashes(steps, offsets)
+    valid = np.unique(hashes)  # sorted
+
+    def is_valid(h: np.ndarray) -> np.ndarray:
+        at = np.minimum(np.searchsorted(valid, h), len(valid) - 1)
+        return valid[at] == h
+
+    base = offsets[:-1] + np.arange(n_take)  # index of the empty-prefix hash of each positive
+    first_idx = neg_offsets[:-1] + neg_dev  # flat position of each negative's first replaced step
+    prefix_h = hashes[base[neg_take] + neg_dev]  # hash of s_0..s_{i-1} per negative
+    bad = is_valid(_extend_hash(prefix_h, pool_steps[choice[first_idx]]))
+    rounds = 0
+    while bad.any() and rounds < max_redraws:
+        redo = first_idx[bad]
+        choice[redo] = draw(neg_take[bad])
+        bad[bad] = is_valid(_extend_hash(prefix_h[bad], pool_steps[choice[redo]]))
+        rounds += 1
+    keep = None
+    if bad.any():  # every allowed step continues some real prefix here (tiny scenario): drop those
+        keep = np.ones(n_neg, bool)
+        keep[bad.nonzero()[0]] = False
+    return NegativePlan(neg_take, neg_dev, neg_offsets, choice, keep)
+
+
 def synthesize(meta: pd.DataFrame, split: str, k: int = 1, mode: str = "uniform", seed: int = 0,
                max_redraws: int = 20, include_positives: bool = True, swap_prob: float = 0.0) -> SequenceSet:
     """Positives of ``split`` plus ``k`` negatives per take and deviation step.
@@ -200,11 +276,8 @@ def synthesize(meta: pd.DataFrame, split: str, k: int = 1, mode: str = "uniform"
         scen_first = np.searchsorted(pair[:, 0], np.arange(len(scen_names)))
         scen_count = np.bincount(pair[:, 0], minlength=len(scen_names))
 
-    # Negatives: one per (take, deviation i, sample r), each of length L_take.
-    neg_take = np.repeat(np.arange(n_take), lengths * k)
-    neg_dev = np.repeat(_ragged_arange(lengths), k) if k else np.zeros(0, np.int64)
-    neg_len = lengths[neg_take]
-    n_neg = len(neg_take)
+    if not 0.0 <= swap_prob <= 1.0:
+        raise LatmosConfigError(f"swap_prob must be in [0, 1], got {swap_prob}")
 
     def draw_steps(take_idx: np.ndarray) -> np.ndarray:
         """Indices into pool_steps, uniform over the split's (or the take's scenario's) steps."""
@@ -216,45 +289,15 @@ def synthesize(meta: pd.DataFrame, split: str, k: int = 1, mode: str = "uniform"
     def draw_rows(step_idx: np.ndarray) -> np.ndarray:
         return pool_rows[step_first[step_idx] + (rng.random(len(step_idx)) * step_count[step_idx]).astype(np.int64)]
 
-    if not 0.0 <= swap_prob <= 1.0:
-        raise LatmosConfigError(f"swap_prob must be in [0, 1], got {swap_prob}")
-
-    # Flat layout of all negatives: position j of negative n sits at neg_offsets[n] + j. A
-    # replacement is drawn for every position (cheaper than masking out the kept ones) and the kept
-    # prefix is gathered from the real take; np.where picks per position.
-    neg_offsets = np.concatenate([[0], np.cumsum(neg_len)]).astype(np.int64)
+    plan = plan_negatives(steps, pos.offsets, pool_steps, k, draw_steps, max_redraws)
+    neg_len = np.diff(plan.offsets)
     pos_in_seq = _ragged_arange(neg_len)
-    real_rows = pos.rows[np.repeat(pos.offsets[neg_take], neg_len) + pos_in_seq]
-    neg_of_pos = np.repeat(np.arange(n_neg), neg_len)
-    rep_step = draw_steps(neg_take[neg_of_pos] if mode == "scenario" else neg_of_pos)
-
-    # Reject first replacements that continue a real prefix of the split.
-    hashes = _prefix_hashes(steps, pos.offsets)
-    valid = np.unique(hashes)  # sorted
-
-    def is_valid(h: np.ndarray) -> np.ndarray:
-        at = np.minimum(np.searchsorted(valid, h), len(valid) - 1)
-        return valid[at] == h
-
-    base = pos.offsets[:-1] + np.arange(n_take)  # index of the empty-prefix hash of each take
-    first_idx = neg_offsets[:-1] + neg_dev  # flat position of each negative's first replaced step
-    prefix_h = hashes[base[neg_take] + neg_dev]  # hash of s_0..s_{i-1} per negative
-    bad = is_valid(_extend_hash(prefix_h, pool_steps[rep_step[first_idx]]))
-    rounds = 0
-    while bad.any() and rounds < max_redraws:
-        redo = first_idx[bad]
-        rep_step[redo] = draw_steps(neg_take[bad])
-        bad[bad] = is_valid(_extend_hash(prefix_h[bad], pool_steps[rep_step[redo]]))
-        rounds += 1
-    keep_neg = None
-    if bad.any():
-        # every allowed step continues some real prefix here (tiny scenario): drop those negatives
-        keep_neg = np.ones(n_neg, bool)
-        keep_neg[bad.nonzero()[0]] = False
-    neg_rows = np.where(pos_in_seq < np.repeat(neg_dev, neg_len), real_rows, draw_rows(rep_step))
-    neg = SequenceSet(neg_rows, neg_offsets, neg_dev.astype(np.int32), neg_take.astype(np.int64), pos.take_uids, split)
-    if keep_neg is not None:
-        neg = neg.select(np.flatnonzero(keep_neg))
+    real_rows = pos.rows[np.repeat(pos.offsets[plan.take], neg_len) + pos_in_seq]
+    neg_rows = np.where(pos_in_seq < np.repeat(plan.deviation, neg_len), real_rows, draw_rows(plan.choice))
+    neg = SequenceSet(neg_rows, plan.offsets, plan.deviation.astype(np.int32), plan.take.astype(np.int64),
+                      pos.take_uids, split)
+    if plan.keep is not None:
+        neg = neg.select(np.flatnonzero(plan.keep))
     if include_positives:
         rows = np.concatenate([pos.rows, neg.rows])
         offsets = np.concatenate([pos.offsets, neg.offsets[1:] + pos.offsets[-1]])
