@@ -127,6 +127,28 @@ def test_random_dfa_seeded_minimal():
     assert not (random_dfa(10, 2, seed=4).delta == a.delta).all()
 
 
+def test_prefix_closed_dfa_and_decision():
+    from pipeline.automata.train import prefix_closed
+
+    d = load_task("ltl0")
+    closed = d.prefix_closed()
+    rng = np.random.default_rng(0)
+    seqs = rng.integers(0, d.n_symbols, size=(300, 6))
+    acc = d.prefix_labels(seqs, "accept") > 0
+    want = np.logical_and.accumulate(acc, axis=1)  # accepted with every non-empty prefix
+    assert np.array_equal(closed.prefix_labels(seqs, "accept") > 0, want)
+    assert closed.prefix_closed().equivalent(closed)
+    # the liveness DFA is already prefix-closed
+    live = load_task("ltl2")
+    from pipeline.automata.extract import label_dfa
+
+    assert label_dfa(live, "live").prefix_closed().equivalent(label_dfa(live, "live"))
+    # the decision rule: running minimum over real steps, 0 on padding
+    p = np.array([[0.9, 0.1, 0.8, 0.0], [0.7, 0.6, 0.0, 0.0]])
+    m = np.array([[1, 1, 1, 0], [1, 1, 0, 0]], bool)
+    assert np.allclose(prefix_closed(p, m), [[0.9, 0.1, 0.1, 0.0], [0.7, 0.6, 0.0, 0.0]])
+
+
 # -- data -----------------------------------------------------------------------------------------
 
 def test_negative_synthesis_vectorised_and_seeded():
@@ -140,6 +162,22 @@ def test_negative_synthesis_vectorised_and_seeded():
     assert ((neg >= 0) == np.array([[1, 1, 1, 0]] * 3 + [[1, 1, 0, 0]] * 2, bool)).all()
     neg2, _ = synthesize_negatives(seqs, 4, np.random.default_rng(0))
     assert (neg == neg2).all()
+    # the main job's rule: the first replaced symbol never continues a real prefix
+    prefixes = {tuple(r[r >= 0][:j]) for r in seqs for j in range(1, 5)}
+    for _ in range(20):
+        neg, lab = synthesize_negatives(seqs, 4, np.random.default_rng(_), k=3)
+        for row, la in zip(neg, lab):
+            dev = int(la.sum())
+            assert tuple(row[:dev + 1]) not in prefixes
+    # tail="first": a negative ends at its deviation
+    neg, lab = synthesize_negatives(seqs, 4, np.random.default_rng(0), tail="first")
+    assert ((neg >= 0).sum(1) == lab.sum(1) + 1).all()
+    # an alphabet whose every symbol continues a real prefix: that negative is dropped
+    full = np.array([[0, 0], [1, 1]])
+    neg, lab = synthesize_negatives(full, 2, np.random.default_rng(0))
+    assert len(neg) == 2 and (lab[:, 0] == 1).all()  # only the cuts after the first step remain
+    with pytest.raises(LatmosConfigError, match="tail"):
+        synthesize_negatives(seqs, 4, np.random.default_rng(0), tail="half")
 
 
 def test_dataset_variants_and_no_overlap():

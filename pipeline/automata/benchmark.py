@@ -23,7 +23,8 @@ from pipeline.automata.baselines import run_alergia, run_rpni, run_spectral, sym
 from pipeline.automata.data import BenchmarkData, make_dataset
 from pipeline.automata.dfa import DFA, load_dfa, load_task
 from pipeline.automata.extract import agreement, extract_best, label_dfa
-from pipeline.automata.train import TrainConfig, build_model, model_config, predict_proba, sequence_metrics, train_model
+from pipeline.automata.train import (TrainConfig, build_model, model_config, predict_proba, prefix_closed,
+                                    sequence_metrics, train_model)
 from pipeline.errors import LatmosConfigError
 from pipeline.io import atomic_write_json, atomic_write_text
 
@@ -31,9 +32,13 @@ __all__ = ["run_cell", "run_baselines", "run_benchmark", "reextract", "PRESETS",
 
 #: data and training defaults of a cell (the paper preset uses these)
 DEFAULTS: dict[str, Any] = {"n_train": 1000, "n_test": 1000, "max_len": 12}
-#: positive protocol: loss weight of synthesized-negative steps (tuned on random-8-2 DFAs, seeds 100+,
-#: never on the benchmark tasks)
-POSITIVE_NEG_WEIGHT = 0.3
+#: positive protocol: training settings (tuned on random-8-2 DFAs, seeds 100+, never on the benchmark
+#: tasks): a fixed 20-epoch cosine schedule (longer training memorises the training prefix tree and
+#: rejects live prefixes it has not seen) and weight decay 0.1
+POSITIVE_TRAIN: dict[str, Any] = {"epochs": 20, "weight_decay": 0.1}
+#: positive protocol: a prefix is live iff the running minimum of P(accept) over its prefixes exceeds
+#: this (tuned on random-8-2 DFAs, seeds 100+, never on the benchmark tasks)
+POSITIVE_THRESHOLD = 0.2
 #: dropout of the LATMOS cells on noisy variants
 NOISY_DROPOUT = 0.1
 
@@ -101,7 +106,7 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
         seed: seeds data, initialisation and training.
         protocol: ``paper`` or ``positive``.
         task_file: a task JSON instead of ``task``.
-        data: overrides of ``n_train``, ``n_test``, ``max_len``, ``novel_frac``, ``neg_cuts``.
+        data: overrides of ``n_train``, ``n_test``, ``max_len``, ``novel_frac``, ``neg_per_step``, ``neg_tail``.
         train: overrides of :class:`TrainConfig` fields.
         extract: also extract a DFA from the trained model and compare it with the ground truth.
         out_dir: where to write the model and the extracted DFA (DOT + JSON); nothing written if None.
@@ -115,7 +120,7 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
     bd = _cell_data(dfa, variant, protocol, seed, data or {})
     tcfg = TrainConfig(seed=seed)
     if protocol == "positive":
-        tcfg = replace(tcfg, neg_weight=POSITIVE_NEG_WEIGHT)
+        tcfg = replace(tcfg, **POSITIVE_TRAIN)
     tcfg = replace(tcfg, **(train or {}))
     # noisy training observations: dropout 0.1 (noise-free variants fit to zero loss without it)
     dropout = NOISY_DROPOUT if variant.startswith("noisy") else 0.0
@@ -123,21 +128,30 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
     model = build_model(mcfg, seed)
     fit = train_model(model, bd.train.obs, bd.train.mask, bd.train.labels, tcfg, progress=progress)
     p = predict_proba(model, bd.test.obs, bd.test.mask)
-    metrics = sequence_metrics(p > 0.5, bd.test.labels, bd.test.mask)
+    if protocol == "positive":
+        metrics = sequence_metrics(prefix_closed(p, bd.test.mask) > POSITIVE_THRESHOLD, bd.test.labels, bd.test.mask)
+    else:
+        metrics = sequence_metrics(p > 0.5, bd.test.labels, bd.test.mask)
     result: dict[str, Any] = {
         "task": dfa.name, "variant": variant, "protocol": protocol, "model": f"latmos-{backbone}",
         "backbone": backbone, "hidden_factor": hidden_factor, "hidden_dim": mcfg.hidden_dim, "dropout": dropout,
         "n_params": model.num_parameters(), "seed": seed, **metrics,
         "n_train": len(bd.train), "n_test": len(bd.test), "n_states": dfa.n_states,
         "train_seconds": fit["train_seconds"], "epochs": fit["epochs"], "stopped": fit["stopped"],
-        "final_loss": fit["final_loss"], **{k: v for k, v in bd.info.items()},
+        "final_loss": fit["final_loss"],
+        **({"decision": f"running min of P(accept) > {POSITIVE_THRESHOLD}"} if protocol == "positive" else {}),
+        **{k: v for k, v in bd.info.items()},
         "train_config": tcfg.to_dict(), "data": {**DEFAULTS, **(data or {})},
     }
     if out_dir is not None:
         model.save_pretrained(Path(out_dir) / "model")
     if extract:
         symbols = bd.train.symbols
-        ex, scores = extract_best(model, dfa.atoms, symbols, seed=seed, name=f"{dfa.name}-extracted")
+        positive = protocol == "positive"
+        ex, scores = extract_best(model, dfa.atoms, symbols, seed=seed, name=f"{dfa.name}-extracted",
+                                  threshold=POSITIVE_THRESHOLD if positive else 0.5)
+        if positive:  # the same prefix-closed decision as the model's
+            ex.dfa = ex.dfa.prefix_closed()
         truth = label_dfa(dfa, "accept" if protocol == "paper" else "live")
         ag = agreement(ex.dfa, bd.test.labels, bd.test.symbols)
         result["extraction"] = {"n_states": ex.dfa.n_states, "n_states_true": truth.n_states,

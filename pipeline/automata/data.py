@@ -133,41 +133,54 @@ def sequence_keys(symbols: np.ndarray) -> list[bytes]:
     return [row.tobytes() for row in arr]
 
 
-def synthesize_negatives(seqs: np.ndarray, pool_size: int, rng: np.random.Generator,
-                         cuts_per_seq: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Negative synthesis for positive-only training (paper §IV-A), vectorised and seeded.
+def synthesize_negatives(seqs: np.ndarray, pool_size: int, rng: np.random.Generator, k: int = 1,
+                         tail: str = "full", max_redraws: int = 20) -> tuple[np.ndarray, np.ndarray]:
+    """The main job's negative rule (:func:`pipeline.augment.plan_negatives`) on symbol sequences.
 
-    For every sequence ``j`` and every cut ``k`` in ``0..L_j-1`` (or ``cuts_per_seq`` cuts drawn
-    uniformly), copy the real prefix ``seqs[j, :k]`` and replace steps ``k..L_j-1`` by indices drawn
-    uniformly from ``range(pool_size)`` (the alphabet here; a pool of observations in the main job).
+    For every sequence ``j``, every cut ``i`` in ``0..L_j-1`` and ``k`` samples: copy the real
+    prefix ``seqs[j, :i]`` and replace step ``i`` by a symbol drawn uniformly from
+    ``range(pool_size)``, redrawn while ``prefix + symbol`` is the prefix of any sequence of
+    ``seqs`` (that would be a real execution, not a negative); negatives for which every symbol
+    continues a real prefix are dropped. ``tail="full"``: steps after ``i`` are replaced by uniform
+    symbols too, up to ``L_j`` (the paper's negatives); ``tail="first"``: the negative ends at
+    step ``i``, the one step the rule vouches for (later replaced steps are as often live as not).
 
     Args:
-        seqs: ``[N, T]`` int indices, ``-1`` padded on the right.
-        pool_size: number of symbols / pool entries to draw replacements from.
+        seqs: ``[N, T]`` int symbols, ``-1`` padded on the right.
+        pool_size: alphabet size.
         rng: numpy Generator (the only randomness).
-        cuts_per_seq: ``None`` = every cut (``sum L_j`` negatives, the paper's choice), else that many
-            random cuts per sequence.
+        k: negatives per (sequence, cut).
+        tail: ``full`` or ``first``.
+        max_redraws: rejection rounds of the first replaced symbol.
 
     Returns:
         ``(negatives [M, T] int, labels [M, T] float32)``: labels are 1 on the kept prefix, 0 on the
         replaced steps and on padding.
     """
+    from pipeline.augment import plan_negatives
+
+    if tail not in ("full", "first"):
+        raise LatmosConfigError(f"negative tail {tail!r}: choose full or first")
     seqs = np.asarray(seqs)
     n, t = seqs.shape
-    lengths = (seqs >= 0).sum(1)
-    if cuts_per_seq is None:
-        src = np.repeat(np.arange(n), lengths)
-        starts = np.cumsum(lengths) - lengths
-        cut = np.arange(len(src)) - np.repeat(starts, lengths)
-    else:
-        src = np.repeat(np.arange(n), cuts_per_seq)
-        cut = np.floor(rng.random(len(src)) * lengths[src]).astype(np.int64)
+    valid_in = seqs >= 0
+    lengths = valid_in.sum(1)
+    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+    flat = seqs[valid_in]  # row-major: each sequence's steps in order (right padding)
+    plan = plan_negatives(flat, offsets, np.arange(pool_size), k,
+                          lambda take_idx: rng.integers(0, pool_size, size=len(take_idx)), max_redraws)
+    m = len(plan.take)
+    neg_len = np.diff(plan.offsets)
+    dense_choice = -np.ones((m, t), dtype=np.int64)
     steps = np.arange(t)[None, :]
-    valid = steps < lengths[src][:, None]
-    keep = steps < cut[:, None]
-    rand = rng.integers(0, pool_size, size=(len(src), t))
-    neg = np.where(keep, seqs[src], np.where(valid, rand, -1))
+    dense_choice[steps < neg_len[:, None]] = plan.choice
+    keep = steps < plan.deviation[:, None]
+    end = plan.deviation + 1 if tail == "first" else neg_len
+    valid = steps < end[:, None]
+    neg = np.where(keep, seqs[plan.take], np.where(valid, dense_choice, -1))
     labels = (keep & valid).astype(np.float32)
+    if plan.keep is not None:
+        neg, labels = neg[plan.keep], labels[plan.keep]
     return neg, labels
 
 
@@ -234,7 +247,7 @@ def _uses_heldout(dfa: DFA, symbols: np.ndarray, allowed: np.ndarray) -> np.ndar
 
 def make_dataset(dfa: DFA, variant: str = "base", protocol: str = "paper", n_train: int = 1000,
                  n_test: int = 1000, max_len: int = 12, seed: int = 0, novel_frac: float = 0.25,
-                 random_test_frac: float = 0.5, neg_cuts: int | None = None) -> BenchmarkData:
+                 random_test_frac: float = 0.5, neg_per_step: int = 1, neg_tail: str = "first") -> BenchmarkData:
     """Build the train/test splits of one benchmark cell.
 
     Args:
@@ -248,7 +261,9 @@ def make_dataset(dfa: DFA, variant: str = "base", protocol: str = "paper", n_tra
         seed: seeds everything (walks, noise, held-out transitions, negatives).
         novel_frac: share of transitions held out for ``novel``.
         random_test_frac: positive protocol: share of uniformly random test sequences.
-        neg_cuts: positive protocol: negatives per accepted trace (``None`` = one per step, the paper's).
+        neg_per_step: positive protocol: negatives per (accepted trace, deviation step); 1 = the paper's.
+        neg_tail: positive protocol: ``first`` (a negative ends at its first replaced step) or
+            ``full`` (replaced to the end of the trace); see :func:`synthesize_negatives`.
     """
     kind, var = parse_variant(variant)
     if protocol not in PROTOCOLS:
@@ -279,7 +294,7 @@ def make_dataset(dfa: DFA, variant: str = "base", protocol: str = "paper", n_tra
         pos = np.concatenate(pos_parts)[:n_train]
         if len(pos) < n_train:
             raise LatmosConfigError(f"{dfa.name}: could not sample {n_train} accepted walks of length <= {max_len}")
-        neg, neg_lab = synthesize_negatives(pos, dfa.n_symbols, rng, neg_cuts)
+        neg, neg_lab = synthesize_negatives(pos, dfa.n_symbols, rng, neg_per_step, neg_tail)
         train_sym = np.concatenate([pos, neg])
         train_lab = np.concatenate([(pos >= 0).astype(np.float32), neg_lab])
         info["n_train_positive"] = int(len(pos))

@@ -181,6 +181,20 @@ class DFA:
         new_delta = perm[cdelta[order]]
         return DFA(list(self.atoms), new_delta, 0, cacc[order], self.name, self.formula)
 
+    def prefix_closed(self) -> DFA:
+        """The minimal DFA that accepts a non-empty word iff this one accepts it and every non-empty
+        prefix of it (a liveness language: once rejected, rejected for good).
+
+        Rejecting states lead to a fresh rejecting sink; a fresh initial state with the old initial
+        state's label and transitions keeps the empty word's label as it is.
+        """
+        n = self.n_states
+        sink, init = n, n + 1
+        delta = np.concatenate([self.delta, np.full((1, self.n_symbols), sink), self.delta[self.initial][None]])
+        delta[:n][~self.accepting] = sink
+        acc = np.concatenate([self.accepting, [False], [self.accepting[self.initial]]])
+        return DFA(list(self.atoms), delta, init, acc, self.name, self.formula).minimize()
+
     def equivalent(self, other: DFA) -> bool:
         """Same language (same atoms assumed)."""
         a, b = self.minimize(), other.minimize()

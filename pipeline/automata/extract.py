@@ -268,14 +268,15 @@ def extract_dfa_signature(model: TaskModel, atoms: list[str], symbols: np.ndarra
 
 
 def extract_best(model: TaskModel, atoms: list[str], symbols: np.ndarray, seed: int = 0,
-                 name: str = "extracted") -> tuple[ExtractionResult, dict[str, float]]:
+                 name: str = "extracted", threshold: float = 0.5) -> tuple[ExtractionResult, dict[str, float]]:
     """Run both extractions (latent k-means, behaviour signature) and keep the one that agrees
-    better with the model's own predictions on ``symbols`` (no ground truth involved).
+    better with the model's own predictions on ``symbols`` (no ground truth involved); a prefix is
+    accepted by the model when P(accept) > ``threshold``.
 
     Returns:
         (the chosen result, ``{"latent": agreement, "signature": agreement}`` with the model).
     """
-    lat = extract_dfa(model, atoms, symbols, seed=seed, name=name)
-    sig = extract_dfa_signature(model, atoms, symbols, seed=seed, name=name)
+    lat = extract_dfa(model, atoms, symbols, seed=seed, name=name, threshold=threshold)
+    sig = extract_dfa_signature(model, atoms, symbols, seed=seed, name=name, threshold=threshold)
     scores = {"latent": lat.model_agreement, "signature": sig.model_agreement}
     return (sig if sig.model_agreement > lat.model_agreement else lat), scores
