@@ -20,7 +20,7 @@ import torch.nn.functional as F
 from pipeline.errors import LatmosConfigError
 from pipeline.model import TaskModel, TaskModelConfig
 
-__all__ = ["TrainConfig", "model_config", "build_model", "train_model", "predict_proba", "sequence_metrics"]
+__all__ = ["TrainConfig", "model_config", "build_model", "train_model", "predict_proba", "prefix_closed", "sequence_metrics"]
 
 BACKBONES = ("attention", "gru", "ssm")
 #: layers per backbone, chosen so the three have similar parameter counts at equal hidden size
@@ -37,8 +37,9 @@ class TrainConfig:
         batch_size: sequences per step.
         lr: peak AdamW learning rate (cosine decay to 5 % of it).
         weight_decay: AdamW weight decay.
-        neg_weight: loss weight of label-0 steps (positive protocol: < 1 shifts the decision towards
-            "live", since synthesized negatives are often live prefixes in truth).
+        neg_weight: loss weight of label-0 steps (< 1 shifts the decision towards acceptance).
+        input_noise: variance of Gaussian noise added afresh to the observations of every training
+            batch (a smoothness prior over the valuation space; 0 = off).
         patience: stop when the epoch loss has not improved by 1 % for this many epochs.
         max_seconds: wall-clock cap on training.
         grad_clip: gradient-norm clip.
@@ -51,6 +52,7 @@ class TrainConfig:
     lr: float = 3e-3
     weight_decay: float = 0.0
     neg_weight: float = 1.0
+    input_noise: float = 0.0
     patience: int = 10
     max_seconds: float = 55.0
     grad_clip: float = 1.0
@@ -109,6 +111,7 @@ def train_model(model: TaskModel, obs: np.ndarray, mask: np.ndarray, labels: np.
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)
     o = torch.as_tensor(obs, dtype=torch.float32)
     m = torch.as_tensor(mask, dtype=torch.bool)
     y = torch.as_tensor(labels, dtype=torch.float32)
@@ -135,7 +138,10 @@ def train_model(model: TaskModel, obs: np.ndarray, mask: np.ndarray, labels: np.
                 idx = perm[b * cfg.batch_size:(b + 1) * cfg.batch_size]
                 t_max = int(lengths[idx].max())
                 it = torch.as_tensor(idx)
-                loss = _loss(model, o[it, :t_max], m[it, :t_max], y[it, :t_max], cfg.neg_weight)
+                ob, mb = o[it, :t_max], m[it, :t_max]
+                if cfg.input_noise > 0:
+                    ob = ob + torch.randn(ob.shape, generator=gen) * math.sqrt(cfg.input_noise) * mb[..., None]
+                loss = _loss(model, ob, mb, y[it, :t_max], cfg.neg_weight)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
@@ -181,6 +187,13 @@ def predict_proba(model: TaskModel, obs: np.ndarray, mask: np.ndarray, batch_siz
     if return_latent:
         return p, (np.concatenate(zs) if zs else np.zeros((*mask.shape, model.config.hidden_dim), np.float32))
     return p
+
+
+def prefix_closed(p: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Running minimum of ``p`` along each sequence (padding ignored): the decision rule for
+    liveness, which is prefix-closed — once no completion is possible, none ever is again, so a
+    prefix is live only if every one of its prefixes was judged live."""
+    return np.minimum.accumulate(np.where(np.asarray(mask, bool), p, 1.0), axis=1) * mask
 
 
 def sequence_metrics(pred: np.ndarray, labels: np.ndarray, mask: np.ndarray) -> dict[str, float]:
