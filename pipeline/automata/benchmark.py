@@ -39,6 +39,11 @@ POSITIVE_TRAIN: dict[str, Any] = {"epochs": 20, "weight_decay": 0.1}
 #: positive protocol: a prefix is live iff the running minimum of P(accept) over its prefixes exceeds
 #: this (tuned on random-8-2 DFAs, seeds 100+, never on the benchmark tasks)
 POSITIVE_THRESHOLD = 0.2
+#: novel variant: variance of the Gaussian noise added afresh to every training batch's observations,
+#: a smoothness prior over the valuation space that helps generalise an edge's guard to valuations
+#: never seen on it (tuned on three other LTLf formulas, never on the benchmark tasks: sequence
+#: accuracy 0.57/0.50/0.41 without, 0.67/0.66/0.53 with)
+NOVEL_INPUT_NOISE = 0.05
 #: dropout of the LATMOS cells on noisy variants
 NOISY_DROPOUT = 0.1
 
@@ -121,6 +126,8 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
     tcfg = TrainConfig(seed=seed)
     if protocol == "positive":
         tcfg = replace(tcfg, **POSITIVE_TRAIN)
+    if variant == "novel":
+        tcfg = replace(tcfg, input_noise=NOVEL_INPUT_NOISE)
     tcfg = replace(tcfg, **(train or {}))
     # noisy training observations: dropout 0.1 (noise-free variants fit to zero loss without it)
     dropout = NOISY_DROPOUT if variant.startswith("noisy") else 0.0
