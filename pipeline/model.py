@@ -53,7 +53,12 @@ class TaskModelConfig:
         positions: attention position encoding, ``sinusoidal`` or ``none`` (NoPE).
         encoder: task-specific encoder spec or ``None``: ``{"type": "mlp", "out_dim": 64,
             "hidden": 128}`` for vectors, ``{"type": "cnn", "out_dim": 64, "channels": [16, 32, 64],
-            "pool": "mean" | "flatten"}`` for images ``[C, H, W]`` (uint8 0..255 or float 0..1).
+            "pool": "mean" | "flatten"}`` for images ``[C, H, W]`` (uint8 0..255 or float 0..1): 3x3
+            stride-2 convs; with ``"patch": P`` the first conv is a PxP stride-P tile (patch) embedding
+            and the further ``channels`` are 1x1 convs (P must divide H and W; for grid worlds, P = the
+            tile size, with ``pool="flatten"`` to keep each tile's position); ``"batch_norm": true``
+            adds a BatchNorm of the pooled features before the output layer (running statistics in
+            eval mode, so ``step()`` equals ``forward()`` there).
         encoder_concat: concatenate the encoder output to the flattened observation (eq. 3) instead
             of replacing it.
         input_norm: LayerNorm the (encoded) observation before the input projection; evens out the
@@ -118,28 +123,54 @@ class _CNNEncoder(nn.Module):
 
     ``pool="mean"`` averages the last feature map (translation invariant: it cannot say *where*
     things are); ``pool="flatten"`` keeps the spatial layout (for grid worlds, where positions are
-    the task state).
+    the task state). Without ``patch``: 3x3 stride-2 convs with GroupNorm. With ``patch=P``: a tile
+    (patch) embedding, one PxP stride-P conv (each PxP tile of a grid-world frame becomes one
+    feature vector, computed from that tile alone), then the further ``channels`` as 1x1 convs.
     """
 
     def __init__(self, in_shape: list[int], out_dim: int, channels: list[int] | None = None,
-                 pool: str = "mean") -> None:
+                 pool: str = "mean", patch: int | None = None, batch_norm: bool = False) -> None:
         super().__init__()
         if pool not in ("mean", "flatten"):
             raise LatmosModelError(f"cnn encoder pool must be 'mean' or 'flatten', got {pool!r}")
         layers: list[nn.Module] = []
         c, h, w = in_shape
-        for width in channels or [16, 32, 64]:
-            layers += [nn.Conv2d(c, width, 3, stride=2, padding=1), nn.GroupNorm(1, width), nn.LeakyReLU()]
-            c, h, w = width, (h + 1) // 2, (w + 1) // 2
+        if patch is None:
+            for width in channels or [16, 32, 64]:
+                layers += [nn.Conv2d(c, width, 3, stride=2, padding=1), nn.GroupNorm(1, width), nn.LeakyReLU()]
+                c, h, w = width, (h + 1) // 2, (w + 1) // 2
+        else:
+            # patch (tile) embedding: one PxP stride-P conv maps each tile to a feature vector on its own
+            # (like a ViT patch embedding), then 1x1 convs; no normalisation across the frame, so a
+            # tile's code does not depend on the rest of the frame
+            if isinstance(patch, bool) or not isinstance(patch, int) or patch < 1:
+                raise LatmosModelError(f"cnn encoder patch must be a positive int, got {patch!r}")
+            if h % patch or w % patch:
+                raise LatmosModelError(f"cnn encoder patch {patch} does not divide the image size {h}x{w}")
+            for i, width in enumerate(channels or [32, 32]):
+                k = patch if i == 0 else 1
+                layers += [nn.Conv2d(c, width, k, stride=k), nn.LeakyReLU()]
+                c = width
+            h, w = h // patch, w // patch
+        if not isinstance(batch_norm, bool):
+            raise LatmosModelError(f"cnn encoder batch_norm must be true or false, got {batch_norm!r}")
         self.conv = nn.Sequential(*layers)
         self.pool = pool
-        self.fc = nn.Linear(c if pool == "mean" else c * h * w, out_dim)
+        feat = c if pool == "mean" else c * h * w
+        # optional BatchNorm of the pooled features: removes what all frames share (the background,
+        # which otherwise dominates the code and, through the input LayerNorm, shrinks the few
+        # tiles that change from step to step); running statistics in eval mode
+        self.norm = nn.BatchNorm1d(feat) if batch_norm else None
+        self.fc = nn.Linear(feat, out_dim)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.dtype == torch.uint8:
             x = x.float() / 255.0
         y = self.conv(x)
-        return self.fc(y.mean(dim=(2, 3)) if self.pool == "mean" else y.flatten(1))
+        y = y.mean(dim=(2, 3)) if self.pool == "mean" else y.flatten(1)
+        if self.norm is not None:
+            y = self.norm(y)
+        return self.fc(y)
 
 
 def build_encoder(spec: dict[str, Any] | None, obs_shape: list[int]) -> tuple[nn.Module | None, int]:
@@ -157,7 +188,8 @@ def build_encoder(spec: dict[str, Any] | None, obs_shape: list[int]) -> tuple[nn
     if kind == "cnn":
         if len(obs_shape) != 3:
             raise LatmosModelError(f"cnn encoder needs image observations [C, H, W], got {obs_shape}")
-        return _CNNEncoder(list(obs_shape), out_dim, spec.get("channels"), spec.get("pool", "mean")), out_dim
+        return _CNNEncoder(list(obs_shape), out_dim, spec.get("channels"), spec.get("pool", "mean"),
+                           spec.get("patch"), spec.get("batch_norm", False)), out_dim
     raise LatmosModelError(f"unknown encoder type {kind!r}; choose mlp or cnn")
 
 

@@ -106,3 +106,46 @@ def test_cnn_flatten_pool_sees_position():
     a[0, 0, 1, 1] = b[0, 0, 5, 5] = 1.0
     with torch.no_grad():
         assert not torch.allclose(m.encoder(a), m.encoder(b), atol=1e-4)
+
+
+@pytest.mark.parametrize("backbone,batch_norm", [("gru", False), ("gru", True), ("attention", True)])
+def test_patch_encoder_step_equals_forward(backbone, batch_norm):
+    """The tile (patch) embedding encoder: step() == forward(), one feature vector per tile."""
+    torch.manual_seed(5)
+    cfg = TaskModelConfig(obs_shape=[3, 12, 8], hidden_dim=16, backbone=backbone, num_layers=1, num_heads=2,
+                          encoder_concat=False,
+                          encoder={"type": "cnn", "out_dim": 8, "patch": 4, "channels": [6, 5], "pool": "flatten",
+                                   "batch_norm": batch_norm})
+    m = TaskModel(cfg)
+    assert m.encoder.fc.in_features == 5 * 3 * 2  # 5 channels on the 3x2 grid of 4x4 tiles
+    x = torch.randint(0, 256, (2, 5, 3, 12, 8), dtype=torch.uint8)
+    if batch_norm:  # a few training-mode passes move the running statistics away from (0, 1)
+        with torch.no_grad():
+            for _ in range(3):
+                m(x)
+        assert float(m.encoder.norm.running_mean.abs().max()) > 0.01
+    m.eval()
+    with torch.no_grad():
+        full = m(x)
+        state = m.init_state(2)
+        logits = []
+        for t in range(5):
+            o, state = m.step(x[:, t], state)
+            logits.append(o.accept_logits)
+        assert torch.allclose(torch.stack(logits, 1), full.accept_logits, atol=1e-5)
+        # a tile's code depends on that tile only: changing one pixel of tile (0, 0) changes only its features
+        a = x[0, 0].clone()[None]
+        b = a.clone()
+        b[0, :, 1, 2] = 255 - b[0, :, 1, 2]
+        ya, yb = m.encoder.conv(a.float() / 255), m.encoder.conv(b.float() / 255)
+        assert not torch.allclose(ya[..., 0, 0], yb[..., 0, 0])
+        assert torch.equal(ya[..., 1:, :], yb[..., 1:, :]) and torch.equal(ya[..., 0, 1:], yb[..., 0, 1:])
+
+
+@pytest.mark.parametrize("extra,match", [({"patch": 3}, "does not divide the image size 12x8"),
+                                         ({"patch": 0}, "positive int"), ({"patch": "4"}, "positive int"),
+                                         ({"patch": True}, "positive int"), ({"patch": 4, "batch_norm": "yes"}, "true or false")])
+def test_patch_encoder_bad_spec(extra, match):
+    with pytest.raises(LatmosModelError, match=match):
+        TaskModel(TaskModelConfig(obs_shape=[3, 12, 8], hidden_dim=8, num_layers=1, num_heads=2, encoder_concat=False,
+                                  encoder={"type": "cnn", "pool": "flatten", **extra}))

@@ -38,8 +38,11 @@ def add_subparser(subparsers) -> None:
     tr.add_argument("--batch-size", type=int, default=None)
     tr.add_argument("--lr", type=float, default=None)
     tr.add_argument("--image-size", type=int, default=None, help="LATMOS-v frame width in pixels (default 32)")
-    tr.add_argument("--image-encoder", choices=["cnn", "linear"], default=None,
-                    help="LATMOS-v task-specific encoder (default cnn)")
+    tr.add_argument("--image-encoder", choices=["patch", "cnn", "linear"], default=None,
+                    help="LATMOS-v task-specific encoder: patch (default) = tile embedding (a conv with kernel = "
+                         "stride = tile size, 1x1 conv, flatten, BatchNorm, linear); cnn = 3x3 stride-2 convs down "
+                         "to 1x1 with a mean pool (the earlier default; did not learn); linear = no conv, the "
+                         "input projection of the flattened frame")
     tr.add_argument("--max-neg-len", type=int, default=None, help="random steps after each deviation point")
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--threads", type=int, default=None, help="torch CPU threads (default 1)")

@@ -28,9 +28,11 @@ from pipeline.planning.env import check_env_id
 from pipeline.planning.observations import OBS_TYPES, default_tile_size
 from pipeline.progress import progress_bar
 
-__all__ = ["PlannerTrainConfig", "TrainResult", "train_planner", "build_model", "sequence_logits", "PLANNER_KIND"]
+__all__ = ["PlannerTrainConfig", "TrainResult", "train_planner", "build_model", "sequence_logits", "PLANNER_KIND",
+           "IMAGE_ENCODERS"]
 
 PLANNER_KIND = "latmos-planner"
+IMAGE_ENCODERS = ("patch", "cnn", "linear")
 
 
 @dataclass
@@ -45,10 +47,15 @@ class PlannerTrainConfig:
         max_neg_len: random steps after each deviation point (deviation included).
         image_size: target frame width in pixels (LATMOS-v); the tile size is ``image_size / width``.
         hidden_dim, backbone, num_layers, num_heads, dropout: the sequence model.
-        cnn_channels, cnn_out: the task-specific CNN encoder (LATMOS-v). Default channels: enough
-            stride-2 layers (16, 32, 64, 64, ...) to bring the frame down to 1×1, because the model's CNN
-            encoder ends in a global mean pool that would otherwise discard *where* the agent, key and
-            door are — the very information the task needs.
+        image_encoder: the task-specific encoder of LATMOS-v. ``patch`` (default): a tile embedding —
+            a conv with kernel = stride = the tile size maps every grid cell to a feature vector on
+            its own, 1x1 convs follow, and the map is flattened (it keeps *where* the agent, key and
+            door are); ``cnn``: the model's 3x3 stride-2 convs down to a 1×1 map with a mean pool
+            (the earlier default, which did not learn); ``linear``: no conv, the LayerNorm + input
+            projection of the flattened frame.
+        cnn_channels, cnn_out: channels and output width of the encoder. Default channels: ``patch``
+            32 (tile embedding), 32 (1x1); ``cnn`` enough stride-2 layers (16, 32, 64, 64, ...) to
+            bring the frame down to 1×1.
         epochs, batch_size, lr, weight_decay, seed: optimisation.
     """
 
@@ -63,7 +70,7 @@ class PlannerTrainConfig:
     num_layers: int = 2
     num_heads: int = 4
     dropout: float = 0.0
-    image_encoder: str = "cnn"
+    image_encoder: str = "patch"
     cnn_channels: list[int] | None = None
     cnn_out: int = 64
     epochs: int = 14
@@ -76,8 +83,8 @@ class PlannerTrainConfig:
         check_env_id(self.env_id)
         if self.obs_type not in OBS_TYPES:
             raise LatmosConfigError(f"unknown --obs {self.obs_type!r}; choose vector or image")
-        if self.image_encoder not in ("cnn", "linear"):
-            raise LatmosConfigError(f"unknown image encoder {self.image_encoder!r}; choose cnn or linear")
+        if self.image_encoder not in IMAGE_ENCODERS:
+            raise LatmosConfigError(f"unknown image encoder {self.image_encoder!r}; choose patch, cnn or linear")
         if not self.train_seeds:
             raise LatmosConfigError("no training seeds")
         for name in ("num_starts", "max_neg_len", "hidden_dim", "num_layers", "epochs", "batch_size", "image_size"):
@@ -113,6 +120,13 @@ def build_model(cfg: PlannerTrainConfig, obs_shape: list[int], tile_size: int | 
         # no conv encoder: the LayerNorm + input projection of the flattened frame is a jointly trained
         # one-layer full-frame encoder that keeps every pixel's position
         mc = TaskModelConfig(**common, encoder=None, input_norm=True)
+    elif cfg.obs_type == "image" and cfg.image_encoder == "patch":
+        if not tile_size:
+            raise LatmosConfigError("the patch image encoder needs the tile size")
+        mc = TaskModelConfig(**common, encoder={"type": "cnn", "out_dim": cfg.cnn_out, "patch": int(tile_size),
+                                                "channels": list(cfg.cnn_channels or [32, 32]), "pool": "flatten",
+                                                "batch_norm": True},
+                             encoder_concat=False, input_norm=True)
     elif cfg.obs_type == "image":
         mc = TaskModelConfig(**common, encoder={"type": "cnn", "out_dim": cfg.cnn_out,
                                                 "channels": list(cfg.cnn_channels or cnn_channels_for(obs_shape))},
