@@ -153,25 +153,29 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
     if out_dir is not None:
         model.save_pretrained(Path(out_dir) / "model")
     if extract:
-        symbols = bd.train.symbols
-        positive = protocol == "positive"
-        ex, scores = extract_best(model, dfa.atoms, symbols, seed=seed, name=f"{dfa.name}-extracted",
-                                  threshold=POSITIVE_THRESHOLD if positive else 0.5)
-        if positive:  # the same prefix-closed decision as the model's
-            ex.dfa = ex.dfa.prefix_closed()
-        truth = label_dfa(dfa, "accept" if protocol == "paper" else "live")
-        ag = agreement(ex.dfa, bd.test.labels, bd.test.symbols)
-        result["extraction"] = {"n_states": ex.dfa.n_states, "n_states_true": truth.n_states,
-                                "n_clusters": ex.n_clusters, "model_agreement_train": ex.model_agreement,
-                                "method": max(scores, key=lambda k: (scores[k], k == "latent")),
-                                "model_agreement_by_method": scores,
-                                "equivalent": bool(ex.dfa.equivalent(truth)), **ag}
-        if out_dir is not None:
-            ex.dfa.save_dot(Path(out_dir) / "extracted.dot")
-            ex.dfa.save_json(Path(out_dir) / "extracted.json")
-            result["extraction"]["dot"] = str(Path(out_dir) / "extracted.dot")
+        result["extraction"] = _extract(model, dfa, bd, seed, out_dir)
     result["cell_seconds"] = time.perf_counter() - t0
     return result
+
+
+def _extract(model, dfa: DFA, bd: BenchmarkData, seed: int, out_dir: str | Path | None) -> dict[str, Any]:
+    """Extract a DFA from ``model`` (on the training sequences), compare it with the ground truth on
+    the test set, and write it (DOT + JSON) to ``out_dir`` if given."""
+    positive = bd.protocol == "positive"
+    ex, scores = extract_best(model, dfa.atoms, bd.train.symbols, seed=seed, name=f"{dfa.name}-extracted",
+                              threshold=POSITIVE_THRESHOLD if positive else 0.5)
+    if positive:  # the same prefix-closed decision as the model's
+        ex.dfa = ex.dfa.prefix_closed()
+    truth = label_dfa(dfa, "live" if positive else "accept")
+    res = {"n_states": ex.dfa.n_states, "n_states_true": truth.n_states, "n_clusters": ex.n_clusters,
+           "model_agreement_train": ex.model_agreement,
+           "method": max(scores, key=lambda k: (scores[k], k == "latent")), "model_agreement_by_method": scores,
+           "equivalent": bool(ex.dfa.equivalent(truth)), **agreement(ex.dfa, bd.test.labels, bd.test.symbols)}
+    if out_dir is not None:
+        ex.dfa.save_dot(Path(out_dir) / "extracted.dot")
+        ex.dfa.save_json(Path(out_dir) / "extracted.json")
+        res["dot"] = str(Path(out_dir) / "extracted.dot")
+    return res
 
 
 def run_baselines(task: str | DFA | None = None, variant: str = "base", seed: int = 0, protocol: str = "paper",
@@ -515,17 +519,7 @@ def reextract(out: str | Path, pattern: str = "*") -> int:
         dfa = resolve_task(cell["task"])
         bd = _cell_data(dfa, cell["variant"], cell["protocol"], cell["seed"], cell.get("data", DEFAULTS))
         model = TaskModel.from_pretrained(model_dir)
-        ex, scores = extract_best(model, dfa.atoms, bd.train.symbols, seed=cell["seed"], name=f"{dfa.name}-extracted")
-        truth = label_dfa(dfa, "accept" if cell["protocol"] == "paper" else "live")
-        cell["extraction"] = {"n_states": ex.dfa.n_states, "n_states_true": truth.n_states,
-                              "n_clusters": ex.n_clusters, "model_agreement_train": ex.model_agreement,
-                              "method": max(scores, key=lambda k: (scores[k], k == "latent")),
-                              "model_agreement_by_method": scores,
-                              "equivalent": bool(ex.dfa.equivalent(truth)),
-                              **agreement(ex.dfa, bd.test.labels, bd.test.symbols),
-                              "dot": str(model_dir.parent / "extracted.dot")}
-        ex.dfa.save_dot(model_dir.parent / "extracted.dot")
-        ex.dfa.save_json(model_dir.parent / "extracted.json")
+        cell["extraction"] = _extract(model, dfa, bd, cell["seed"], model_dir.parent)
         atomic_write_json(path, cell)
         n += 1
     return n
