@@ -100,9 +100,19 @@ def test_training_is_seeded_and_saves_planning_meta(tmp_path):
     m = load_planner_model(tmp_path / "a", "vector")
     meta = m.config.meta
     assert meta["obs_type"] == "vector" and meta["env_id"] == ENV8 and meta["train_seeds"] == [0, 1, 2]
-    assert meta["training"]["train_seconds"] > 0
+    assert meta["training"]["train_seconds"] > 0 and meta["training"]["train_cpu_seconds"] > 0
     with pytest.raises(LatmosModelError, match="not --obs 'image'"):
         load_planner_model(tmp_path / "a", "image")
+
+
+def test_image_model_learns_two_layouts():
+    """The default LATMOS-v encoder (tile embedding + BatchNorm) fits 2 layouts far below the base-rate
+    loss (~0.54, where the earlier stride-2/mean-pool encoder stayed)."""
+    base = dict(obs_type="image", train_seeds=[0, 1], num_starts=15, epochs=12, batch_size=32, hidden_dim=32)
+    res = train_planner(PlannerTrainConfig(**base))
+    assert res.history[-1]["loss"] < 0.3 and res.history[-1]["step_accuracy"] > 0.9
+    enc = res.model.config.encoder
+    assert enc["patch"] == res.model.config.meta["tile_size"] == 4 and enc["pool"] == "flatten" and enc["batch_norm"]
 
 
 def test_evaluate_replays_and_warns_on_seed_overlap(tmp_path):

@@ -49,8 +49,9 @@ class PlannerTrainConfig:
         hidden_dim, backbone, num_layers, num_heads, dropout: the sequence model.
         image_encoder: the task-specific encoder of LATMOS-v. ``patch`` (default): a tile embedding —
             a conv with kernel = stride = the tile size maps every grid cell to a feature vector on
-            its own, 1x1 convs follow, and the map is flattened (it keeps *where* the agent, key and
-            door are); ``cnn``: the model's 3x3 stride-2 convs down to a 1×1 map with a mean pool
+            its own, 1x1 convs follow, the map is flattened (it keeps *where* the agent, key and
+            door are) and BatchNorm-ed (removes the background all frames share, without which the
+            model stayed at the base-rate loss); ``cnn``: the model's 3x3 stride-2 convs down to a 1×1 map with a mean pool
             (the earlier default, which did not learn); ``linear``: no conv, the LayerNorm + input
             projection of the flattened frame.
         cnn_channels, cnn_out: channels and output width of the encoder. Default channels: ``patch``
@@ -224,7 +225,7 @@ def train_planner(cfg: PlannerTrainConfig, out_dir: str | Path | None = None, pr
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda i: 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(i, total) / max(1, total))))
     history: list[dict[str, float]] = []
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), time.process_time()
     model.train()
     with progress_bar(total, desc=f"train {cfg.obs_type}", unit="batch", enable=progress) as bar:
         for epoch in range(cfg.epochs):
@@ -250,7 +251,10 @@ def train_planner(cfg: PlannerTrainConfig, out_dir: str | Path | None = None, pr
                     f"{rec['seconds']:.0f} s")
     model.eval()
     train_seconds = time.perf_counter() - t1
-    model.config.meta["training"] = {"train_seconds": round(train_seconds, 2), "data_seconds": round(data_seconds, 2),
+    # CPU seconds of this process next to the wall time: on a shared machine the wall time depends on the load
+    model.config.meta["training"] = {"train_seconds": round(train_seconds, 2),
+                                     "train_cpu_seconds": round(time.process_time() - c1, 2),
+                                     "data_seconds": round(data_seconds, 2),
                                      "torch_threads": torch.get_num_threads(), "final": history[-1] if history else None,
                                      "num_sequences": len(data), "num_steps": data.num_steps}
     out = None
