@@ -23,8 +23,15 @@ from pipeline.automata.baselines import run_alergia, run_rpni, run_spectral, sym
 from pipeline.automata.data import BenchmarkData, make_dataset
 from pipeline.automata.dfa import DFA, load_dfa, load_task
 from pipeline.automata.extract import agreement, extract_best, label_dfa
-from pipeline.automata.train import (TrainConfig, build_model, model_config, predict_proba, prefix_closed,
-                                    sequence_metrics, train_model)
+from pipeline.automata.train import (
+    TrainConfig,
+    build_model,
+    model_config,
+    predict_proba,
+    prefix_closed,
+    sequence_metrics,
+    train_model,
+)
 from pipeline.errors import LatmosConfigError
 from pipeline.io import atomic_write_json, atomic_write_text
 
