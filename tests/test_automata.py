@@ -279,6 +279,10 @@ def test_baselines_run_and_rpni_is_exact():
     exact = [r for r in noisy if r["symbolize"] == "exact"]
     assert exact and all("no test symbol was seen" in r.get("note", "") for r in exact)
     assert any(r["symbolize"] == "threshold" for r in noisy)
+    # positive protocol: RPNI (the upper reference) learns liveness from the full random tails
+    pos = run_baselines("ltl1", "base", 0, "positive", methods=("rpni",),
+                        data={"n_train": 200, "n_test": 100, "max_len": 6})
+    assert pos[0]["train_negatives"] == "full random tails" and pos[0]["accuracy"] == 1.0
 
 
 def test_splearn_numpy2_alias_only_inside_adapter():

@@ -215,7 +215,16 @@ def run_baselines(task: str | DFA | None = None, variant: str = "base", seed: in
                 runs.append(("spectral", {"rank_factor": rf, "rank": rank},
                              run_spectral(tr, bd.train.labels, te, vocab, rank)))
         if "rpni" in methods:
-            runs.append(("rpni", {"labels": f"true {label_kind}"}, run_rpni(tr, true_train, te, vocab)))
+            if protocol == "positive":
+                # the upper reference gets the richer sequence set: the paper's full random tails
+                # (same positives and deviations), every prefix with its true liveness label
+                full = _cell_data(dfa, variant, protocol, seed, {**(data or {}), "neg_tail": "full"}).train
+                tr_r, te_r, vocab_r = symbolize(full.obs, full.mask, bd.test.obs, bd.test.mask, mode)
+                true_r = dfa.prefix_labels(full.symbols, label_kind).astype(np.float32)
+                runs.append(("rpni", {"labels": f"true {label_kind}", "train_negatives": "full random tails",
+                                      "n_train": len(full)}, run_rpni(tr_r, true_r, te_r, vocab_r)))
+            else:
+                runs.append(("rpni", {"labels": f"true {label_kind}"}, run_rpni(tr, true_train, te, vocab)))
         for name, extra, r in runs:
             m = sequence_metrics(r["pred"], bd.test.labels, bd.test.mask)
             row = {**base, "model": name, **extra, **m, "train_seconds": r["fit_seconds"]}
