@@ -452,8 +452,9 @@ def write_tables(cells: list[dict[str, Any]], spec: dict[str, Any], out: Path) -
              "| model | " + " | ".join(ptasks) + " |", "|---" * (len(ptasks) + 1) + "|"]
     for bb in spec["positive_backbones"]:
         vals = [_ms([c["accuracy"] for c in _select(pos, model=f"latmos-{bb}", task=t)]) for t in ptasks]
-        lines.append(f"| LATMOS ({bb}), positives + synthesized negatives | " + " | ".join(vals) + " |")
-    for label, sel in [("RPNI, true liveness labels (upper reference)", dict(model="rpni")),
+        lines.append(f"| LATMOS ({bb}), positives + synthesized negatives, prefix-closed decision | "
+                     + " | ".join(vals) + " |")
+    for label, sel in [("RPNI, true liveness labels, full random tails (upper reference)", dict(model="rpni")),
                        ("ALERGIA (MC on positives; live = non-zero probability)", dict(model="alergia")),
                        (f"Sp-Learn rank factor {rf2}", dict(model="spectral"))]:
         vals = [_ms([c["accuracy"] for c in _select(pos, task=t, symbolize="exact", **sel)]) for t in ptasks]
