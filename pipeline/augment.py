@@ -154,8 +154,8 @@ class NegativePlan:
         offsets: ``[M + 1]`` CSR offsets; a negative is as long as its source.
         choice: flat ``[offsets[-1]]`` replacement per position, an index into ``pool_steps``
             (positions before the deviation carry a draw too, to be ignored).
-        keep: ``[M]`` bool, or None when every negative is kept: False where no replacement was
-            found that leaves every real prefix (every choice continues one).
+        keep: ``[M]`` bool, or None when every negative is kept: False where no draw in
+            ``max_redraws + 1`` rounds left every real prefix (usually: every choice continues one).
     """
 
     take: np.ndarray
@@ -214,7 +214,7 @@ def plan_negatives(steps: np.ndarray, offsets: np.ndarray, pool_steps: np.ndarra
         bad[bad] = is_valid(_extend_hash(prefix_h[bad], pool_steps[choice[redo]]))
         rounds += 1
     keep = None
-    if bad.any():  # every allowed step continues some real prefix here (tiny scenario): drop those
+    if bad.any():  # no deviating draw found (usually: every choice continues a real prefix): drop those
         keep = np.ones(n_neg, bool)
         keep[bad.nonzero()[0]] = False
     return NegativePlan(neg_take, neg_dev, neg_offsets, choice, keep)

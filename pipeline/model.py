@@ -242,11 +242,21 @@ class TaskModel(nn.Module):
             obs: ``[B, T, *obs_shape]``, right-padded.
             mask: optional ``[B, T]`` bool, True on real steps. The backbone is causal and padding is
                 on the right, so outputs at real steps never see padding; padded outputs are zeroed.
+                (An encoder with BatchNorm in training mode is run on the real frames only, so its
+                batch statistics do not see padding either; ``step()`` in training mode then needs
+                more than one sequence — search and evaluation run in eval mode.)
 
         Returns:
             :class:`TaskOutput` with ``latent [B, T, H]`` and ``accept_logits [B, T, 2]``.
         """
-        latent = self.backbone(self.embed_obs(obs))
+        if mask is not None and self.training and isinstance(getattr(self.encoder, "norm", None), nn.BatchNorm1d):
+            # batch statistics must come from real frames only (else real steps would see padding)
+            emb = self.embed_obs(obs[mask])
+            x = emb.new_zeros(*mask.shape, emb.shape[-1])
+            x[mask] = emb
+        else:
+            x = self.embed_obs(obs)
+        latent = self.backbone(x)
         if mask is not None:
             latent = latent * mask[..., None].to(latent.dtype)
         return TaskOutput(latent, self.accept_head(latent))

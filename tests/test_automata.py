@@ -164,8 +164,8 @@ def test_negative_synthesis_vectorised_and_seeded():
     assert (neg == neg2).all()
     # the main job's rule: the first replaced symbol never continues a real prefix
     prefixes = {tuple(r[r >= 0][:j]) for r in seqs for j in range(1, 5)}
-    for _ in range(20):
-        neg, lab = synthesize_negatives(seqs, 4, np.random.default_rng(_), k=3)
+    for seed in range(20):
+        neg, lab = synthesize_negatives(seqs, 4, np.random.default_rng(seed), k=3)
         for row, la in zip(neg, lab):
             dev = int(la.sum())
             assert tuple(row[:dev + 1]) not in prefixes

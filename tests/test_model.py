@@ -142,6 +142,22 @@ def test_patch_encoder_step_equals_forward(backbone, batch_norm):
         assert torch.equal(ya[..., 1:, :], yb[..., 1:, :]) and torch.equal(ya[..., 0, 1:], yb[..., 0, 1:])
 
 
+def test_batch_norm_encoder_training_forward_ignores_padding():
+    """In training mode the BatchNorm statistics come from the real frames only."""
+    torch.manual_seed(6)
+    cfg = TaskModelConfig(obs_shape=[3, 8, 8], hidden_dim=8, backbone="gru", num_layers=1, encoder_concat=False, dropout=0.0,
+                          encoder={"type": "cnn", "out_dim": 4, "patch": 4, "channels": [4], "pool": "flatten",
+                                   "batch_norm": True})
+    m = TaskModel(cfg).train()
+    x = torch.randint(0, 256, (3, 4, 3, 8, 8), dtype=torch.uint8)
+    mask = torch.tensor([[1, 1, 1, 1], [1, 1, 0, 0], [1, 0, 0, 0]], dtype=torch.bool)
+    y = x.clone()
+    y[~mask] = 255 - y[~mask]  # different padding content
+    with torch.no_grad():
+        a, b = m(x, mask).accept_logits, m(y, mask).accept_logits
+    assert torch.allclose(a[mask], b[mask], atol=1e-6)
+
+
 @pytest.mark.parametrize("extra,match", [({"patch": 3}, "does not divide the image size 12x8"),
                                          ({"patch": 0}, "positive int"), ({"patch": "4"}, "positive int"),
                                          ({"patch": True}, "positive int"), ({"patch": 4, "batch_norm": "yes"}, "true or false")])

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.automata.baselines import run_alergia, run_rpni, run_spectral, symbolize
-from pipeline.automata.data import BenchmarkData, make_dataset
+from pipeline.automata.data import BenchmarkData, Split, make_dataset, sequence_keys
 from pipeline.automata.dfa import DFA, load_dfa, load_task
 from pipeline.automata.extract import agreement, extract_best, label_dfa
 from pipeline.automata.train import (
@@ -40,8 +40,9 @@ __all__ = ["run_cell", "run_baselines", "run_benchmark", "reextract", "PRESETS",
 #: data and training defaults of a cell (the paper preset uses these)
 DEFAULTS: dict[str, Any] = {"n_train": 1000, "n_test": 1000, "max_len": 12}
 #: positive protocol: training settings (tuned on random-8-2 DFAs, seeds 100+, never on the benchmark
-#: tasks): a fixed 20-epoch cosine schedule (longer training memorises the training prefix tree and
-#: rejects live prefixes it has not seen) and weight decay 0.1
+#: tasks): at most 20 epochs of cosine schedule (longer training memorises the training prefix tree
+#: and rejects live prefixes it has not seen; the plateau rule and the wall-clock cap still apply)
+#: and weight decay 0.1
 POSITIVE_TRAIN: dict[str, Any] = {"epochs": 20, "weight_decay": 0.1}
 #: positive protocol: a prefix is live iff the running minimum of P(accept) over its prefixes exceeds
 #: this (tuned on random-8-2 DFAs, seeds 100+, never on the benchmark tasks)
@@ -198,6 +199,15 @@ def run_baselines(task: str | DFA | None = None, variant: str = "base", seed: in
     bd = _cell_data(dfa, variant, protocol, seed, data or {})
     label_kind = "accept" if protocol == "paper" else "live"
     true_train = dfa.prefix_labels(bd.train.symbols, label_kind).astype(np.float32)
+    if protocol == "positive" and "rpni" in methods:
+        # the upper reference gets the richer sequence set: the paper's full random tails (same
+        # positives and deviations), every prefix with its true liveness label; sequences that are
+        # also test sequences are dropped (the test set is deduplicated against LATMOS's training set)
+        full = _cell_data(dfa, variant, protocol, seed, {**(data or {}), "neg_tail": "full"}).train
+        test_keys = set(sequence_keys(bd.test.symbols))
+        keep = np.array([k not in test_keys for k in sequence_keys(full.symbols)], dtype=bool)
+        n_dropped = int((~keep).sum())
+        full = Split(full.symbols[keep], full.labels[keep], full.obs[keep])
     rows = []
     for mode in symbolize_modes:
         if mode == "threshold" and bd.info.get("noise_var", 0) == 0:
@@ -216,13 +226,11 @@ def run_baselines(task: str | DFA | None = None, variant: str = "base", seed: in
                              run_spectral(tr, bd.train.labels, te, vocab, rank)))
         if "rpni" in methods:
             if protocol == "positive":
-                # the upper reference gets the richer sequence set: the paper's full random tails
-                # (same positives and deviations), every prefix with its true liveness label
-                full = _cell_data(dfa, variant, protocol, seed, {**(data or {}), "neg_tail": "full"}).train
                 tr_r, te_r, vocab_r = symbolize(full.obs, full.mask, bd.test.obs, bd.test.mask, mode)
                 true_r = dfa.prefix_labels(full.symbols, label_kind).astype(np.float32)
                 runs.append(("rpni", {"labels": f"true {label_kind}", "train_negatives": "full random tails",
-                                      "n_train": len(full)}, run_rpni(tr_r, true_r, te_r, vocab_r)))
+                                      "n_train": len(full), "dropped_test_copies": n_dropped},
+                             run_rpni(tr_r, true_r, te_r, vocab_r)))
             else:
                 runs.append(("rpni", {"labels": f"true {label_kind}"}, run_rpni(tr, true_train, te, vocab)))
         for name, extra, r in runs:

@@ -140,8 +140,8 @@ def synthesize_negatives(seqs: np.ndarray, pool_size: int, rng: np.random.Genera
     For every sequence ``j``, every cut ``i`` in ``0..L_j-1`` and ``k`` samples: copy the real
     prefix ``seqs[j, :i]`` and replace step ``i`` by a symbol drawn uniformly from
     ``range(pool_size)``, redrawn while ``prefix + symbol`` is the prefix of any sequence of
-    ``seqs`` (that would be a real execution, not a negative); negatives for which every symbol
-    continues a real prefix are dropped. ``tail="full"``: steps after ``i`` are replaced by uniform
+    ``seqs`` (that would be a real execution, not a negative); a negative whose ``max_redraws + 1``
+    draws all continue a real prefix is dropped (usually every symbol does). ``tail="full"``: steps after ``i`` are replaced by uniform
     symbols too, up to ``L_j`` (the paper's negatives); ``tail="first"``: the negative ends at
     step ``i``, the one step the rule vouches for (later replaced steps are as often live as not).
 

@@ -59,6 +59,10 @@ class TrainConfig:
     threads: int | None = 1
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.input_noise) and self.input_noise >= 0):
+            raise LatmosConfigError(f"input_noise must be a finite variance >= 0, got {self.input_noise}")
+
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 

@@ -147,8 +147,9 @@ def sequence_logits(model: TaskModel, table: torch.Tensor, idx: torch.Tensor, ma
     """Acceptance logits ``[B, T, 2]`` of index sequences ``idx [B, T]`` over an observation table.
 
     Encodes each distinct observation of the batch once, then runs the backbone and head; equal to
-    ``model(table[idx], mask).accept_logits`` at real steps (padding is on the right, the backbone
-    is causal).
+    ``model(table[idx], mask).accept_logits`` at real steps in eval mode (padding is on the right,
+    the backbone is causal). In training mode a BatchNorm encoder normalises over the batch's
+    distinct frames here (over all real frames in ``forward``).
     """
     uniq, inv = torch.unique(idx[mask], return_inverse=True)
     emb = model.embed_obs(table[uniq])
