@@ -3,9 +3,8 @@
 The novel variant holds out (state, valuation) transitions that training never shows; a learner
 must guess where an unseen valuation goes from the valuations it did see on that state. This
 script gives a learner the *true* DFA states and lets only the guess of the unseen transitions be
-made by a guard learner over the valuation bits (``generalise_guards`` below,
-a decision tree; plus a nearly hard-margin logistic regression and Hamming nearest-neighbour for
-comparison), then scores it exactly as a benchmark cell is scored (sequence-level accuracy on the
+made by a guard learner over the valuation bits (``generalise_guards`` below: a decision tree,
+a nearly hard-margin logistic regression or the Hamming nearest neighbour), then scores it exactly as a benchmark cell is scored (sequence-level accuracy on the
 cell's novel test set). It is an estimate of the ceiling of guard generalisation, not a model.
 
     python benchmarks/automata_novel_ceiling.py [--seeds 3] [--tasks ltl0 ltl1 ltl2]
@@ -22,43 +21,19 @@ from pipeline.automata.dfa import DFA, valuation_bits
 from pipeline.automata.extract import agreement
 
 
-def generalise_guards(dfa: DFA, symbols: np.ndarray) -> DFA:
+def generalise_guards(dfa: DFA, symbols: np.ndarray, how: str = "tree") -> DFA:
     """Re-decide the transitions that ``symbols`` (the training sequences) never take, by a
-    per-state Boolean guard over the valuation bits (symbolic generalisation).
+    per-state guard over the valuation bits.
 
-    An extracted DFA is complete, but its transitions on (state, valuation) pairs that no training
-    sequence takes are the model's guesses. A DFA from a temporal formula has guards that are
-    Boolean formulas over the atoms, so a valuation never seen in a state should go where a small
-    guard consistent with the seen ones sends it. Per state: if every seen valuation goes to one
-    state, every unseen one does too; otherwise a decision tree on the bits of the seen valuations
-    (CART, grown until pure: a Boolean formula over the atoms) decides. States that no training
-    sequence leaves are kept as they are. (A decision tree beat a nearly hard-margin logistic
-    regression and Hamming nearest-neighbour on three LTLf formulas outside the benchmark.)
-
-    Returns:
-        The minimised DFA.
+    A DFA from a temporal formula has guards that are Boolean formulas over the atoms, so a
+    valuation never seen in a state should go where a small guard consistent with the seen ones
+    sends it. Per state: if every seen valuation goes to one state, every unseen one does too;
+    otherwise ``how`` decides: ``tree`` (CART grown until pure: a Boolean formula over the atoms),
+    ``linear`` (nearly hard-margin multinomial logistic regression) or ``nn`` (the Hamming-nearest
+    seen valuation, first on ties). States that no training sequence leaves keep their transitions.
     """
-    from sklearn.tree import DecisionTreeClassifier
-
-    bits = valuation_bits(dfa.n_atoms).astype(np.float64)
-    mask = symbols >= 0
-    states = dfa.run(symbols)[:, :-1]
-    seen = np.zeros(dfa.delta.shape, dtype=bool)
-    seen[states[mask], symbols[mask]] = True
-    delta = dfa.delta.copy()
-    for q in np.flatnonzero(seen.any(1) & ~seen.all(1)):
-        vs = np.flatnonzero(seen[q])
-        targets = dfa.delta[q, vs]
-        unseen = np.flatnonzero(~seen[q])
-        if len(np.unique(targets)) == 1:
-            delta[q, unseen] = targets[0]
-            continue
-        tree = DecisionTreeClassifier(random_state=0).fit(bits[vs], targets)
-        delta[q, unseen] = tree.predict(bits[unseen])
-    return DFA(list(dfa.atoms), delta, dfa.initial, dfa.accepting.copy(), dfa.name, dfa.formula).minimize()
-
-def _other(dfa: DFA, symbols: np.ndarray, how: str) -> DFA:
     from sklearn.linear_model import LogisticRegression
+    from sklearn.tree import DecisionTreeClassifier
 
     bits = valuation_bits(dfa.n_atoms).astype(np.float64)
     mask = symbols >= 0
@@ -71,12 +46,14 @@ def _other(dfa: DFA, symbols: np.ndarray, how: str) -> DFA:
         targets = dfa.delta[q, vs]
         if len(np.unique(targets)) == 1:
             delta[q, unseen] = targets[0]
+        elif how == "tree":
+            delta[q, unseen] = DecisionTreeClassifier(random_state=0).fit(bits[vs], targets).predict(bits[unseen])
         elif how == "linear":
             delta[q, unseen] = LogisticRegression(C=100.0, max_iter=3000).fit(bits[vs], targets).predict(bits[unseen])
-        else:  # Hamming nearest neighbour (first on ties)
+        else:
             dist = (bits[unseen][:, None, :] != bits[vs][None, :, :]).sum(-1)
             delta[q, unseen] = targets[dist.argmin(1)]
-    return DFA(list(dfa.atoms), delta, dfa.initial, dfa.accepting.copy())
+    return DFA(list(dfa.atoms), delta, dfa.initial, dfa.accepting.copy(), dfa.name, dfa.formula)
 
 
 def main() -> None:
@@ -92,10 +69,9 @@ def main() -> None:
         acc = {"tree": [], "linear": [], "nn": []}
         for seed in range(args.seeds):
             bd = _cell_data(dfa, "novel", "paper", seed, {})
-            ask = {"tree": generalise_guards(dfa, bd.train.symbols),
-                   "linear": _other(dfa, bd.train.symbols, "linear"), "nn": _other(dfa, bd.train.symbols, "nn")}
-            for k, d in ask.items():
-                acc[k].append(agreement(d, bd.test.labels, bd.test.symbols)["agreement"])
+            for k in acc:
+                guessed = generalise_guards(dfa, bd.train.symbols, k)
+                acc[k].append(agreement(guessed, bd.test.labels, bd.test.symbols)["agreement"])
         for k in means:
             means[k].append(float(np.mean(acc[k])))
         cells = [f"{np.mean(acc[k]):.3f} ± {np.std(acc[k]):.3f}" for k in ("tree", "linear", "nn")]
