@@ -31,6 +31,7 @@ from pipeline.datamodule import IGNORE, SequenceDataModule
 from pipeline.errors import LatmosConfigError
 from pipeline.io import atomic_path, atomic_write_json
 from pipeline.model import TaskModel, TaskModelConfig
+from pipeline.optim import lr_factor
 
 __all__ = ["TrainConfig", "TrainResult", "AcceptanceModule", "fit_acceptance"]
 
@@ -140,13 +141,7 @@ class AcceptanceModule(L.LightningModule):
         hp = self.hparams
         opt = torch.optim.AdamW(self.parameters(), lr=hp.lr, weight_decay=hp.weight_decay)
 
-        def schedule(step: int) -> float:
-            if step < hp.warmup_steps:
-                return (step + 1) / hp.warmup_steps
-            frac = min(1.0, (step - hp.warmup_steps) / max(1, hp.total_steps - hp.warmup_steps))
-            return 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * frac))
-
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, schedule)
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, hp.total_steps, hp.warmup_steps))
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
 

@@ -19,6 +19,7 @@ import torch.nn.functional as F
 
 from pipeline.errors import LatmosConfigError
 from pipeline.model import TaskModel, TaskModelConfig
+from pipeline.optim import lr_factor
 
 __all__ = ["TrainConfig", "model_config", "build_model", "train_model", "predict_proba", "prefix_closed", "sequence_metrics"]
 
@@ -124,8 +125,7 @@ def train_model(model: TaskModel, obs: np.ndarray, mask: np.ndarray, labels: np.
     steps_per_epoch = max(1, math.ceil(n / cfg.batch_size))
     total = cfg.epochs * steps_per_epoch
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(1.0, s / max(1, total)))))
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, total))
     best, stale, stopped = math.inf, 0, "epochs"
     t0 = time.perf_counter()
     model.train()

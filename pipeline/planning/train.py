@@ -223,6 +223,9 @@ def train_planner(cfg: PlannerTrainConfig, out_dir: str | Path | None = None, pr
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     n_batches = math.ceil(len(data) / cfg.batch_size)
     total = cfg.epochs * n_batches
+    # the schedule of pipeline.optim.lr_factor(i, total), written with pi * i / total instead of
+    # pi * (i / total): they differ in the last bit, and this form reproduces the documented models
+    # (docs/planning.md) bit for bit
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda i: 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(i, total) / max(1, total))))
     history: list[dict[str, float]] = []
