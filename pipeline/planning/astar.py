@@ -41,7 +41,16 @@ import torch
 
 from pipeline.errors import LatmosConfigError
 from pipeline.model import BackboneState, TaskModel
-from pipeline.planning.env import DOOR_OPEN, Layout, TaskState, distances_to_goal, is_goal, reachable_states, successors
+from pipeline.planning.env import (
+    DOOR_LOCKED,
+    DOOR_OPEN,
+    Layout,
+    TaskState,
+    distances_to_goal,
+    is_goal,
+    reachable_states,
+    successors,
+)
 from pipeline.planning.observations import ObservationFn, goal_states
 
 __all__ = [
@@ -175,9 +184,9 @@ class StagedHeuristic(Heuristic):
     def value(self, node: Node) -> float:
         la, s = self.layout, node.state
         door_goal = _md(la.door_pos, la.goal_pos)
-        if s.door == DOOR_OPEN or (s.door != DOOR_OPEN and s.x > la.door_pos[0]):
+        if s.door == DOOR_OPEN or s.x > la.door_pos[0]:
             return float(_md(s.pos, la.goal_pos))
-        if s.has_key or s.door != 2:  # holding the key (or the door is unlocked but closed): toggle, step in, go
+        if s.has_key or s.door != DOOR_LOCKED:  # holding the key (or the door is unlocked but closed): toggle, step in, go
             return float(max(0, _md(s.pos, la.door_pos) - 1) + 2 + door_goal)
         return float(max(0, _md(s.pos, la.key_pos) - 1) + 1 + max(0, _md(la.key_pos, la.door_pos) - 2) + 2 + door_goal)
 

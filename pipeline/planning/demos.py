@@ -67,8 +67,8 @@ def load_layouts(env_id: str, seeds: list[int]) -> list[Layout]:
     return [load_layout(env_id, s, env) for s in seeds]
 
 
-def demo_paths(layout: Layout, num_starts: int, rng: np.random.Generator, max_neg_len: int | None = None,
-               negatives_per_demo: int | None = None) -> list[tuple[list[TaskState], list[int], bool]]:
+def demo_paths(layout: Layout, num_starts: int, rng: np.random.Generator,
+               max_neg_len: int | None = None) -> list[tuple[list[TaskState], list[int], bool]]:
     """Positive and negative state paths with labels for one layout.
 
     Args:
@@ -76,7 +76,6 @@ def demo_paths(layout: Layout, num_starts: int, rng: np.random.Generator, max_ne
             always included).
         max_neg_len: random continuation length after the deviation point, including the deviating
             step (default: the rest of the demonstration's length, as in the paper).
-        negatives_per_demo: deviation points per demonstration (default: every prefix).
 
     Returns:
         ``(states, labels, is_positive)`` triples.
@@ -94,10 +93,7 @@ def demo_paths(layout: Layout, num_starts: int, rng: np.random.Generator, max_ne
             s = best[int(rng.integers(len(best)))]
             path.append(s)
         out.append((path, [1] * len(path), True))
-        ks = np.arange(len(path))
-        if negatives_per_demo is not None and negatives_per_demo < len(ks):
-            ks = np.sort(rng.choice(ks, size=negatives_per_demo, replace=False))
-        for k in ks:
+        for k in range(len(path)):
             sk = path[int(k)]
             wrong = [n for _, n, _ in successors(layout, sk) if dist.get(n, -1) != dist[sk] - 1]
             if not wrong:  # the goal (no successors) or every action optimal
@@ -118,8 +114,7 @@ def demo_paths(layout: Layout, num_starts: int, rng: np.random.Generator, max_ne
 
 
 def build_dataset(layouts: list[Layout], obs_type: str, num_starts: int = 40, seed: int = 0,
-                  max_neg_len: int | None = 4, negatives_per_demo: int | None = None,
-                  tile_size: int | None = None) -> DemoDataset:
+                  max_neg_len: int | None = 4, tile_size: int | None = None) -> DemoDataset:
     """The augmented demonstration set over ``layouts`` (see the module docstring)."""
     rng = np.random.default_rng(seed)
     index: dict[tuple[int, TaskState], int] = {}
@@ -130,7 +125,7 @@ def build_dataset(layouts: list[Layout], obs_type: str, num_starts: int = 40, se
         obs_fn = ObservationFn(layout, obs_type, tile_size)
         if obs_shape is None:
             obs_shape = obs_fn.shape
-        for path, labels, positive in demo_paths(layout, num_starts, rng, max_neg_len, negatives_per_demo):
+        for path, labels, positive in demo_paths(layout, num_starts, rng, max_neg_len):
             ids = []
             for s in path:
                 key = (li, s)

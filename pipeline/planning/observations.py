@@ -20,7 +20,7 @@ import numpy as np
 from pipeline.errors import LatmosConfigError
 from pipeline.planning.env import DOOR_LOCKED, DOOR_OPEN, Layout, TaskState
 
-__all__ = ["OBS_TYPES", "VECTOR_DIM", "vector_obs", "ImageRenderer", "ObservationFn", "make_observer",
+__all__ = ["OBS_TYPES", "VECTOR_DIM", "vector_obs", "ImageRenderer", "ObservationFn",
            "goal_states", "default_tile_size"]
 
 OBS_TYPES = ("vector", "image")
@@ -50,7 +50,7 @@ def default_tile_size(width: int, image_size: int = 32) -> int:
 class ImageRenderer:
     """Bird's-eye RGB frames of one layout (``[3, H*tile, W*tile]`` uint8), cached per state."""
 
-    def __init__(self, layout: Layout, tile_size: int, cache: bool = True) -> None:
+    def __init__(self, layout: Layout, tile_size: int) -> None:
         from minigrid.core.grid import Grid
         from minigrid.core.world_object import Door, Goal, Key, Wall
 
@@ -73,7 +73,7 @@ class ImageRenderer:
         for st in (0, 1, 2):
             self._doors[st] = Door(layout.door_color, is_open=st == DOOR_OPEN, is_locked=st == DOOR_LOCKED)
         self._goal = goal
-        self._cache: dict[TaskState, np.ndarray] | None = {} if cache else None
+        self._cache: dict[TaskState, np.ndarray] = {}
 
     def _cell_obj(self, pos: tuple[int, int], state: TaskState) -> Any:
         if pos == self.layout.door_pos:
@@ -96,11 +96,9 @@ class ImageRenderer:
 
     def __call__(self, state: TaskState) -> np.ndarray:
         """The LATMOS-v observation, channels first ``[3, H*tile, W*tile]`` uint8."""
-        if self._cache is not None and state in self._cache:
-            return self._cache[state]
-        img = np.ascontiguousarray(self.frame_hwc(state).transpose(2, 0, 1))
-        if self._cache is not None:
-            self._cache[state] = img
+        img = self._cache.get(state)
+        if img is None:
+            img = self._cache[state] = np.ascontiguousarray(self.frame_hwc(state).transpose(2, 0, 1))
         return img
 
 
@@ -124,10 +122,6 @@ class ObservationFn:
 
     def batch(self, states: list[TaskState]) -> np.ndarray:
         return np.stack([self(s) for s in states]) if states else np.zeros((0, *self.shape), np.float32)
-
-
-def make_observer(layout: Layout, obs_type: str, tile_size: int | None = None) -> ObservationFn:
-    return ObservationFn(layout, obs_type, tile_size)
 
 
 def goal_states(layout: Layout) -> list[TaskState]:

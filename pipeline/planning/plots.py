@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.io import atomic_path
 from pipeline.planning.astar import SearchResult
 from pipeline.planning.env import Layout, TaskState
 from pipeline.planning.observations import ImageRenderer
@@ -54,7 +55,7 @@ def plot_search_efficiency(reports: dict[str, Any], out: str | Path | None = Non
     ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
     if out is not None:
-        fig.savefig(out, dpi=120)
+        _save(fig, out, 120)
     return fig
 
 
@@ -109,5 +110,11 @@ def plot_latent_tree(results: dict[str, SearchResult], layout: Layout, out: str 
                 a.set_title(f"step {ks[j]}", fontsize=8)
     fig.tight_layout()
     if out is not None:
-        fig.savefig(out, dpi=110)
+        _save(fig, out, 110)
     return fig
+
+
+def _save(fig, out: str | Path, dpi: int) -> None:
+    """PNG, written atomically (temp file + rename)."""
+    with atomic_path(Path(out)) as tmp:
+        fig.savefig(tmp, dpi=dpi, format="png")
