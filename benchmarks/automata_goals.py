@@ -6,11 +6,12 @@
 
 from __future__ import annotations
 
-import json
 import sys
 from collections import defaultdict
 
 import numpy as np
+
+from pipeline.io import read_json
 
 
 def _mean(vals):
@@ -18,7 +19,7 @@ def _mean(vals):
 
 
 def main(path: str) -> int:
-    res = json.loads(open(path).read())
+    res = read_json(path)
     cells = res["cells"]
     lat = [c for c in cells if str(c.get("model", "")).startswith("latmos")]
     out = ["## Goals (issue 4)", ""]

@@ -61,8 +61,9 @@ def test_dfa_file_errors_name_state_and_key(tmp_path, mutate, needle):
 def test_dfa_unreachable_accepting_set(tmp_path):
     obj = {"atoms": ["a"], "initial": 0, "accepting": [1],
            "transitions": {"0": {"0": 0, "1": 0}, "1": {"0": 1, "1": 1}}}
-    with pytest.raises(LatmosDataError, match="no accepting state is reachable from initial state '0'"):
+    with pytest.raises(LatmosDataError, match="no accepting state is reachable from initial state '0'") as e:
         load_dfa(write(tmp_path, obj))
+    assert "\n" not in str(e.value) and "t.json" in str(e.value)
 
 
 def test_malformed_json_is_one_line(tmp_path):

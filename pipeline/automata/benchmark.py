@@ -33,7 +33,7 @@ from pipeline.automata.train import (
     train_model,
 )
 from pipeline.errors import LatmosConfigError
-from pipeline.io import atomic_write_json, atomic_write_text
+from pipeline.io import atomic_write_json, atomic_write_text, read_json
 
 __all__ = ["run_cell", "run_baselines", "run_benchmark", "reextract", "PRESETS", "resolve_task", "DEFAULTS"]
 
@@ -537,7 +537,7 @@ def reextract(out: str | Path, pattern: str = "*") -> int:
     for path in sorted((out / "cells").glob("cell_*extract=True*.json")):
         if not fnmatch.fnmatch(path.stem, pattern):
             continue
-        cell = json.loads(path.read_text())
+        cell = read_json(path)
         model_dir = out / "models" / path.stem / "model"
         if "extraction" not in cell or not model_dir.is_dir():
             continue

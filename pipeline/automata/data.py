@@ -205,24 +205,11 @@ def novel_holdout(dfa: DFA, rng: np.random.Generator, frac: float = 0.25) -> np.
         if ((dfa.delta[s] == target) & allowed[s]).sum() < 2:
             continue
         allowed[s, v] = False
-        if not (_reachable_with(dfa, allowed) >= reach).all():
+        if not (dfa.reachable(allowed) >= reach).all():
             allowed[s, v] = True
             continue
         held += 1
     return allowed
-
-
-def _reachable_with(dfa: DFA, allowed: np.ndarray) -> np.ndarray:
-    seen = np.zeros(dfa.n_states, dtype=bool)
-    seen[dfa.initial] = True
-    frontier = [dfa.initial]
-    while frontier:
-        nxt = set()
-        for s in frontier:
-            nxt.update(int(x) for x in dfa.delta[s][allowed[s]])
-        frontier = [s for s in nxt if not seen[s]]
-        seen[frontier] = True
-    return seen
 
 
 def _obs(dfa: DFA, symbols: np.ndarray, noise_var: float, rng: np.random.Generator) -> np.ndarray:

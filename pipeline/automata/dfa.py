@@ -127,13 +127,14 @@ class DFA:
         states = self.run(symbols)[:, 1:]
         return table[states] & (np.asarray(symbols) >= 0)
 
-    def reachable(self) -> np.ndarray:
-        """``[n_states]`` bool: reachable from the initial state."""
+    def reachable(self, allowed: np.ndarray | None = None) -> np.ndarray:
+        """``[n_states]`` bool: reachable from the initial state (through the transitions that
+        ``allowed [n_states, n_symbols]`` bool permits, if given)."""
         seen = np.zeros(self.n_states, dtype=bool)
         seen[self.initial] = True
         frontier = [self.initial]
         while frontier:
-            nxt = np.unique(self.delta[frontier].ravel())
+            nxt = np.unique(self.delta[frontier].ravel() if allowed is None else self.delta[frontier][allowed[frontier]])
             frontier = [int(s) for s in nxt if not seen[s]]
             seen[frontier] = True
         return seen

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from pipeline.automata.dfa import DFA, valuation_bits
-from pipeline.automata.train import predict_proba
+from pipeline.automata.train import predict_proba, sequence_metrics
 from pipeline.model import TaskModel
 
 __all__ = ["ExtractionResult", "extract_dfa", "extract_dfa_signature", "extract_best", "label_dfa", "agreement"]
@@ -92,7 +92,6 @@ def extract_dfa(model: TaskModel, atoms: list[str], symbols: np.ndarray, ks: tup
     # previous cluster of every step: -1 = empty prefix
     rows, cols = np.nonzero(mask)
     sym = symbols[rows, cols]
-    best: tuple[float, int, DFA] | None = None
     cand: dict[int, float] = {}
     results: dict[int, tuple[float, DFA]] = {}
     n_distinct = len(np.unique(z[fit_idx].round(5), axis=0))
@@ -125,8 +124,7 @@ def extract_dfa(model: TaskModel, atoms: list[str], symbols: np.ndarray, ks: tup
     top = max(cand.values())
     k_best = min(k for k, a in cand.items() if a >= top - TIE)
     agree, dfa = results[k_best]
-    best = (agree, k_best, dfa.minimize())
-    return ExtractionResult(best[2], best[1], best[0], cand)
+    return ExtractionResult(dfa.minimize(), k_best, agree, cand)
 
 
 def _fill_missing(model: TaskModel, bits: np.ndarray, centers: np.ndarray, z: np.ndarray, cl: np.ndarray,
@@ -163,12 +161,8 @@ def _fill_missing(model: TaskModel, bits: np.ndarray, centers: np.ndarray, z: np
 
 def agreement(extracted: DFA, truth_labels: np.ndarray, symbols: np.ndarray) -> dict[str, Any]:
     """Sequence- and step-level agreement of an extracted DFA with ground-truth prefix labels."""
-    mask = symbols >= 0
-    pred = extracted.prefix_labels(symbols, "accept")
-    lab = truth_labels > 0.5
-    right = (pred == lab) | ~mask
-    return {"agreement": float(right.all(1)[mask.any(1)].mean()),
-            "step_agreement": float(((pred == lab) & mask).sum() / max(1, mask.sum()))}
+    m = sequence_metrics(extracted.prefix_labels(symbols, "accept"), truth_labels, symbols >= 0)
+    return {"agreement": m["accuracy"], "step_agreement": m["step_accuracy"]}
 
 
 def _suffix_set(n_sym: int, rng: np.random.Generator, n_random: int = 16, max_len: int = 3) -> list[np.ndarray]:
