@@ -47,7 +47,7 @@ from pipeline.egoexo import SkipLog, Take, load_keystep_takes, takes_to_frame
 from pipeline.errors import LatmosConfigError, LatmosDataError
 from pipeline.io import atomic_write_json, read_json
 from pipeline.progress import progress_bar
-from pipeline.store import read_segment_table, write_segment_table
+from pipeline.store import cache_path, read_segment_table, write_segment_table
 
 __all__ = ["ExtractSummary", "extract_features", "results_to_table", "add_extract_arguments", "extract_kwargs",
            "run_extract_from_args", "plan_parts", "MANIFEST_DIR"]
@@ -173,8 +173,9 @@ def _read_manifests(work: Path) -> list[tuple[Path, dict[str, Any]]]:
 
 
 def _clear(work: Path) -> None:
-    for p in [*work.glob("part-*.parquet"), *work.glob(".part-*.embeddings.arrow")]:
-        p.unlink()
+    for part in work.glob("part-*.parquet"):
+        for p in (part, cache_path(part)):
+            p.unlink(missing_ok=True)
     shutil.rmtree(work / MANIFEST_DIR, ignore_errors=True)
 
 
@@ -360,9 +361,8 @@ def _finish_part(work: Path, c: int, results: list[TakeResult], prov: dict[str, 
         write_segment_table(f, meta, emb, prov)
         rec.update(file=f.name, sha256=_file_sha256(f))
     else:
-        for stale in (f, work / f".{f.stem}.embeddings.arrow"):
-            if stale.exists():
-                stale.unlink()
+        for stale in (f, cache_path(f)):
+            stale.unlink(missing_ok=True)
         rec.update(file=None, sha256=None)
     manifest["parts"][str(c)] = rec
     manifest["parts"] = dict(sorted(manifest["parts"].items(), key=lambda kv: int(kv[0])))
@@ -432,12 +432,12 @@ def extract_kwargs(args: argparse.Namespace) -> dict[str, Any]:
 
 def run_extract_from_args(args: argparse.Namespace) -> ExtractSummary:
     """Run :func:`extract_features` from a ``latmos extract`` namespace (``--source``, ``--root``,
-    ``--out``, ``--split``/``splits``, ``--no-progress`` and the options of :func:`add_extract_arguments`);
-    prints :meth:`ExtractSummary.report` to stderr and returns the summary."""
+    ``--out``, ``--split`` (``dest="splits"``), ``--no-progress`` and the options of
+    :func:`add_extract_arguments`); prints :meth:`ExtractSummary.report` to stderr and returns the summary."""
     import sys
 
     kw = extract_kwargs(args)
-    splits = kw.pop("splits", None) or tuple(getattr(args, "split", None) or ("train", "val"))
+    splits = kw.pop("splits", None) or ("train", "val")
     summary = extract_features(kw.pop("source"), kw.pop("root"), kw.pop("out"), tuple(splits),
                                progress=not getattr(args, "no_progress", False), **kw)
     print(summary.report(), file=sys.stderr)

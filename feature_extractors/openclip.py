@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from feature_extractors.base import register
-from feature_extractors.video import VideoModelExtractor, l2_normalise, weights_sha256
+from feature_extractors.video import VideoModelExtractor, first_line, l2_normalise, weights_sha256
 from pipeline.errors import LatmosConfigError
 
 __all__ = ["OpenCLIPFeatures", "DEFAULT_MODEL", "DEFAULT_PRETRAINED", "resolve_model_name"]
@@ -87,9 +87,8 @@ class OpenCLIPFeatures(VideoModelExtractor):
             model, _, preprocess = open_clip.create_model_and_transforms(name, pretrained=pretrained)
             self.tokenizer = open_clip.get_tokenizer(name) if self.modality != "video" else None
         except (RuntimeError, ValueError, OSError) as e:
-            msg = (str(e).strip().splitlines() or [type(e).__name__])[0][:300]
             raise LatmosConfigError(f"open_clip: cannot load model {self.model_name!r} "
-                                    f"(pretrained={pretrained!r}): {msg}") from None
+                                    f"(pretrained={pretrained!r}): {first_line(e)}") from None
         self.weights_sha256 = weights_sha256(model)
         self.transform_repr = repr(preprocess)
         self.preprocess = _OpenClipPreprocess(preprocess)

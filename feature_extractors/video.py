@@ -50,7 +50,7 @@ from pipeline.egoexo import Segment, Take
 from pipeline.errors import LatmosConfigError
 
 __all__ = ["VideoReader", "VideoInfo", "VideoDecodeError", "sample_frame_indices", "sample_times",
-           "find_take_video", "find_benchmark_clips", "read_frames", "read_frames_full",
+           "find_take_video", "find_benchmark_clips", "read_frames", "read_frames_full", "first_line",
            "segment_text", "VideoModelExtractor", "SegmentItem", "SAMPLING_RULE", "TAKE_VIDEO_GLOB",
            "CLIP_MATCH_TOL", "MODALITIES"]
 
@@ -753,6 +753,11 @@ def _worker_context(method: str, preload: list[str]) -> Any:
 def _group_index(groups: list[list[Take]], takes: list[Take]) -> list[int]:
     where = {id(t): g for g, ts in enumerate(groups) for t in ts}
     return [where[id(t)] for t in takes]
+
+
+def first_line(e: BaseException) -> str:
+    """An exception's first message line (at most 300 characters) for a one-line error."""
+    return (str(e).strip().splitlines() or [type(e).__name__])[0][:300]
 
 
 def l2_normalise(x: Any) -> np.ndarray:

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from feature_extractors.base import register
-from feature_extractors.video import VideoModelExtractor, l2_normalise, weights_sha256
+from feature_extractors.video import VideoModelExtractor, first_line, l2_normalise, weights_sha256
 from pipeline.errors import LatmosConfigError
 
 __all__ = ["XCLIPFeatures", "DEFAULT_MODEL"]
@@ -52,10 +52,6 @@ class _HFVideoPreprocess:
         return self.image_processor([list(frames)], return_tensors="pt")["pixel_values"][0]
 
 
-def _first_line(e: BaseException) -> str:
-    return (str(e).strip().splitlines() or [type(e).__name__])[0][:300]
-
-
 @register("xclip")
 class XCLIPFeatures(VideoModelExtractor):
     """X-CLIP video / text / video+text segment embeddings (module docstring)."""
@@ -77,7 +73,7 @@ class XCLIPFeatures(VideoModelExtractor):
         try:
             model = XCLIPModel.from_pretrained(src, **kw)
         except (OSError, ValueError) as e:
-            raise LatmosConfigError(f"xclip: cannot load model {src!r} ({_first_line(e)})") from None
+            raise LatmosConfigError(f"xclip: cannot load model {src!r} ({first_line(e)})") from None
         cfg = model.config
         self.weights_sha256 = weights_sha256(model)
         self.num_frames_model = int(cfg.vision_config.num_frames)
@@ -92,13 +88,13 @@ class XCLIPFeatures(VideoModelExtractor):
             try:
                 self.image_processor = AutoImageProcessor.from_pretrained(src, **kw)
             except (OSError, ValueError) as e:
-                raise LatmosConfigError(f"xclip: no image processor for {src!r} ({_first_line(e)})") from None
+                raise LatmosConfigError(f"xclip: no image processor for {src!r} ({first_line(e)})") from None
             self.preprocess = _HFVideoPreprocess(self.image_processor)
         if self.modality != "video":
             try:
                 self.tokenizer = AutoTokenizer.from_pretrained(src, **kw)
             except (OSError, ValueError) as e:
-                raise LatmosConfigError(f"xclip: no tokenizer for {src!r} ({_first_line(e)})") from None
+                raise LatmosConfigError(f"xclip: no tokenizer for {src!r} ({first_line(e)})") from None
             # transformers 5 offline can hand back a 2-token CLIPTokenizer instead of raising
             if len(self.tokenizer) < min(1000, int(cfg.text_config.vocab_size)):
                 raise LatmosConfigError(f"xclip: tokenizer of {src!r} has only {len(self.tokenizer)} tokens "

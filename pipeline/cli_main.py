@@ -24,8 +24,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 def _cmd_extract(args: argparse.Namespace) -> int:
     from feature_extractors import job
 
-    summary = job.run_extract_from_args(args) if hasattr(job, "run_extract_from_args") else job.extract_features(
-        args.source, args.root, args.out, tuple(args.split), progress=not args.no_progress)
+    summary = job.run_extract_from_args(args)
     _print(summary.as_dict())
     return 0
 
