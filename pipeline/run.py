@@ -211,11 +211,16 @@ def train_stage(features: str | Path, augment_dir: str | Path, out_dir: str | Pa
     for name, s in (("train", tr), ("val", va)):
         if len(s.rows) and (s.rows.max() >= n or s.rows.min() < 0):
             raise LatmosDataError(f"{augment_dir}/{name}.parquet: row indices do not fit {features} ({n} rows); rerun augment")
-    aug = read_json(Path(augment_dir) / "augment_summary.json") if (Path(augment_dir) / "augment_summary.json").is_file() else {}
-    k, mode, swap = int(aug.get("k_train", 2)), str(aug.get("mode", "uniform")), float(aug.get("swap_prob", 0.0))
+    # fresh negatives per epoch use the settings the augment stage recorded; without its summary
+    # (a sequence table made elsewhere) the given training negatives are kept for every epoch
+    summary = Path(augment_dir) / "augment_summary.json"
+    resample = None
+    if summary.is_file():
+        aug = read_json(summary)
+        k, mode, swap = int(aug["k_train"]), str(aug["mode"]), float(aug["swap_prob"])
 
-    def resample(epoch: int):
-        return synthesize(table.meta, "train", k=k, mode=mode, seed=seed + 1_000_003 * epoch, swap_prob=swap)
+        def resample(epoch: int):
+            return synthesize(table.meta, "train", k=k, mode=mode, seed=seed + 1_000_003 * epoch, swap_prob=swap)
 
     res = fit_acceptance(table.embeddings, tr, va, _model_config(model, table.dim, table.provenance), train,
                          out_dir, seed=seed, ckpt_path=ckpt_path, progress=progress, resample_train=resample)
