@@ -184,7 +184,9 @@ def fit_acceptance(embeddings: np.ndarray, train: SequenceSet, val: SequenceSet,
     dm = SequenceDataModule(embeddings, train, val, config.batch_size, seed, config.num_workers, resample)
     world = config.devices if isinstance(config.devices, int) else 1
     steps_per_epoch = math.ceil(math.ceil(len(train) / config.batch_size) / max(1, world))
-    feature_std = embeddings.std(axis=0).astype(np.float64).tolist() if config.feature_noise > 0 else None
+    # the noise scale comes from the training split's segments only (no statistics of val rows)
+    feature_std = (embeddings[np.unique(train.rows)].std(axis=0).astype(np.float64).tolist()
+                   if config.feature_noise > 0 else None)
     module = AcceptanceModule(model_config.__dict__ | {"meta": dict(model_config.meta)}, config.lr,
                               config.weight_decay, config.warmup_steps, steps_per_epoch * config.max_epochs,
                               config.feature_noise, feature_std)
