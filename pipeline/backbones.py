@@ -183,9 +183,18 @@ class GRUBackbone(nn.Module):
         return BackboneState({"h": torch.zeros(batch_size, self.num_layers, self.gru.hidden_size, device=device)})
 
     def step(self, x: torch.Tensor, state: BackboneState) -> tuple[torch.Tensor, BackboneState]:
-        h0 = state.tensors["h"].transpose(0, 1).contiguous()
-        y, h = self.gru(x[:, None, :], h0)
-        return y[:, 0], BackboneState({"h": h.transpose(0, 1)}, state.length + 1)
+        h_prev = state.tensors["h"]
+        if self.training and self.gru.dropout > 0:  # nn.GRU applies the inter-layer dropout
+            y, h = self.gru(x[:, None, :], h_prev.transpose(0, 1).contiguous())
+            return y[:, 0], BackboneState({"h": h.transpose(0, 1)}, state.length + 1)
+        # one fused cell per layer: the same arithmetic as nn.GRU on one step (bit-identical on the
+        # CPU, tested) without its sequence set-up, which dominates a search step (150 -> 112 us)
+        g, hs = self.gru, []
+        for layer in range(self.num_layers):
+            x = torch.gru_cell(x, h_prev[:, layer], getattr(g, f"weight_ih_l{layer}"), getattr(g, f"weight_hh_l{layer}"),
+                               getattr(g, f"bias_ih_l{layer}"), getattr(g, f"bias_hh_l{layer}"))
+            hs.append(x)
+        return x, BackboneState({"h": torch.stack(hs, dim=1)}, state.length + 1)
 
 
 class _SSMLayer(nn.Module):

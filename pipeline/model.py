@@ -28,6 +28,7 @@ from typing import Any, NamedTuple
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from pipeline.backbones import BackboneState, build_backbone
 from pipeline.errors import LatmosModelError
@@ -155,7 +156,8 @@ class _CNNEncoder(nn.Module):
         if not isinstance(batch_norm, bool):
             raise LatmosModelError(f"cnn encoder batch_norm must be true or false, got {batch_norm!r}")
         self.conv = nn.Sequential(*layers)
-        self.pool = pool
+        self.pool, self.patch = pool, patch
+        self.map_hw = (h, w)
         feat = c if pool == "mean" else c * h * w
         # optional BatchNorm of the pooled features: removes what all frames share (the background,
         # which otherwise dominates the code and, through the input LayerNorm, shrinks the few
@@ -163,11 +165,33 @@ class _CNNEncoder(nn.Module):
         self.norm = nn.BatchNorm1d(feat) if batch_norm else None
         self.fc = nn.Linear(feat, out_dim)
 
+    # below this many frames the tile embedding runs as matrix products over the reshaped tiles: the
+    # same function as the convs, without their per-call set-up, which dominates a search step's
+    # 3-5 frames (measured 0.43 -> 0.25 ms per step on 32x32 frames); larger batches use the convs
+    SMALL_BATCH = 16
+
+    def _tile_features(self, x: torch.Tensor) -> torch.Tensor:
+        """The patch convs as matmuls: ``x [N, C, H, W]`` → feature map ``[N, C', h*w]``."""
+        n, c, _, _ = x.shape
+        (h, w), p = self.map_hw, self.patch
+        y = x.reshape(n, c, h, p, w, p).permute(0, 2, 4, 1, 3, 5).reshape(n, h * w, c * p * p)
+        convs = [m for m in self.conv if isinstance(m, nn.Conv2d)]
+        w0 = convs[0].weight.flatten(1)
+        if y.dtype == torch.uint8:  # fold the 1/255 into the first weight
+            y, w0 = y.float(), w0 / 255.0
+        y = F.leaky_relu(F.linear(y, w0, convs[0].bias))
+        for conv in convs[1:]:
+            y = F.leaky_relu(F.linear(y, conv.weight.flatten(1), conv.bias))
+        return y.transpose(1, 2)
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if x.dtype == torch.uint8:
-            x = x.float() / 255.0
-        y = self.conv(x)
-        y = y.mean(dim=(2, 3)) if self.pool == "mean" else y.flatten(1)
+        if self.patch is not None and x.shape[0] <= self.SMALL_BATCH:
+            y = self._tile_features(x)
+        else:
+            if x.dtype == torch.uint8:
+                x = x.float() / 255.0
+            y = self.conv(x).flatten(2)
+        y = y.mean(dim=-1) if self.pool == "mean" else y.flatten(1)
         if self.norm is not None:
             y = self.norm(y)
         return self.fc(y)

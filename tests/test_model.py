@@ -142,6 +142,41 @@ def test_patch_encoder_step_equals_forward(backbone, batch_norm):
         assert torch.equal(ya[..., 1:, :], yb[..., 1:, :]) and torch.equal(ya[..., 0, 1:], yb[..., 0, 1:])
 
 
+@pytest.mark.parametrize("pool,dtype", [("flatten", torch.uint8), ("mean", torch.float32)])
+def test_patch_encoder_small_batch_path_equals_convs(pool, dtype):
+    """Small batches (a search step's children) run the tile embedding as matmuls: same function."""
+    torch.manual_seed(7)
+    from pipeline.model import _CNNEncoder
+
+    enc = _CNNEncoder([3, 12, 8], 6, [5, 4], pool, patch=4, batch_norm=True)
+    x = torch.randint(0, 256, (enc.SMALL_BATCH + 4, 3, 12, 8), dtype=torch.uint8)
+    x = x if dtype == torch.uint8 else x.float() / 255
+    enc.train()
+    with torch.no_grad():
+        enc(x)  # move the running statistics
+    enc.eval()
+    with torch.no_grad():
+        big = enc(x)  # > SMALL_BATCH frames: the convs
+        small = enc(x[:3])  # the matmul path
+    assert small.shape == (3, 6)
+    assert torch.allclose(small, big[:3], atol=1e-5)
+
+
+def test_gru_step_is_bit_identical_to_nn_gru():
+    """The fused per-layer cell step gives exactly nn.GRU's one-step result."""
+    torch.manual_seed(8)
+    m = TaskModel(TaskModelConfig(obs_shape=[5], hidden_dim=16, backbone="gru", num_layers=3)).eval()
+    st = m.init_state(4)
+    x = torch.randn(4, 5)
+    with torch.no_grad():
+        _, st = m.step(x, st)
+        out, st2 = m.step(x * 2, st)
+        g = m.backbone.gru
+        y, h = g(m.embed_obs(x * 2)[:, None], st.tensors["h"].transpose(0, 1).contiguous())
+    assert torch.equal(out.latent, y[:, 0])
+    assert torch.equal(st2.tensors["h"], h.transpose(0, 1))
+
+
 def test_batch_norm_encoder_training_forward_ignores_padding():
     """In training mode the BatchNorm statistics come from the real frames only."""
     torch.manual_seed(6)
