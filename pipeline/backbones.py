@@ -182,6 +182,29 @@ class GRUBackbone(nn.Module):
     def init_state(self, batch_size: int, device: torch.device | str = "cpu") -> BackboneState:
         return BackboneState({"h": torch.zeros(batch_size, self.num_layers, self.gru.hidden_size, device=device)})
 
+    def layer_states(self, x: torch.Tensor, h0: torch.Tensor | None = None) -> torch.Tensor:
+        """Hidden states of every layer after every step: ``x [B, T, H]`` → ``[B, T, layers, H]``.
+
+        ``h0 [B, layers, H]`` continues from a given state (default zeros). The last layer's states
+        are ``forward(x)``; any step's states are the state to continue a branch from (prefix-tree
+        training, :mod:`pipeline.planning.train`). Same cells and inter-layer dropout as ``nn.GRU``.
+        """
+        g = self.gru
+        h = x.new_zeros(x.shape[0], self.num_layers, g.hidden_size) if h0 is None else h0
+        out = []
+        for t in range(x.shape[1]):
+            inp, hs = x[:, t], []
+            for layer in range(self.num_layers):
+                if layer:
+                    inp = F.dropout(inp, g.dropout, self.training)
+                inp = torch.gru_cell(inp, h[:, layer], getattr(g, f"weight_ih_l{layer}"),
+                                     getattr(g, f"weight_hh_l{layer}"), getattr(g, f"bias_ih_l{layer}"),
+                                     getattr(g, f"bias_hh_l{layer}"))
+                hs.append(inp)
+            h = torch.stack(hs, dim=1)
+            out.append(h)
+        return torch.stack(out, dim=1) if out else x.new_zeros(x.shape[0], 0, self.num_layers, g.hidden_size)
+
     def step(self, x: torch.Tensor, state: BackboneState) -> tuple[torch.Tensor, BackboneState]:
         h_prev = state.tensors["h"]
         if self.training and self.gru.dropout > 0:  # nn.GRU applies the inter-layer dropout

@@ -26,6 +26,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
 
+import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -33,7 +34,7 @@ from torch.nn import functional as F
 from pipeline.backbones import BackboneState, build_backbone
 from pipeline.errors import LatmosModelError
 
-__all__ = ["TaskModelConfig", "TaskModel", "TaskOutput", "BackboneState", "build_encoder"]
+__all__ = ["TaskModelConfig", "TaskModel", "TaskOutput", "BackboneState", "build_encoder", "tile_vocabulary"]
 
 MODEL_TYPE = "latmos-task-model"
 CONFIG_NAME, WEIGHTS_NAME = "config.json", "model.safetensors"
@@ -170,31 +171,76 @@ class _CNNEncoder(nn.Module):
     # 3-5 frames (measured 0.43 -> 0.25 ms per step on 32x32 frames); larger batches use the convs
     SMALL_BATCH = 16
 
-    def _tile_features(self, x: torch.Tensor) -> torch.Tensor:
-        """The patch convs as matmuls: ``x [N, C, H, W]`` → feature map ``[N, C', h*w]``."""
+    def split_tiles(self, x: torch.Tensor) -> torch.Tensor:
+        """Frames ``[N, C, H, W]`` → their tiles, flattened in the conv weights' order ``[N, h*w, C*P*P]``."""
         n, c, _, _ = x.shape
         (h, w), p = self.map_hw, self.patch
-        y = x.reshape(n, c, h, p, w, p).permute(0, 2, 4, 1, 3, 5).reshape(n, h * w, c * p * p)
+        return x.reshape(n, c, h, p, w, p).permute(0, 2, 4, 1, 3, 5).reshape(n, h * w, c * p * p)
+
+    def tile_codes(self, tiles: torch.Tensor) -> torch.Tensor:
+        """The patch convs as matmuls on flattened tiles ``[..., C*P*P]`` (uint8 or float) → ``[..., C']``."""
         convs = [m for m in self.conv if isinstance(m, nn.Conv2d)]
         w0 = convs[0].weight.flatten(1)
-        if y.dtype == torch.uint8:  # fold the 1/255 into the first weight
-            y, w0 = y.float(), w0 / 255.0
-        y = F.leaky_relu(F.linear(y, w0, convs[0].bias))
+        if tiles.dtype == torch.uint8:  # fold the 1/255 into the first weight
+            tiles, w0 = tiles.float(), w0 / 255.0
+        y = F.leaky_relu(F.linear(tiles, w0, convs[0].bias))
         for conv in convs[1:]:
             y = F.leaky_relu(F.linear(y, conv.weight.flatten(1), conv.bias))
-        return y.transpose(1, 2)
+        return y
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self.patch is not None and x.shape[0] <= self.SMALL_BATCH:
-            y = self._tile_features(x)
-        else:
-            if x.dtype == torch.uint8:
-                x = x.float() / 255.0
-            y = self.conv(x).flatten(2)
+    def _head(self, y: torch.Tensor) -> torch.Tensor:
+        """Feature map ``[N, C', h*w]`` → pool, BatchNorm, output layer."""
         y = y.mean(dim=-1) if self.pool == "mean" else y.flatten(1)
         if self.norm is not None:
             y = self.norm(y)
         return self.fc(y)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.patch is not None and x.shape[0] <= self.SMALL_BATCH:
+            return self._head(self.tile_codes(self.split_tiles(x)).transpose(1, 2))
+        if x.dtype == torch.uint8:
+            x = x.float() / 255.0
+        return self._head(self.conv(x).flatten(2))
+
+    def encode_tile_ids(self, vocab: torch.Tensor, ids: torch.Tensor) -> torch.Tensor:
+        """``forward`` of frames given as tile ids: ``ids [N, h*w]`` index the tile vocabulary
+        ``vocab [U, C*P*P]`` (from :func:`tile_vocabulary`). Each tile's code is computed once per
+        distinct tile, not once per cell — the training-time shortcut for grid worlds, whose frames
+        are made of a few dozen distinct tiles (the same function as ``forward``, tested)."""
+        if self.patch is None:
+            raise LatmosModelError("encode_tile_ids needs a patch (tile) encoder")
+        return self._head(self.tile_codes(vocab)[ids].transpose(1, 2))
+
+
+def tile_vocabulary(frames: np.ndarray, patch: int) -> tuple[np.ndarray, np.ndarray]:
+    """Split uint8 frames ``[N, C, H, W]`` into ``patch``-sized tiles and index their distinct contents.
+
+    Returns ``(vocab [U, C*P*P] uint8, ids [N, h*w] int64)`` with ``vocab[ids[n]]`` = frame n's tiles
+    in :meth:`_CNNEncoder.split_tiles` order (row-major cells). Tiles are hashed (64-bit, seeded)
+    and factorised; the result is then checked against every tile, and an exact sort-based
+    ``np.unique`` is used in the (never yet seen) case of a hash collision.
+    """
+    import pandas as pd
+
+    n, c, hh, ww = frames.shape
+    if hh % patch or ww % patch:
+        raise LatmosModelError(f"tile size {patch} does not divide the frame size {hh}x{ww}")
+    h, w = hh // patch, ww // patch
+    tiles = np.ascontiguousarray(frames.reshape(n, c, h, patch, w, patch).transpose(0, 2, 4, 1, 3, 5)
+                                 .reshape(n * h * w, c * patch * patch))
+    k = tiles.shape[1]
+    words = np.pad(tiles, ((0, 0), (0, (-k) % 4))).view(np.uint32) if k % 4 else tiles.view(np.uint32)
+    coef = np.random.default_rng(0x7A11E5).integers(1, 2**63, words.shape[1], dtype=np.uint64) | np.uint64(1)
+    key = np.zeros(len(tiles), dtype=np.uint64)
+    for j in range(words.shape[1]):
+        key += words[:, j].astype(np.uint64) * coef[j]  # wraps mod 2**64
+    codes, uniq = pd.factorize(key)
+    first = np.empty(len(uniq), dtype=np.int64)
+    first[codes] = np.arange(len(tiles))  # any tile of each code: all are checked below
+    vocab = tiles[first]
+    if not np.array_equal(vocab[codes], tiles):  # a hash collision: fall back to the exact sort
+        vocab, codes = np.unique(tiles, axis=0, return_inverse=True)
+    return vocab, np.asarray(codes, dtype=np.int64).reshape(n, h * w)
 
 
 def build_encoder(spec: dict[str, Any] | None, obs_shape: list[int]) -> tuple[nn.Module | None, int]:
@@ -257,6 +303,15 @@ class TaskModel(nn.Module):
             parts.append(self.encoder(flat_obs if len(self.obs_shape) > 1 else flat_obs.float()))
         x = torch.cat(parts, dim=-1) if len(parts) > 1 else parts[0]
         return self.input_proj(self.input_norm(x)).reshape(*lead, -1)
+
+    def embed_tile_ids(self, vocab: torch.Tensor, ids: torch.Tensor) -> torch.Tensor:
+        """:meth:`embed_obs` of image frames given as tile ids (see :func:`tile_vocabulary`): ``[N, H]``.
+
+        Needs a patch (tile) encoder without ``encoder_concat``; equal to ``embed_obs`` of the frames.
+        """
+        if not isinstance(self.encoder, _CNNEncoder) or self.encoder.patch is None or self.config.encoder_concat:
+            raise LatmosModelError("embed_tile_ids needs a patch (tile) image encoder with encoder_concat=false")
+        return self.input_proj(self.input_norm(self.encoder.encode_tile_ids(vocab, ids)))
 
     # -- full sequences -------------------------------------------------------------------
     def forward(self, obs: torch.Tensor, mask: torch.Tensor | None = None) -> TaskOutput:

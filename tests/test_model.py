@@ -162,6 +162,37 @@ def test_patch_encoder_small_batch_path_equals_convs(pool, dtype):
     assert torch.allclose(small, big[:3], atol=1e-5)
 
 
+@pytest.mark.parametrize("patch", [1, 2, 4])
+def test_tile_vocabulary_rebuilds_the_frames(patch, monkeypatch):
+    import numpy as np
+
+    from pipeline.model import tile_vocabulary
+
+    rng = np.random.default_rng(patch)
+    palette = rng.integers(0, 256, (5, 3, patch, patch), dtype=np.uint8)
+    cells = rng.integers(0, 5, (7, 3, 2))  # 7 frames of 3x2 cells
+    frames = palette[cells].transpose(0, 3, 1, 4, 2, 5).reshape(7, 3, 3 * patch, 2 * patch)
+    frames = np.ascontiguousarray(frames)
+    torch.manual_seed(0)
+    m = TaskModel(TaskModelConfig(obs_shape=[3, 3 * patch, 2 * patch], hidden_dim=8, backbone="gru", num_layers=1,
+                                  encoder_concat=False, encoder={"type": "cnn", "out_dim": 4, "patch": patch,
+                                                                 "channels": [5, 3], "pool": "flatten",
+                                                                 "batch_norm": True})).eval()
+    for collide in (False, True):
+        if collide:  # every tile hashed alike: the check catches it and the exact sort takes over
+            import pandas as pd
+            monkeypatch.setattr(pd, "factorize", lambda key: (np.zeros(len(key), np.int64), key[:1]))
+        vocab, ids = tile_vocabulary(frames, patch)
+        assert len(vocab) == len(np.unique(cells)) and ids.shape == (7, 6)
+        split = m.encoder.split_tiles(torch.from_numpy(frames))
+        assert torch.equal(torch.from_numpy(vocab)[torch.from_numpy(ids)], split)
+        with torch.no_grad():
+            assert torch.allclose(m.embed_tile_ids(torch.from_numpy(vocab), torch.from_numpy(ids)),
+                                  m.embed_obs(torch.from_numpy(frames)), atol=1e-5)
+    with pytest.raises(LatmosModelError, match="does not divide the frame size"):
+        tile_vocabulary(frames, patch + 1)
+
+
 def test_gru_step_is_bit_identical_to_nn_gru():
     """The fused per-layer cell step gives exactly nn.GRU's one-step result."""
     torch.manual_seed(8)

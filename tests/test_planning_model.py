@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.errors import LatmosModelError
-from pipeline.model import TaskModel, TaskModelConfig
+from pipeline.errors import LatmosConfigError, LatmosModelError
+from pipeline.model import TaskModel, TaskModelConfig, tile_vocabulary
 from pipeline.planning.astar import LatmosHeuristic, ModelEvaluator, astar, make_heuristic
 from pipeline.planning.demos import build_dataset, load_layouts
 from pipeline.planning.env import load_layout
 from pipeline.planning.evaluate import SeedOverlapWarning, evaluate, load_planner_model
 from pipeline.planning.observations import ObservationFn
-from pipeline.planning.train import PlannerTrainConfig, build_model, sequence_logits, train_planner
+from pipeline.planning.train import PlannerTrainConfig, _loss, build_model, sequence_logits, train_planner, tree_loss
 
 ENV8 = "MiniGrid-DoorKey-8x8-v0"
 LATMOS = Path(sys.executable).with_name("latmos")
@@ -88,6 +88,62 @@ def test_sequence_logits_equal_forward():
             a = sequence_logits(model, table, idx, mask)
             b = model(table[idx], mask).accept_logits
         np.testing.assert_allclose(a[mask].numpy(), b[mask].numpy(), atol=1e-5)
+        if obs_type == "image":  # frames as tile ids: the same logits, in eval and in training mode
+            vocab, ids = tile_vocabulary(ds.table, 4)
+            tiles = (torch.from_numpy(vocab), torch.from_numpy(ids))
+            for train in (False, True):
+                model.train(train)
+                with torch.no_grad():
+                    c = sequence_logits(model, table, idx, mask, tiles)
+                    d = sequence_logits(model, table, idx, mask)
+                np.testing.assert_allclose(c[mask].numpy(), d[mask].numpy(), atol=1e-5)
+
+
+@pytest.mark.parametrize("obs_type", ["vector", "image"])
+def test_prefix_tree_loss_equals_the_sequence_loss(obs_type):
+    """batching='tree': the loss, its gradients and the step counts equal the padded per-sequence loss."""
+    ds = build_dataset(load_layouts(ENV8, [0, 1]), obs_type, num_starts=3, seed=0, tile_size=4)
+    groups = ds.groups()
+    assert sum(len(g) for g in groups) == len(ds) and all(ds.is_positive[g[0]] and not ds.is_positive[g[1:]].any()
+                                                          for g in groups)
+    for g in groups:  # every negative continues its positive's prefix
+        for j in g[1:]:
+            k = ds.branch[j]
+            assert ds.parent[j] == g[0] and np.array_equal(ds.sequences[j][:k], ds.sequences[g[0]][:k])
+    torch.manual_seed(0)
+    model = build_model(PlannerTrainConfig(obs_type=obs_type, hidden_dim=16, num_layers=2, cnn_channels=[4, 8]),
+                        ds.obs_shape, 4).train()
+    table = torch.from_numpy(ds.table)
+    tiles = None
+    if obs_type == "image":
+        vocab, ids = tile_vocabulary(ds.table, 4)
+        tiles = (torch.from_numpy(vocab), torch.from_numpy(ids))
+    sel = groups[:4]
+    loss_t, correct_t, steps_t = tree_loss(model, table, ds, sel, tiles)
+    rows = np.concatenate(sel)
+    t = max(len(ds.sequences[j]) for j in rows)
+    idx, lab = torch.zeros(len(rows), t, dtype=torch.long), torch.zeros(len(rows), t, dtype=torch.long)
+    mask = torch.zeros(len(rows), t, dtype=torch.bool)
+    for r, j in enumerate(rows):
+        n = len(ds.sequences[j])
+        idx[r, :n], lab[r, :n], mask[r, :n] = torch.from_numpy(ds.sequences[j]), torch.from_numpy(ds.labels[j]), True
+    loss_b, correct_b = _loss(sequence_logits(model, table, idx, mask, tiles), lab, mask)
+    assert abs(float(loss_t.detach()) - float(loss_b.detach())) < 1e-5
+    assert correct_t == int(correct_b) and steps_t == int(mask.sum())
+    params = list(model.parameters())
+    for a, b in zip(torch.autograd.grad(loss_t, params), torch.autograd.grad(loss_b, params)):
+        assert torch.allclose(a, b, atol=1e-6)
+
+
+def test_prefix_tree_training_is_seeded_and_needs_gru():
+    cfg = dict(obs_type="vector", batching="tree", seed=5, **TINY)
+    r1, r2 = train_planner(PlannerTrainConfig(**cfg)), train_planner(PlannerTrainConfig(**cfg))
+    assert all(torch.equal(a, b) for a, b in zip(r1.model.state_dict().values(), r2.model.state_dict().values()))
+    assert r1.history[-1]["loss"] > 0
+    with pytest.raises(LatmosConfigError, match="need the gru backbone"):
+        train_planner(PlannerTrainConfig(**{**cfg, "backbone": "attention"}))
+    with pytest.raises(LatmosConfigError, match="unknown batching"):
+        train_planner(PlannerTrainConfig(**{**cfg, "batching": "sorted"}))
 
 
 def test_training_is_seeded_and_saves_planning_meta(tmp_path):

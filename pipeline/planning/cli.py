@@ -43,6 +43,12 @@ def add_subparser(subparsers) -> None:
                          "stride = tile size, 1x1 conv, flatten, BatchNorm, linear); cnn = 3x3 stride-2 convs down "
                          "to 1x1 with a mean pool (the earlier default; did not learn); linear = no conv, the "
                          "input projection of the flattened frame")
+    tr.add_argument("--cnn-channels", type=_int_list, default=None, metavar="C1,C2",
+                    help="LATMOS-v encoder channels (patch: tile embedding, 1x1 conv; default 32,32 on 8x8, "
+                         "32,8 on 16x16)")
+    tr.add_argument("--batching", choices=["bucket", "tree"], default=None,
+                    help="bucket (default): random batches of similar-length sequences; tree (gru): whole "
+                         "demonstrations per batch, evaluated on their prefix tree (same loss, less work)")
     tr.add_argument("--max-neg-len", type=int, default=None, help="random steps after each deviation point")
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--threads", type=int, default=None, help="torch CPU threads (default 1)")
@@ -66,6 +72,16 @@ def add_subparser(subparsers) -> None:
     ev.set_defaults(func=_eval)
 
 
+def _int_list(text: str) -> list[int]:
+    try:
+        vals = [int(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    if not vals or min(vals) < 1:
+        raise argparse.ArgumentTypeError(f"channels must be positive integers, got {text!r}")
+    return vals
+
+
 def _threads(n: int | None) -> None:
     if n:
         import torch
@@ -82,7 +98,8 @@ def _train(args: argparse.Namespace) -> int:
     for arg, name in [("epochs", "epochs"), ("starts", "num_starts"), ("hidden_dim", "hidden_dim"),
                       ("backbone", "backbone"), ("num_layers", "num_layers"), ("batch_size", "batch_size"),
                       ("lr", "lr"), ("image_size", "image_size"),
-                      ("image_encoder", "image_encoder"), ("max_neg_len", "max_neg_len")]:
+                      ("image_encoder", "image_encoder"), ("cnn_channels", "cnn_channels"), ("batching", "batching"),
+                      ("max_neg_len", "max_neg_len")]:
         if getattr(args, arg) is not None:
             setattr(cfg, name, getattr(args, arg))
     log = None if args.quiet else (lambda m: print(m, file=sys.stderr))

@@ -46,6 +46,9 @@ class DemoDataset:
         labels: list of int64 0/1 arrays (per-prefix acceptance labels), same lengths.
         is_positive: bool per sequence (a whole positive demonstration).
         obs_shape: the model's ``obs_shape``.
+        parent: per sequence, the index of the positive demonstration it branches from (itself for a
+            positive): a negative is ``parent``'s first ``branch`` steps, then its own tail.
+        branch: per sequence, the length of the prefix shared with ``parent`` (a positive: its length).
     """
 
     table: np.ndarray
@@ -53,6 +56,16 @@ class DemoDataset:
     labels: list[np.ndarray]
     is_positive: np.ndarray
     obs_shape: list[int]
+    parent: np.ndarray | None = None
+    branch: np.ndarray | None = None
+
+    def groups(self) -> list[np.ndarray]:
+        """Sequence indices per demonstration: the positive first, then the negatives branching from it."""
+        if self.parent is None:
+            raise ValueError("this dataset has no parent/branch structure")
+        order = np.argsort(self.parent, kind="stable")
+        cuts = np.flatnonzero(np.diff(self.parent[order])) + 1
+        return [g[np.argsort(~self.is_positive[g], kind="stable")] for g in np.split(order, cuts)]
 
     def __len__(self) -> int:
         return len(self.sequences)
@@ -119,7 +132,7 @@ def build_dataset(layouts: list[Layout], obs_type: str, num_starts: int = 40, se
     rng = np.random.default_rng(seed)
     index: dict[tuple[int, TaskState], int] = {}
     rows: list[np.ndarray] = []
-    seqs, labs, pos = [], [], []
+    seqs, labs, pos, parent, branch = [], [], [], [], []
     obs_shape: list[int] | None = None
     for li, layout in enumerate(layouts):
         obs_fn = ObservationFn(layout, obs_type, tile_size)
@@ -134,8 +147,19 @@ def build_dataset(layouts: list[Layout], obs_type: str, num_starts: int = 40, se
                     i = index[key] = len(rows)
                     rows.append(obs_fn(s))
                 ids.append(i)
-            seqs.append(np.asarray(ids, dtype=np.int64))
+            ids = np.asarray(ids, dtype=np.int64)
+            if positive:
+                parent.append(len(seqs))
+                branch.append(len(ids))
+            else:  # demo_paths yields a positive, then the negatives that keep its prefixes
+                k = int(sum(labels))
+                if not np.array_equal(ids[:k], seqs[parent[-1]][:k]):
+                    raise AssertionError("a negative does not continue its positive's prefix")
+                parent.append(parent[-1])
+                branch.append(k)
+            seqs.append(ids)
             labs.append(np.asarray(labels, dtype=np.int64))
             pos.append(positive)
     table = np.stack(rows)
-    return DemoDataset(table, seqs, labs, np.asarray(pos, dtype=bool), list(obs_shape or []))
+    return DemoDataset(table, seqs, labs, np.asarray(pos, dtype=bool), list(obs_shape or []),
+                       np.asarray(parent, dtype=np.int64), np.asarray(branch, dtype=np.int64))

@@ -22,7 +22,8 @@ import torch
 import torch.nn.functional as F
 
 from pipeline.errors import LatmosConfigError
-from pipeline.model import TaskModel, TaskModelConfig
+from pipeline.backbones import GRUBackbone
+from pipeline.model import TaskModel, TaskModelConfig, tile_vocabulary
 from pipeline.planning.demos import DemoDataset, build_dataset, load_layouts
 from pipeline.planning.env import check_env_id
 from pipeline.planning.observations import OBS_TYPES, default_tile_size
@@ -33,6 +34,7 @@ __all__ = ["PlannerTrainConfig", "TrainResult", "train_planner", "build_model", 
 
 PLANNER_KIND = "latmos-planner"
 IMAGE_ENCODERS = ("patch", "cnn", "linear")
+BATCHINGS = ("bucket", "tree")
 
 
 @dataclass
@@ -55,9 +57,14 @@ class PlannerTrainConfig:
             (the earlier default, which did not learn); ``linear``: no conv, the LayerNorm + input
             projection of the flattened frame.
         cnn_channels, cnn_out: channels and output width of the encoder. Default channels: ``patch``
-            32 (tile embedding), 32 (1x1); ``cnn`` enough stride-2 layers (16, 32, 64, 64, ...) to
+            32 (tile embedding), then a 1x1 conv to 32 on 8x8 and 8 on 16x16
+            (:func:`patch_channels_for`); ``cnn`` enough stride-2 layers (16, 32, 64, 64, ...) to
             bring the frame down to 1×1.
         epochs, batch_size, lr, weight_decay, seed: optimisation.
+        batching: ``bucket`` (default): random batches of ``batch_size`` sequences of similar length;
+            ``tree`` (GRU only): batches of whole demonstrations — a positive with all its negatives,
+            about ``batch_size`` sequences — evaluated on their prefix tree (:func:`tree_loss`): the
+            same per-sequence loss for several times less GRU work on long plans (16x16).
     """
 
     env_id: str = "MiniGrid-DoorKey-8x8-v0"
@@ -79,6 +86,7 @@ class PlannerTrainConfig:
     lr: float = 2e-3
     weight_decay: float = 0.0
     seed: int = 0
+    batching: str = "bucket"
 
     def validate(self) -> None:
         check_env_id(self.env_id)
@@ -86,6 +94,10 @@ class PlannerTrainConfig:
             raise LatmosConfigError(f"unknown --obs {self.obs_type!r}; choose vector or image")
         if self.image_encoder not in IMAGE_ENCODERS:
             raise LatmosConfigError(f"unknown image encoder {self.image_encoder!r}; choose patch, cnn or linear")
+        if self.batching not in BATCHINGS:
+            raise LatmosConfigError(f"unknown batching {self.batching!r}; choose bucket or tree")
+        if self.batching == "tree" and self.backbone != "gru":
+            raise LatmosConfigError("prefix-tree batches (batching='tree') need the gru backbone")
         if not self.train_seeds:
             raise LatmosConfigError("no training seeds")
         for name in ("num_starts", "max_neg_len", "hidden_dim", "num_layers", "epochs", "batch_size", "image_size"):
@@ -125,7 +137,8 @@ def build_model(cfg: PlannerTrainConfig, obs_shape: list[int], tile_size: int | 
         if not tile_size:
             raise LatmosConfigError("the patch image encoder needs the tile size")
         mc = TaskModelConfig(**common, encoder={"type": "cnn", "out_dim": cfg.cnn_out, "patch": int(tile_size),
-                                                "channels": list(cfg.cnn_channels or [32, 32]), "pool": "flatten",
+                                                "channels": list(cfg.cnn_channels or patch_channels_for(obs_shape, tile_size)),
+                                                "pool": "flatten",
                                                 "batch_norm": True},
                              encoder_concat=False, input_norm=True)
     elif cfg.obs_type == "image":
@@ -137,26 +150,111 @@ def build_model(cfg: PlannerTrainConfig, obs_shape: list[int], tile_size: int | 
     return TaskModel(mc)
 
 
+def patch_channels_for(obs_shape: list[int], tile_size: int, max_code: int = 2048) -> list[int]:
+    """Default channels of the tile encoder: a 32-d tile embedding, then a 1x1 conv to as many
+    channels (8 to 32) as keep the flattened code at most ``max_code`` wide — 32 on 8x8 (64 cells),
+    8 on 16x16 (256 cells), where a 32-channel map (8192 features per frame) made training 3x slower."""
+    cells = (obs_shape[1] // tile_size) * (obs_shape[2] // tile_size)
+    return [32, max(8, min(32, max_code // max(1, cells)))]
+
+
 def cnn_channels_for(obs_shape: list[int]) -> list[int]:
     """Channels of stride-2 conv layers that bring a ``[C, H, W]`` frame down to 1×1."""
     n = max(1, math.ceil(math.log2(max(obs_shape[1:]))))
     return [min(64, 16 * 2 ** i) for i in range(n)]
 
 
-def sequence_logits(model: TaskModel, table: torch.Tensor, idx: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+def sequence_logits(model: TaskModel, table: torch.Tensor, idx: torch.Tensor, mask: torch.Tensor,
+                    tiles: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
     """Acceptance logits ``[B, T, 2]`` of index sequences ``idx [B, T]`` over an observation table.
 
     Encodes each distinct observation of the batch once, then runs the backbone and head; equal to
     ``model(table[idx], mask).accept_logits`` at real steps in eval mode (padding is on the right,
     the backbone is causal). In training mode a BatchNorm encoder normalises over the batch's
-    distinct frames here (over all real frames in ``forward``).
+    distinct frames here (over all real frames in ``forward``). ``tiles = (vocab, ids)`` (from
+    :func:`pipeline.model.tile_vocabulary` of the table) encodes the frames from their tile ids,
+    each distinct tile once (patch encoders; the same function, several times faster).
     """
     uniq, inv = torch.unique(idx[mask], return_inverse=True)
-    emb = model.embed_obs(table[uniq])
+    emb = model.embed_obs(table[uniq]) if tiles is None else model.embed_tile_ids(tiles[0], tiles[1][uniq])
     x = emb.new_zeros(*idx.shape, emb.shape[-1])
     x[mask] = emb[inv]
     latent = model.backbone(x) * mask[..., None].to(emb.dtype)
     return model.accept_head(latent)
+
+
+def tree_loss(model: TaskModel, table: torch.Tensor, data: DemoDataset, group_list: list[np.ndarray],
+              tiles: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, int, int]:
+    """The per-sequence mean cross-entropy of whole demonstrations, computed on their prefix tree.
+
+    A demonstration's negatives repeat its positive's prefix, so the GRU runs once over each positive
+    (keeping every layer's state at every step, :meth:`GRUBackbone.layer_states`) and each negative
+    only over its own tail, continued from the positive's state at its branch point. A prefix step
+    of the positive is weighted by the sum of ``1 / len`` of the sequences that contain it, so the
+    loss equals the mean over these sequences of their mean step loss, as in ``_loss`` (tested);
+    the GRU work drops from the sum of all sequence lengths to the size of the tree.
+
+    Returns:
+        (loss, correct steps, steps), steps counted per sequence as in ``_loss``.
+    """
+    if not isinstance(model.backbone, GRUBackbone):
+        raise LatmosConfigError("prefix-tree batches (batching='tree') need the gru backbone")
+    pos = [data.sequences[g[0]] for g in group_list]
+    negs = [(gi, j) for gi, g in enumerate(group_list) for j in g[1:]]
+    n_g, l_max = len(pos), max(len(p) for p in pos)
+    tails = [data.sequences[j][data.branch[j]:] for _, j in negs]
+    t_max = max((len(t) for t in tails), default=1)
+    p_idx = torch.zeros(n_g, l_max, dtype=torch.long)
+    p_lab = torch.zeros(n_g, l_max, dtype=torch.long)
+    p_mask = torch.zeros(n_g, l_max, dtype=torch.bool)
+    w_pos = np.zeros((n_g, l_max))
+    mult = np.zeros((n_g, l_max), dtype=np.int64)
+    for gi, p in enumerate(pos):
+        p_idx[gi, :len(p)] = torch.from_numpy(p)
+        p_lab[gi, :len(p)] = torch.from_numpy(data.labels[group_list[gi][0]])
+        p_mask[gi, :len(p)] = True
+        w_pos[gi, :len(p)] = 1.0 / len(p)
+        mult[gi, :len(p)] = 1
+    t_idx = torch.zeros(len(negs), t_max, dtype=torch.long)
+    t_lab = torch.zeros(len(negs), t_max, dtype=torch.long)
+    t_mask = torch.zeros(len(negs), t_max, dtype=torch.bool)
+    w_tail = np.zeros((len(negs), t_max))
+    for r, ((gi, j), tail) in enumerate(zip(negs, tails)):
+        k, n = int(data.branch[j]), len(data.sequences[j])
+        t_idx[r, :len(tail)] = torch.from_numpy(tail)
+        t_lab[r, :len(tail)] = torch.from_numpy(data.labels[j][k:])
+        t_mask[r, :len(tail)] = True
+        w_tail[r, :len(tail)] = 1.0 / n
+        w_pos[gi, :k] += 1.0 / n
+        mult[gi, :k] += 1
+    real = torch.cat([p_idx[p_mask], t_idx[t_mask]])
+    uniq, inv = torch.unique(real, return_inverse=True)
+    emb = model.embed_obs(table[uniq]) if tiles is None else model.embed_tile_ids(tiles[0], tiles[1][uniq])
+    n_p = int(p_mask.sum())
+    x_pos = emb.new_zeros(n_g, l_max, emb.shape[-1])
+    x_pos[p_mask] = emb[inv[:n_p]]
+    x_tail = emb.new_zeros(len(negs), t_max, emb.shape[-1])
+    x_tail[t_mask] = emb[inv[n_p:]]
+    s_pos = model.backbone.layer_states(x_pos)  # [G, L, layers, H]
+    rows = torch.tensor([gi for gi, _ in negs], dtype=torch.long)
+    cols = torch.tensor([int(data.branch[j]) - 1 for _, j in negs], dtype=torch.long)
+    s_tail = model.backbone.layer_states(x_tail, s_pos[rows, cols])
+    logit_pos, logit_tail = model.accept_head(s_pos[:, :, -1]), model.accept_head(s_tail[:, :, -1])
+    # a negative's prefix is its positive's (build_dataset checks the ids; both are labelled 1 there);
+    # padded entries have weight 0
+    ce_pos = F.cross_entropy(logit_pos.reshape(-1, 2), p_lab.reshape(-1), reduction="none")
+    ce_tail = F.cross_entropy(logit_tail.reshape(-1, 2), t_lab.reshape(-1), reduction="none")
+    loss = ((ce_pos * torch.from_numpy(w_pos).float().reshape(-1)).sum()
+            + (ce_tail * torch.from_numpy(w_tail).float().reshape(-1)).sum()) / (n_g + len(negs))
+    ok_pos = (logit_pos.argmax(-1) == p_lab).numpy()
+    ok_tail = ((logit_tail.argmax(-1) == t_lab) & t_mask).numpy()
+    correct = int((ok_pos * mult).sum() + ok_tail.sum())
+    return loss, correct, int(mult.sum() + t_mask.sum())
+
+
+def _tree_batches(groups: list[np.ndarray], order: np.ndarray, per_batch: int):
+    for i in range(0, len(order), per_batch):
+        yield [groups[g] for g in order[i:i + per_batch]]
 
 
 def _batches(data: DemoDataset, order: np.ndarray, batch_size: int):
@@ -220,8 +318,22 @@ def train_planner(cfg: PlannerTrainConfig, out_dir: str | Path | None = None, pr
             f"{data.num_steps} steps, {len(data.table)} distinct observations ({data_seconds:.1f} s)")
     model = build_model(cfg, data.obs_shape, tile)
     table = torch.from_numpy(data.table)
+    tiles = None
+    if cfg.obs_type == "image" and cfg.image_encoder == "patch":
+        # frames as ids into their few dozen distinct tiles: each tile is embedded once per batch
+        t2 = time.perf_counter()
+        vocab, ids = tile_vocabulary(data.table, int(tile))
+        tiles = (torch.from_numpy(vocab), torch.from_numpy(ids))
+        data_seconds += time.perf_counter() - t2
+        if log:
+            log(f"tiles: {len(vocab)} distinct {tile}x{tile} tiles in {ids.size} cells ({time.perf_counter() - t2:.1f} s)")
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    n_batches = math.ceil(len(data) / cfg.batch_size)
+    if cfg.batching == "tree":
+        groups = data.groups()
+        per_batch = max(1, round(cfg.batch_size * len(groups) / len(data)))  # demonstrations per batch
+        n_batches = math.ceil(len(groups) / per_batch)
+    else:
+        n_batches = math.ceil(len(data) / cfg.batch_size)
     total = cfg.epochs * n_batches
     # the schedule of pipeline.optim.lr_factor(i, total), written with pi * i / total instead of
     # pi * (i / total): they differ in the last bit, and this form reproduces the documented models
@@ -233,19 +345,23 @@ def train_planner(cfg: PlannerTrainConfig, out_dir: str | Path | None = None, pr
     model.train()
     with progress_bar(total, desc=f"train {cfg.obs_type}", unit="batch", enable=progress) as bar:
         for epoch in range(cfg.epochs):
-            order = _bucketed_order(data, rng, cfg.batch_size)
             tot_loss, tot_correct, tot_steps = 0.0, 0, 0
-            for idx, lab, mask in _batches(data, order, cfg.batch_size):
-                logits = sequence_logits(model, table, idx, mask)
-                loss, correct = _loss(logits, lab, mask)
+            if cfg.batching == "tree":
+                batches = ((*tree_loss(model, table, data, gl, tiles), sum(len(g) for g in gl))
+                           for gl in _tree_batches(groups, rng.permutation(len(groups)), per_batch))
+            else:
+                batches = ((*_loss(sequence_logits(model, table, idx, mask, tiles), lab, mask), int(mask.sum()), len(idx))
+                           for idx, lab, mask in _batches(data, _bucketed_order(data, rng, cfg.batch_size),
+                                                          cfg.batch_size))
+            for loss, correct, steps, n_seq in batches:
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
                 opt.step()
                 sched.step()
-                tot_loss += float(loss.detach()) * len(idx)
+                tot_loss += float(loss.detach()) * n_seq
                 tot_correct += int(correct)
-                tot_steps += int(mask.sum())
+                tot_steps += int(steps)
                 bar.update(1)
             rec = {"epoch": epoch + 1, "loss": tot_loss / len(data), "step_accuracy": tot_correct / tot_steps,
                    "seconds": time.perf_counter() - t1}
