@@ -28,7 +28,9 @@ from pipeline.model import TaskModel
 
 __all__ = ["ExtractionResult", "extract_dfa", "extract_dfa_signature", "extract_best", "label_dfa", "agreement"]
 
-DEFAULT_KS = (2, 3, 4, 5, 6, 8, 10, 12, 16, 20, 24, 32)
+#: cluster counts tried (48 and 64 were added when an SSM cell chose 32, the top of the range, at
+#: 0.990 agreement with its model; with 64 it chose 48 at 1.000)
+DEFAULT_KS = (2, 3, 4, 5, 6, 8, 10, 12, 16, 20, 24, 32, 48, 64)
 #: agreements within this of the best count as ties (the smaller k wins)
 TIE = 0.002
 
