@@ -60,7 +60,8 @@ class TaskModelConfig:
             and the further ``channels`` are 1x1 convs (P must divide H and W; for grid worlds, P = the
             tile size, with ``pool="flatten"`` to keep each tile's position); ``"batch_norm": true``
             adds a BatchNorm of the pooled features before the output layer (running statistics in
-            eval mode, so ``step()`` equals ``forward()`` there).
+            eval mode, so ``step()`` equals ``forward()`` there); ``"keypoints": true`` also feeds the
+            output layer each channel's soft-argmax cell position (x, y in [-1, 1]).
         encoder_concat: concatenate the encoder output to the flattened observation (eq. 3) instead
             of replacing it.
         input_norm: LayerNorm the (encoded) observation before the input projection; evens out the
@@ -131,7 +132,8 @@ class _CNNEncoder(nn.Module):
     """
 
     def __init__(self, in_shape: list[int], out_dim: int, channels: list[int] | None = None,
-                 pool: str = "mean", patch: int | None = None, batch_norm: bool = False) -> None:
+                 pool: str = "mean", patch: int | None = None, batch_norm: bool = False,
+                 keypoints: bool = False) -> None:
         super().__init__()
         if pool not in ("mean", "flatten"):
             raise LatmosModelError(f"cnn encoder pool must be 'mean' or 'flatten', got {pool!r}")
@@ -164,7 +166,13 @@ class _CNNEncoder(nn.Module):
         # which otherwise dominates the code and, through the input LayerNorm, shrinks the few
         # tiles that change from step to step); running statistics in eval mode
         self.norm = nn.BatchNorm1d(feat) if batch_norm else None
-        self.fc = nn.Linear(feat, out_dim)
+        if not isinstance(keypoints, bool):
+            raise LatmosModelError(f"cnn encoder keypoints must be true or false, got {keypoints!r}")
+        self.keypoints = keypoints
+        if keypoints:  # per channel: the softmax-weighted mean cell position (x, y) in [-1, 1]
+            gy, gx = torch.meshgrid(torch.linspace(-1, 1, h), torch.linspace(-1, 1, w), indexing="ij")
+            self.register_buffer("grid", torch.stack([gx.flatten(), gy.flatten()], dim=1), persistent=False)
+        self.fc = nn.Linear(feat + (2 * c if keypoints else 0), out_dim)
 
     # below this many frames the tile embedding runs as matrix products over the reshaped tiles: the
     # same function as the convs, without their per-call set-up, which dominates a search step's
@@ -188,12 +196,19 @@ class _CNNEncoder(nn.Module):
             y = F.leaky_relu(F.linear(y, conv.weight.flatten(1), conv.bias))
         return y
 
-    def _head(self, y: torch.Tensor) -> torch.Tensor:
-        """Feature map ``[N, C', h*w]`` → pool, BatchNorm, output layer."""
-        y = y.mean(dim=-1) if self.pool == "mean" else y.flatten(1)
+    def _head(self, y: torch.Tensor, keypoints: torch.Tensor | None = None) -> torch.Tensor:
+        """Feature map ``[N, C', h*w]`` → pool, BatchNorm, (keypoints), output layer."""
+        pooled = y.mean(dim=-1) if self.pool == "mean" else y.flatten(1)
         if self.norm is not None:
-            y = self.norm(y)
-        return self.fc(y)
+            pooled = self.norm(pooled)
+        if self.keypoints:
+            if keypoints is None:  # per channel: softmax over the cells, mean (x, y)
+                keypoints = (y.softmax(dim=-1) @ self.grid).flatten(1)
+            # fc of [pooled, keypoints] as two products: a concatenation hands the BatchNorm a strided
+            # gradient, whose backward was 20x slower
+            feat = pooled.shape[1]
+            return F.linear(pooled, self.fc.weight[:, :feat], self.fc.bias) + F.linear(keypoints, self.fc.weight[:, feat:])
+        return self.fc(pooled)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.patch is not None and x.shape[0] <= self.SMALL_BATCH:
@@ -209,7 +224,19 @@ class _CNNEncoder(nn.Module):
         are made of a few dozen distinct tiles (the same function as ``forward``, tested)."""
         if self.patch is None:
             raise LatmosModelError("encode_tile_ids needs a patch (tile) encoder")
-        return self._head(self.tile_codes(vocab)[ids].transpose(1, 2))
+        codes = self.tile_codes(vocab)  # [U, C']
+        keypoints = None
+        if self.keypoints:
+            # the cell softmax per channel from tile counts: sum_p exp(code[ids[n, p]]) (x_p, y_p) is
+            # sum_u exp(code[u]) * (sum of the positions of the cells holding tile u); exp(code - max
+            # over tiles) is the same softmax (a per-channel constant cancels)
+            n, hw = ids.shape
+            e = (codes - codes.detach().max(dim=0).values).exp()
+            count = codes.new_zeros(n, len(vocab)).scatter_add_(1, ids, codes.new_ones(n, hw))
+            where = codes.new_zeros(n, len(vocab), 2).scatter_add_(1, ids[..., None].expand(n, hw, 2),
+                                                                   self.grid[None].expand(n, hw, 2))
+            keypoints = (torch.einsum("nuk,uc->nck", where, e) / (count @ e)[..., None]).flatten(1)
+        return self._head(codes[ids].transpose(1, 2), keypoints)
 
 
 def tile_vocabulary(frames: np.ndarray, patch: int) -> tuple[np.ndarray, np.ndarray]:
@@ -259,7 +286,7 @@ def build_encoder(spec: dict[str, Any] | None, obs_shape: list[int]) -> tuple[nn
         if len(obs_shape) != 3:
             raise LatmosModelError(f"cnn encoder needs image observations [C, H, W], got {obs_shape}")
         return _CNNEncoder(list(obs_shape), out_dim, spec.get("channels"), spec.get("pool", "mean"),
-                           spec.get("patch"), spec.get("batch_norm", False)), out_dim
+                           spec.get("patch"), spec.get("batch_norm", False), spec.get("keypoints", False)), out_dim
     raise LatmosModelError(f"unknown encoder type {kind!r}; choose mlp or cnn")
 
 

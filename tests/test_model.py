@@ -193,6 +193,34 @@ def test_tile_vocabulary_rebuilds_the_frames(patch, monkeypatch):
         tile_vocabulary(frames, patch + 1)
 
 
+def test_keypoint_encoder_paths_agree():
+    """keypoints: per-channel soft-argmax cell coordinates; convs, small-batch matmuls and tile ids agree."""
+    import numpy as np
+
+    from pipeline.model import tile_vocabulary
+
+    rng = np.random.default_rng(3)
+    palette = rng.integers(0, 256, (5, 3, 2, 2), dtype=np.uint8)
+    cells = rng.integers(0, 5, (20, 4, 3))
+    frames = np.ascontiguousarray(palette[cells].transpose(0, 3, 1, 4, 2, 5).reshape(20, 3, 8, 6))
+    torch.manual_seed(0)
+    m = TaskModel(TaskModelConfig(obs_shape=[3, 8, 6], hidden_dim=8, backbone="gru", num_layers=1, encoder_concat=False,
+                                  encoder={"type": "cnn", "out_dim": 4, "patch": 2, "channels": [5, 3], "pool": "flatten",
+                                           "batch_norm": True, "keypoints": True}))
+    assert m.encoder.fc.in_features == 3 * 12 + 2 * 3
+    vocab, ids = tile_vocabulary(frames, 2)
+    v, i, x = torch.from_numpy(vocab), torch.from_numpy(ids), torch.from_numpy(frames)
+    for train in (True, False):
+        m.train(train)
+        with torch.no_grad():
+            assert torch.allclose(m.embed_tile_ids(v, i), m.embed_obs(x), atol=1e-5)  # 20 frames: the convs
+            if not train:
+                assert torch.allclose(m.embed_obs(x[:3]), m.embed_obs(x)[:3], atol=1e-5)  # matmul path
+    with pytest.raises(LatmosModelError, match="keypoints must be true or false"):
+        TaskModel(TaskModelConfig(obs_shape=[3, 8, 6], hidden_dim=8, num_layers=1, num_heads=2, encoder_concat=False,
+                                  encoder={"type": "cnn", "patch": 2, "pool": "flatten", "keypoints": 1}))
+
+
 def test_gru_step_is_bit_identical_to_nn_gru():
     """The fused per-layer cell step gives exactly nn.GRU's one-step result."""
     torch.manual_seed(8)

@@ -146,6 +146,14 @@ def test_prefix_tree_training_is_seeded_and_needs_gru():
         train_planner(PlannerTrainConfig(**{**cfg, "batching": "sorted"}))
 
 
+def test_keypoints_need_the_patch_image_encoder():
+    with pytest.raises(LatmosConfigError, match="keypoints need image observations"):
+        PlannerTrainConfig(obs_type="vector", keypoints=True).validate()
+    with pytest.raises(LatmosConfigError, match="keypoints need image observations"):
+        PlannerTrainConfig(obs_type="image", image_encoder="cnn", keypoints=True).validate()
+    PlannerTrainConfig(obs_type="image", keypoints=True).validate()
+
+
 def test_training_is_seeded_and_saves_planning_meta(tmp_path):
     r1 = train_planner(PlannerTrainConfig(obs_type="vector", seed=3, **TINY), tmp_path / "a")
     r2 = train_planner(PlannerTrainConfig(obs_type="vector", seed=3, **TINY))

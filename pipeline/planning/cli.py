@@ -46,6 +46,8 @@ def add_subparser(subparsers) -> None:
     tr.add_argument("--cnn-channels", type=_int_list, default=None, metavar="C1,C2",
                     help="LATMOS-v encoder channels (patch: tile embedding, 1x1 conv; default 32,32 on 8x8, "
                          "32,8 on 16x16)")
+    tr.add_argument("--keypoints", action="store_true", default=None,
+                    help="LATMOS-v patch encoder: add per-channel soft-argmax cell coordinates to the code")
     tr.add_argument("--batching", choices=["bucket", "tree"], default=None,
                     help="bucket (default): random batches of similar-length sequences; tree (gru): whole "
                          "demonstrations per batch, evaluated on their prefix tree (same loss, less work)")
@@ -98,7 +100,7 @@ def _train(args: argparse.Namespace) -> int:
     for arg, name in [("epochs", "epochs"), ("starts", "num_starts"), ("hidden_dim", "hidden_dim"),
                       ("backbone", "backbone"), ("num_layers", "num_layers"), ("batch_size", "batch_size"),
                       ("lr", "lr"), ("image_size", "image_size"),
-                      ("image_encoder", "image_encoder"), ("cnn_channels", "cnn_channels"), ("batching", "batching"),
+                      ("image_encoder", "image_encoder"), ("cnn_channels", "cnn_channels"), ("batching", "batching"), ("keypoints", "keypoints"),
                       ("max_neg_len", "max_neg_len")]:
         if getattr(args, arg) is not None:
             setattr(cfg, name, getattr(args, arg))

@@ -60,6 +60,8 @@ class PlannerTrainConfig:
             32 (tile embedding), then a 1x1 conv to 32 on 8x8 and 8 on 16x16
             (:func:`patch_channels_for`); ``cnn`` enough stride-2 layers (16, 32, 64, 64, ...) to
             bring the frame down to 1×1.
+        keypoints: ``patch`` encoder only: also feed the output layer, per channel of the tile map,
+            the softmax-weighted mean cell position (x, y) — object coordinates, as LATMOS-x is given.
         epochs, batch_size, lr, weight_decay, seed: optimisation.
         batching: ``bucket`` (default): random batches of ``batch_size`` sequences of similar length;
             ``tree`` (GRU only): batches of whole demonstrations — a positive with all its negatives,
@@ -87,6 +89,7 @@ class PlannerTrainConfig:
     weight_decay: float = 0.0
     seed: int = 0
     batching: str = "bucket"
+    keypoints: bool = False
 
     def validate(self) -> None:
         check_env_id(self.env_id)
@@ -98,6 +101,8 @@ class PlannerTrainConfig:
             raise LatmosConfigError(f"unknown batching {self.batching!r}; choose bucket or tree")
         if self.batching == "tree" and self.backbone != "gru":
             raise LatmosConfigError("prefix-tree batches (batching='tree') need the gru backbone")
+        if self.keypoints and not (self.obs_type == "image" and self.image_encoder == "patch"):
+            raise LatmosConfigError("keypoints need image observations and the patch image encoder")
         if not self.train_seeds:
             raise LatmosConfigError("no training seeds")
         for name in ("num_starts", "max_neg_len", "hidden_dim", "num_layers", "epochs", "batch_size", "image_size"):
@@ -138,8 +143,8 @@ def build_model(cfg: PlannerTrainConfig, obs_shape: list[int], tile_size: int | 
             raise LatmosConfigError("the patch image encoder needs the tile size")
         mc = TaskModelConfig(**common, encoder={"type": "cnn", "out_dim": cfg.cnn_out, "patch": int(tile_size),
                                                 "channels": list(cfg.cnn_channels or patch_channels_for(obs_shape, tile_size)),
-                                                "pool": "flatten",
-                                                "batch_norm": True},
+                                                "pool": "flatten", "batch_norm": True,
+                                                **({"keypoints": True} if cfg.keypoints else {})},
                              encoder_concat=False, input_norm=True)
     elif cfg.obs_type == "image":
         mc = TaskModelConfig(**common, encoder={"type": "cnn", "out_dim": cfg.cnn_out,
