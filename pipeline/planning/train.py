@@ -4,7 +4,9 @@ A plain, seeded PyTorch loop (same config and seed → same weights on the same 
 a cosine schedule, the paper's per-sequence mean cross-entropy (eq. 1/3), random batches of padded
 index sequences. The image encoder (LATMOS-v) is trained jointly with the sequence model; it is
 run once per *distinct* frame in a batch (:func:`sequence_logits`), which equals
-``TaskModel.forward`` on the padded batch at every real step (a test checks it). The model is saved
+``TaskModel.forward`` on the padded batch at every real step (a test checks it); the tile encoder
+gets the frames as ids into their distinct tiles (:func:`pipeline.model.tile_vocabulary`), and
+``batching="tree"`` evaluates whole demonstrations on their prefix tree (:func:`tree_loss`). The model is saved
 with :meth:`TaskModel.save_pretrained`; ``config.meta`` records the observation type, env id,
 training seeds and image size so that ``plan eval`` can check them.
 """
