@@ -228,14 +228,18 @@ class _CNNEncoder(nn.Module):
         keypoints = None
         if self.keypoints:
             # the cell softmax per channel from tile counts: sum_p exp(code[ids[n, p]]) (x_p, y_p) is
-            # sum_u exp(code[u]) * (sum of the positions of the cells holding tile u); exp(code - max
-            # over tiles) is the same softmax (a per-channel constant cancels)
+            # sum_u exp(code[u]) * (sum of the positions of the cells holding tile u); shifted by the
+            # largest code among the tiles *present* in each frame, as softmax does (a constant per
+            # frame and channel cancels; a shift by absent tiles could underflow to 0/0)
             n, hw = ids.shape
-            e = (codes - codes.detach().max(dim=0).values).exp()
             count = codes.new_zeros(n, len(vocab)).scatter_add_(1, ids, codes.new_ones(n, hw))
             where = codes.new_zeros(n, len(vocab), 2).scatter_add_(1, ids[..., None].expand(n, hw, 2),
                                                                    self.grid[None].expand(n, hw, 2))
-            keypoints = (torch.einsum("nuk,uc->nck", where, e) / (count @ e)[..., None]).flatten(1)
+            absent = (count == 0)[..., None]
+            shift = codes.detach()[None].masked_fill(absent, float("-inf")).amax(dim=1)  # [N, C']
+            e = (codes[None] - shift[:, None, :]).masked_fill(absent, float("-inf")).exp()  # [N, U, C'], 0 if absent
+            keypoints = (torch.einsum("nuk,nuc->nck", where, e)
+                         / torch.einsum("nu,nuc->nc", count, e)[..., None]).flatten(1)
         return self._head(codes[ids].transpose(1, 2), keypoints)
 
 

@@ -202,6 +202,7 @@ def test_keypoint_encoder_paths_agree():
     rng = np.random.default_rng(3)
     palette = rng.integers(0, 256, (5, 3, 2, 2), dtype=np.uint8)
     cells = rng.integers(0, 5, (20, 4, 3))
+    cells[:2] %= 4  # tile 4 is absent from frames 0 and 1 (used below)
     frames = np.ascontiguousarray(palette[cells].transpose(0, 3, 1, 4, 2, 5).reshape(20, 3, 8, 6))
     torch.manual_seed(0)
     m = TaskModel(TaskModelConfig(obs_shape=[3, 8, 6], hidden_dim=8, backbone="gru", num_layers=1, encoder_concat=False,
@@ -216,6 +217,22 @@ def test_keypoint_encoder_paths_agree():
             assert torch.allclose(m.embed_tile_ids(v, i), m.embed_obs(x), atol=1e-5)  # 20 frames: the convs
             if not train:
                 assert torch.allclose(m.embed_obs(x[:3]), m.embed_obs(x)[:3], atol=1e-5)  # matmul path
+    # a tile absent from a frame with a code far above the present ones must not underflow the
+    # count-based softmax (the shift is per frame, as in softmax): white tile 4, dark others, big weights
+    m.eval()
+    pal = np.zeros_like(palette)
+    pal[4] = 255
+    f2 = np.ascontiguousarray(pal[cells].transpose(0, 3, 1, 4, 2, 5).reshape(20, 3, 8, 6))
+    v2, i2 = (torch.from_numpy(t) for t in tile_vocabulary(f2, 2))
+    with torch.no_grad():
+        for conv in m.encoder.conv:
+            if isinstance(conv, torch.nn.Conv2d):
+                conv.weight.fill_(10.0)
+                conv.bias.zero_()
+        codes = m.encoder.tile_codes(v2)
+        assert float(codes.max() - codes.min()) > 1000  # exp(-1000) is 0 in float32
+        a, b = m.embed_tile_ids(v2, i2[:2]), m.embed_obs(torch.from_numpy(f2[:2]))
+    assert torch.isfinite(a).all() and torch.allclose(a, b, atol=1e-4)
     with pytest.raises(LatmosModelError, match="keypoints must be true or false"):
         TaskModel(TaskModelConfig(obs_shape=[3, 8, 6], hidden_dim=8, num_layers=1, num_heads=2, encoder_concat=False,
                                   encoder={"type": "cnn", "patch": 2, "pool": "flatten", "keypoints": 1}))

@@ -144,6 +144,10 @@ def test_prefix_tree_training_is_seeded_and_needs_gru():
         train_planner(PlannerTrainConfig(**{**cfg, "backbone": "attention"}))
     with pytest.raises(LatmosConfigError, match="unknown batching"):
         train_planner(PlannerTrainConfig(**{**cfg, "batching": "sorted"}))
+    with pytest.raises(LatmosConfigError, match="need dropout 0"):
+        train_planner(PlannerTrainConfig(**{**cfg, "dropout": 0.1}))
+    with pytest.raises(LatmosConfigError, match="non-empty list of positive ints"):
+        PlannerTrainConfig(obs_type="image", cnn_channels=[]).validate()
 
 
 def test_keypoints_need_the_patch_image_encoder():

@@ -103,6 +103,11 @@ class PlannerTrainConfig:
             raise LatmosConfigError(f"unknown batching {self.batching!r}; choose bucket or tree")
         if self.batching == "tree" and self.backbone != "gru":
             raise LatmosConfigError("prefix-tree batches (batching='tree') need the gru backbone")
+        if self.batching == "tree" and self.dropout > 0:
+            # sequences sharing a prefix would share its dropout mask: no longer the per-sequence loss
+            raise LatmosConfigError("prefix-tree batches (batching='tree') need dropout 0")
+        if self.cnn_channels is not None and (not self.cnn_channels or min(int(c) for c in self.cnn_channels) < 1):
+            raise LatmosConfigError(f"cnn_channels must be a non-empty list of positive ints, got {self.cnn_channels!r}")
         if self.keypoints and not (self.obs_type == "image" and self.image_encoder == "patch"):
             raise LatmosConfigError("keypoints need image observations and the patch image encoder")
         if not self.train_seeds:
@@ -159,8 +164,9 @@ def build_model(cfg: PlannerTrainConfig, obs_shape: list[int], tile_size: int | 
 
 def patch_channels_for(obs_shape: list[int], tile_size: int, max_code: int = 2048) -> list[int]:
     """Default channels of the tile encoder: a 32-d tile embedding, then a 1x1 conv to as many
-    channels (8 to 32) as keep the flattened code at most ``max_code`` wide — 32 on 8x8 (64 cells),
-    8 on 16x16 (256 cells), where a 32-channel map (8192 features per frame) made training 3x slower."""
+    channels (8 to 32) as keep the flattened code at most ``max_code`` wide where 8 channels allow
+    it (grids of up to 256 cells) — 32 on 8x8 (64 cells), 8 on 16x16 (256 cells), where a
+    32-channel map (8192 features per frame) made training 3x slower."""
     cells = (obs_shape[1] // tile_size) * (obs_shape[2] // tile_size)
     return [32, max(8, min(32, max_code // max(1, cells)))]
 
@@ -237,24 +243,26 @@ def tree_loss(model: TaskModel, table: torch.Tensor, data: DemoDataset, group_li
     real = torch.cat([p_idx[p_mask], t_idx[t_mask]])
     uniq, inv = torch.unique(real, return_inverse=True)
     emb = model.embed_obs(table[uniq]) if tiles is None else model.embed_tile_ids(tiles[0], tiles[1][uniq])
+    dev = emb.device
+    p_mask, t_mask, p_lab, t_lab, inv = p_mask.to(dev), t_mask.to(dev), p_lab.to(dev), t_lab.to(dev), inv.to(dev)
     n_p = int(p_mask.sum())
     x_pos = emb.new_zeros(n_g, l_max, emb.shape[-1])
     x_pos[p_mask] = emb[inv[:n_p]]
     x_tail = emb.new_zeros(len(negs), t_max, emb.shape[-1])
     x_tail[t_mask] = emb[inv[n_p:]]
     s_pos = model.backbone.layer_states(x_pos)  # [G, L, layers, H]
-    rows = torch.tensor([gi for gi, _ in negs], dtype=torch.long)
-    cols = torch.tensor([int(data.branch[j]) - 1 for _, j in negs], dtype=torch.long)
+    rows = torch.tensor([gi for gi, _ in negs], dtype=torch.long, device=dev)
+    cols = torch.tensor([int(data.branch[j]) - 1 for _, j in negs], dtype=torch.long, device=dev)
     s_tail = model.backbone.layer_states(x_tail, s_pos[rows, cols])
     logit_pos, logit_tail = model.accept_head(s_pos[:, :, -1]), model.accept_head(s_tail[:, :, -1])
     # a negative's prefix is its positive's (build_dataset checks the ids; both are labelled 1 there);
     # padded entries have weight 0
     ce_pos = F.cross_entropy(logit_pos.reshape(-1, 2), p_lab.reshape(-1), reduction="none")
     ce_tail = F.cross_entropy(logit_tail.reshape(-1, 2), t_lab.reshape(-1), reduction="none")
-    loss = ((ce_pos * torch.from_numpy(w_pos).float().reshape(-1)).sum()
-            + (ce_tail * torch.from_numpy(w_tail).float().reshape(-1)).sum()) / (n_g + len(negs))
-    ok_pos = (logit_pos.argmax(-1) == p_lab).numpy()
-    ok_tail = ((logit_tail.argmax(-1) == t_lab) & t_mask).numpy()
+    loss = ((ce_pos * torch.from_numpy(w_pos).float().to(dev).reshape(-1)).sum()
+            + (ce_tail * torch.from_numpy(w_tail).float().to(dev).reshape(-1)).sum()) / (n_g + len(negs))
+    ok_pos = (logit_pos.argmax(-1) == p_lab).cpu().numpy()
+    ok_tail = ((logit_tail.argmax(-1) == t_lab) & t_mask).cpu().numpy()
     correct = int((ok_pos * mult).sum() + ok_tail.sum())
     return loss, correct, int(mult.sum() + t_mask.sum())
 
