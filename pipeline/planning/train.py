@@ -66,7 +66,7 @@ class PlannerTrainConfig:
             the softmax-weighted mean cell position (x, y) — object coordinates, as LATMOS-x is given.
         epochs, batch_size, lr, weight_decay, seed: optimisation.
         batching: ``bucket`` (default): random batches of ``batch_size`` sequences of similar length;
-            ``tree`` (GRU only): batches of whole demonstrations — a positive with all its negatives,
+            ``tree`` (GRU, dropout 0): batches of whole demonstrations — a positive with all its negatives,
             about ``batch_size`` sequences — evaluated on their prefix tree (:func:`tree_loss`): the
             same per-sequence loss for several times less GRU work on long plans (16x16).
     """
