@@ -182,42 +182,39 @@ class GRUBackbone(nn.Module):
     def init_state(self, batch_size: int, device: torch.device | str = "cpu") -> BackboneState:
         return BackboneState({"h": torch.zeros(batch_size, self.num_layers, self.gru.hidden_size, device=device)})
 
+    def _cells(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        """One step through every layer: ``x [B, H]``, states ``h [B, layers, H]`` → new states.
+
+        One fused ``torch.gru_cell`` per layer: the same arithmetic as ``nn.GRU`` on one step
+        (bit-identical on the CPU, tested) without its sequence set-up, which dominates a search
+        step (150 → 112 µs); the same inter-layer dropout in training mode.
+        """
+        g, hs = self.gru, []
+        for layer in range(self.num_layers):
+            if layer:
+                x = F.dropout(x, g.dropout, self.training)
+            x = torch.gru_cell(x, h[:, layer], getattr(g, f"weight_ih_l{layer}"), getattr(g, f"weight_hh_l{layer}"),
+                               getattr(g, f"bias_ih_l{layer}"), getattr(g, f"bias_hh_l{layer}"))
+            hs.append(x)
+        return torch.stack(hs, dim=1)
+
     def layer_states(self, x: torch.Tensor, h0: torch.Tensor | None = None) -> torch.Tensor:
         """Hidden states of every layer after every step: ``x [B, T, H]`` → ``[B, T, layers, H]``.
 
         ``h0 [B, layers, H]`` continues from a given state (default zeros). The last layer's states
         are ``forward(x)``; any step's states are the state to continue a branch from (prefix-tree
-        training, :mod:`pipeline.planning.train`). Same cells and inter-layer dropout as ``nn.GRU``.
+        training, :mod:`pipeline.planning.train`).
         """
-        g = self.gru
-        h = x.new_zeros(x.shape[0], self.num_layers, g.hidden_size) if h0 is None else h0
+        h = x.new_zeros(x.shape[0], self.num_layers, self.gru.hidden_size) if h0 is None else h0
         out = []
         for t in range(x.shape[1]):
-            inp, hs = x[:, t], []
-            for layer in range(self.num_layers):
-                if layer:
-                    inp = F.dropout(inp, g.dropout, self.training)
-                inp = torch.gru_cell(inp, h[:, layer], getattr(g, f"weight_ih_l{layer}"),
-                                     getattr(g, f"weight_hh_l{layer}"), getattr(g, f"bias_ih_l{layer}"),
-                                     getattr(g, f"bias_hh_l{layer}"))
-                hs.append(inp)
-            h = torch.stack(hs, dim=1)
+            h = self._cells(x[:, t], h)
             out.append(h)
-        return torch.stack(out, dim=1) if out else x.new_zeros(x.shape[0], 0, self.num_layers, g.hidden_size)
+        return torch.stack(out, dim=1) if out else x.new_zeros(x.shape[0], 0, self.num_layers, self.gru.hidden_size)
 
     def step(self, x: torch.Tensor, state: BackboneState) -> tuple[torch.Tensor, BackboneState]:
-        h_prev = state.tensors["h"]
-        if self.training and self.gru.dropout > 0:  # nn.GRU applies the inter-layer dropout
-            y, h = self.gru(x[:, None, :], h_prev.transpose(0, 1).contiguous())
-            return y[:, 0], BackboneState({"h": h.transpose(0, 1)}, state.length + 1)
-        # one fused cell per layer: the same arithmetic as nn.GRU on one step (bit-identical on the
-        # CPU, tested) without its sequence set-up, which dominates a search step (150 -> 112 us)
-        g, hs = self.gru, []
-        for layer in range(self.num_layers):
-            x = torch.gru_cell(x, h_prev[:, layer], getattr(g, f"weight_ih_l{layer}"), getattr(g, f"weight_hh_l{layer}"),
-                               getattr(g, f"bias_ih_l{layer}"), getattr(g, f"bias_hh_l{layer}"))
-            hs.append(x)
-        return x, BackboneState({"h": torch.stack(hs, dim=1)}, state.length + 1)
+        h = self._cells(x, state.tensors["h"])
+        return h[:, -1], BackboneState({"h": h}, state.length + 1)
 
 
 class _SSMLayer(nn.Module):

@@ -188,12 +188,39 @@ def sequence_logits(model: TaskModel, table: torch.Tensor, idx: torch.Tensor, ma
     :func:`pipeline.model.tile_vocabulary` of the table) encodes the frames from their tile ids,
     each distinct tile once (patch encoders; the same function, several times faster).
     """
-    uniq, inv = torch.unique(idx[mask], return_inverse=True)
-    emb = model.embed_obs(table[uniq]) if tiles is None else model.embed_tile_ids(tiles[0], tiles[1][uniq])
-    x = emb.new_zeros(*idx.shape, emb.shape[-1])
-    x[mask] = emb[inv]
-    latent = model.backbone(x) * mask[..., None].to(emb.dtype)
+    (x,) = _embed_distinct(model, table, tiles, (idx, mask))
+    latent = model.backbone(x) * mask[..., None].to(x.dtype)
     return model.accept_head(latent)
+
+
+def _embed_distinct(model: TaskModel, table: torch.Tensor, tiles: tuple[torch.Tensor, torch.Tensor] | None,
+                    *padded: tuple[torch.Tensor, torch.Tensor]) -> list[torch.Tensor]:
+    """Backbone inputs ``[B, T, H]`` for each padded ``(idx, mask)``, encoding every distinct
+    observation of all of them once, in one call (so a BatchNorm sees each frame once)."""
+    uniq, inv = torch.unique(torch.cat([idx[mask] for idx, mask in padded]), return_inverse=True)
+    emb = model.embed_obs(table[uniq]) if tiles is None else model.embed_tile_ids(tiles[0], tiles[1][uniq])
+    out, start = [], 0
+    for idx, mask in padded:
+        mask = mask.to(emb.device)
+        n = int(mask.sum())
+        x = emb.new_zeros(*idx.shape, emb.shape[-1])
+        x[mask] = emb[inv[start:start + n].to(emb.device)]
+        out.append(x)
+        start += n
+    return out
+
+
+def _padded(seqs: list[np.ndarray], labels: list[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Right-padded ``idx``, ``lab`` and ``mask`` ``[len(seqs), longest]`` of index sequences."""
+    t = max((len(q) for q in seqs), default=1)
+    idx = torch.zeros(len(seqs), t, dtype=torch.long)
+    lab = torch.zeros(len(seqs), t, dtype=torch.long)
+    mask = torch.zeros(len(seqs), t, dtype=torch.bool)
+    for r, (q, y) in enumerate(zip(seqs, labels)):
+        idx[r, :len(q)] = torch.from_numpy(q)
+        lab[r, :len(q)] = torch.from_numpy(y)
+        mask[r, :len(q)] = True
+    return idx, lab, mask
 
 
 def tree_loss(model: TaskModel, table: torch.Tensor, data: DemoDataset, group_list: list[np.ndarray],
@@ -212,58 +239,37 @@ def tree_loss(model: TaskModel, table: torch.Tensor, data: DemoDataset, group_li
     """
     if not isinstance(model.backbone, GRUBackbone):
         raise LatmosConfigError("prefix-tree batches (batching='tree') need the gru backbone")
-    pos = [data.sequences[g[0]] for g in group_list]
     negs = [(gi, j) for gi, g in enumerate(group_list) for j in g[1:]]
-    n_g, l_max = len(pos), max(len(p) for p in pos)
-    tails = [data.sequences[j][data.branch[j]:] for _, j in negs]
-    t_max = max((len(t) for t in tails), default=1)
-    p_idx = torch.zeros(n_g, l_max, dtype=torch.long)
-    p_lab = torch.zeros(n_g, l_max, dtype=torch.long)
-    p_mask = torch.zeros(n_g, l_max, dtype=torch.bool)
-    w_pos = np.zeros((n_g, l_max))
-    mult = np.zeros((n_g, l_max), dtype=np.int64)
-    for gi, p in enumerate(pos):
-        p_idx[gi, :len(p)] = torch.from_numpy(p)
-        p_lab[gi, :len(p)] = torch.from_numpy(data.labels[group_list[gi][0]])
-        p_mask[gi, :len(p)] = True
-        w_pos[gi, :len(p)] = 1.0 / len(p)
-        mult[gi, :len(p)] = 1
-    t_idx = torch.zeros(len(negs), t_max, dtype=torch.long)
-    t_lab = torch.zeros(len(negs), t_max, dtype=torch.long)
-    t_mask = torch.zeros(len(negs), t_max, dtype=torch.bool)
-    w_tail = np.zeros((len(negs), t_max))
-    for r, ((gi, j), tail) in enumerate(zip(negs, tails)):
-        k, n = int(data.branch[j]), len(data.sequences[j])
-        t_idx[r, :len(tail)] = torch.from_numpy(tail)
-        t_lab[r, :len(tail)] = torch.from_numpy(data.labels[j][k:])
-        t_mask[r, :len(tail)] = True
-        w_tail[r, :len(tail)] = 1.0 / n
+    branch = [int(data.branch[j]) for _, j in negs]
+    p_idx, p_lab, p_mask = _padded([data.sequences[g[0]] for g in group_list], [data.labels[g[0]] for g in group_list])
+    t_idx, t_lab, t_mask = _padded([data.sequences[j][k:] for (_, j), k in zip(negs, branch)],
+                                   [data.labels[j][k:] for (_, j), k in zip(negs, branch)])
+    # per-step weights: 1/len of every sequence that contains the step (a positive's prefix step is in
+    # the positive and in each negative branching after it); multiplicities count steps as _loss does
+    w_pos, mult = p_mask.double() / p_mask.sum(1, keepdim=True), p_mask.long()
+    w_tail = torch.zeros(t_mask.shape, dtype=torch.float64)
+    for r, ((gi, j), k) in enumerate(zip(negs, branch)):
+        n = len(data.sequences[j])
+        w_tail[r] = t_mask[r] / n
         w_pos[gi, :k] += 1.0 / n
         mult[gi, :k] += 1
-    real = torch.cat([p_idx[p_mask], t_idx[t_mask]])
-    uniq, inv = torch.unique(real, return_inverse=True)
-    emb = model.embed_obs(table[uniq]) if tiles is None else model.embed_tile_ids(tiles[0], tiles[1][uniq])
-    dev = emb.device
-    p_mask, t_mask, p_lab, t_lab, inv = p_mask.to(dev), t_mask.to(dev), p_lab.to(dev), t_lab.to(dev), inv.to(dev)
-    n_p = int(p_mask.sum())
-    x_pos = emb.new_zeros(n_g, l_max, emb.shape[-1])
-    x_pos[p_mask] = emb[inv[:n_p]]
-    x_tail = emb.new_zeros(len(negs), t_max, emb.shape[-1])
-    x_tail[t_mask] = emb[inv[n_p:]]
+    x_pos, x_tail = _embed_distinct(model, table, tiles, (p_idx, p_mask), (t_idx, t_mask))
+    dev = x_pos.device
+    p_lab, t_lab, t_mask = p_lab.to(dev), t_lab.to(dev), t_mask.to(dev)
     s_pos = model.backbone.layer_states(x_pos)  # [G, L, layers, H]
     rows = torch.tensor([gi for gi, _ in negs], dtype=torch.long, device=dev)
-    cols = torch.tensor([int(data.branch[j]) - 1 for _, j in negs], dtype=torch.long, device=dev)
+    cols = torch.tensor(branch, dtype=torch.long, device=dev) - 1
     s_tail = model.backbone.layer_states(x_tail, s_pos[rows, cols])
     logit_pos, logit_tail = model.accept_head(s_pos[:, :, -1]), model.accept_head(s_tail[:, :, -1])
     # a negative's prefix is its positive's (build_dataset checks the ids; both are labelled 1 there);
     # padded entries have weight 0
     ce_pos = F.cross_entropy(logit_pos.reshape(-1, 2), p_lab.reshape(-1), reduction="none")
     ce_tail = F.cross_entropy(logit_tail.reshape(-1, 2), t_lab.reshape(-1), reduction="none")
-    loss = ((ce_pos * torch.from_numpy(w_pos).float().to(dev).reshape(-1)).sum()
-            + (ce_tail * torch.from_numpy(w_tail).float().to(dev).reshape(-1)).sum()) / (n_g + len(negs))
-    ok_pos = (logit_pos.argmax(-1) == p_lab).cpu().numpy()
-    ok_tail = ((logit_tail.argmax(-1) == t_lab) & t_mask).cpu().numpy()
-    correct = int((ok_pos * mult).sum() + ok_tail.sum())
+    loss = ((ce_pos * w_pos.float().to(dev).reshape(-1)).sum()
+            + (ce_tail * w_tail.float().to(dev).reshape(-1)).sum()) / (len(group_list) + len(negs))
+    ok_pos = (logit_pos.argmax(-1) == p_lab).cpu()
+    ok_tail = ((logit_tail.argmax(-1) == t_lab) & t_mask).cpu()
+    correct = int((ok_pos.long() * mult).sum() + ok_tail.sum())
     return loss, correct, int(mult.sum() + t_mask.sum())
 
 
@@ -275,16 +281,7 @@ def _tree_batches(groups: list[np.ndarray], order: np.ndarray, per_batch: int):
 def _batches(data: DemoDataset, order: np.ndarray, batch_size: int):
     for i in range(0, len(order), batch_size):
         sel = order[i:i + batch_size]
-        t = max(len(data.sequences[j]) for j in sel)
-        idx = torch.zeros(len(sel), t, dtype=torch.long)
-        lab = torch.zeros(len(sel), t, dtype=torch.long)
-        mask = torch.zeros(len(sel), t, dtype=torch.bool)
-        for r, j in enumerate(sel):
-            n = len(data.sequences[j])
-            idx[r, :n] = torch.from_numpy(data.sequences[j])
-            lab[r, :n] = torch.from_numpy(data.labels[j])
-            mask[r, :n] = True
-        yield idx, lab, mask
+        yield _padded([data.sequences[j] for j in sel], [data.labels[j] for j in sel])
 
 
 def _bucketed_order(data: DemoDataset, rng: np.random.Generator, batch_size: int, pool: int = 32) -> np.ndarray:
