@@ -384,8 +384,9 @@ def add_extract_arguments(parser: argparse.ArgumentParser, common: bool = False)
         parser.add_argument("--root", required=True, type=Path, help="Ego-Exo4D download root")
         parser.add_argument("--out", required=True, type=Path,
                             help="output directory of part files (or one .parquet file, unsharded)")
-        parser.add_argument("--split", dest="splits", action="append", default=None,
-                            help="raw key-step split to read (repeatable; default train and val)")
+        parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+        parser.add_argument("--split", dest="splits", nargs="+", action="extend", default=None,
+                            help="raw key-step splits to read (--split train val, or repeated; default train and val)")
     g = parser.add_argument_group("video-model sources (xclip, open_clip)")
     g.add_argument("--model", default=None,
                    help="xclip: Hub id or save_pretrained directory (default microsoft/xclip-base-patch32); "

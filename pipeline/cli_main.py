@@ -102,18 +102,10 @@ def add_subparser(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_cmd_synth)
 
+    from feature_extractors.job import add_extract_arguments
+
     p = sub.add_parser("extract", help="segment features from an Ego-Exo4D root → Parquet segment table")
-    p.add_argument("--source", required=True, help="omnivore | egovlpv2 | xclip | open_clip")
-    p.add_argument("--root", required=True, help="Ego-Exo4D download root")
-    p.add_argument("--out", required=True, help="output .parquet file (or directory for sharded video jobs)")
-    p.add_argument("--split", nargs="+", default=["train", "val"], help="raw key-step splits to read")
-    p.add_argument("--no-progress", action="store_true")
-    try:
-        from feature_extractors.job import add_extract_arguments
-    except ImportError:
-        pass
-    else:
-        add_extract_arguments(p)
+    add_extract_arguments(p, common=True)  # --source --root --out --split --no-progress + source/shard options
     p.set_defaults(func=_cmd_extract)
 
     p = sub.add_parser("augment", help="synthesize negatives → sequence tables (train/val)")

@@ -331,6 +331,13 @@ def test_cli_helpers():
     q = argparse.ArgumentParser()
     add_extract_arguments(q)
     assert extract_kwargs(q.parse_args([]))["num_shards"] == 1
+    # `latmos extract` itself: --split takes several values (or repeats), and reaches extract_features
+    from pipeline.cli import build_parser
+
+    base = ["extract", "--source", "omnivore", "--root", "R", "--out", "O"]
+    for extra, splits in ((["--split", "test"], ("test",)), (["--split", "train", "val"], ("train", "val")),
+                          (["--split", "train", "--split", "test"], ("train", "test")), ([], None)):
+        assert extract_kwargs(build_parser().parse_args(base + extra)).get("splits") == splits
 
 
 def test_latmos_extract_cli(video_run, root, xclip_dir, tmp_path, capsys):
