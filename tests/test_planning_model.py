@@ -258,3 +258,6 @@ def test_cli_in_process_bad_input(tmp_path, capsys):
     assert rc == 0 and "warning:" in err and "training seeds" in err and json.loads(so)["summary"]["num_seeds"] == 2
     rc, _, err = _main(capsys, "train", "--env", "MiniGrid-Nope-v0", "--obs", "vector", "--out", str(tmp_path / "x"))
     assert rc == 2 and "unknown env id" in err
+    for channels, msg in (("0,4", "non-empty list of positive ints"), ("8,x", "expects comma-separated integers")):
+        rc, _, err = _main(capsys, "train", "--obs", "image", "--cnn-channels", channels, "--out", str(tmp_path / "y"))
+        assert rc == 2 and msg in err and len(err.strip().splitlines()) == 1

@@ -15,6 +15,8 @@ import sys
 import warnings
 from pathlib import Path
 
+from pipeline.errors import LatmosConfigError
+
 __all__ = ["add_subparser"]
 
 
@@ -43,7 +45,7 @@ def add_subparser(subparsers) -> None:
                          "stride = tile size, 1x1 conv, flatten, BatchNorm, linear); cnn = 3x3 stride-2 convs down "
                          "to 1x1 with a mean pool (the earlier default; did not learn); linear = no conv, the "
                          "input projection of the flattened frame")
-    tr.add_argument("--cnn-channels", type=_int_list, default=None, metavar="C1,C2",
+    tr.add_argument("--cnn-channels", default=None, metavar="C1,C2",
                     help="LATMOS-v encoder channels (patch: tile embedding, 1x1 conv; default 32,32 on 8x8, "
                          "32,8 on 16x16)")
     tr.add_argument("--keypoints", action="store_true", default=None,
@@ -74,14 +76,12 @@ def add_subparser(subparsers) -> None:
     ev.set_defaults(func=_eval)
 
 
-def _int_list(text: str) -> list[int]:
+def _int_list(text: str, flag: str) -> list[int]:
+    """Comma-separated integers (checked further by the config's ``validate``)."""
     try:
-        vals = [int(v) for v in text.split(",")]
+        return [int(v) for v in text.split(",")]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
-    if not vals or min(vals) < 1:
-        raise argparse.ArgumentTypeError(f"channels must be positive integers, got {text!r}")
-    return vals
+        raise LatmosConfigError(f"{flag} expects comma-separated integers, got {text!r}") from None
 
 
 def _threads(n: int | None) -> None:
@@ -100,10 +100,12 @@ def _train(args: argparse.Namespace) -> int:
     for arg, name in [("epochs", "epochs"), ("starts", "num_starts"), ("hidden_dim", "hidden_dim"),
                       ("backbone", "backbone"), ("num_layers", "num_layers"), ("batch_size", "batch_size"),
                       ("lr", "lr"), ("image_size", "image_size"),
-                      ("image_encoder", "image_encoder"), ("cnn_channels", "cnn_channels"), ("batching", "batching"), ("keypoints", "keypoints"),
+                      ("image_encoder", "image_encoder"), ("batching", "batching"), ("keypoints", "keypoints"),
                       ("max_neg_len", "max_neg_len")]:
         if getattr(args, arg) is not None:
             setattr(cfg, name, getattr(args, arg))
+    if args.cnn_channels is not None:
+        cfg.cnn_channels = _int_list(args.cnn_channels, "--cnn-channels")
     log = None if args.quiet else (lambda m: print(m, file=sys.stderr))
     res = train_planner(cfg, args.out, progress=not args.quiet, log=log, threads=args.threads or 1)
     final = res.history[-1] if res.history else {}
