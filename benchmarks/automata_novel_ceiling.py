@@ -35,6 +35,9 @@ def generalise_guards(dfa: DFA, symbols: np.ndarray, how: str = "tree") -> DFA:
     from sklearn.linear_model import LogisticRegression
     from sklearn.tree import DecisionTreeClassifier
 
+    if how not in ("tree", "linear", "nn"):
+        raise ValueError(f"unknown guard learner {how!r}; choose tree, linear or nn")
+
     bits = valuation_bits(dfa.n_atoms).astype(np.float64)
     mask = symbols >= 0
     states = dfa.run(symbols)[:, :-1]

@@ -173,9 +173,9 @@ def _read_manifests(work: Path) -> list[tuple[Path, dict[str, Any]]]:
 
 
 def _clear(work: Path) -> None:
-    for part in work.glob("part-*.parquet"):
-        for p in (part, cache_path(part)):
-            p.unlink(missing_ok=True)
+    # parts, their caches (store.cache_path), and caches whose part is already gone
+    for p in [*work.glob("part-*.parquet"), *work.glob(cache_path(work / "part-*.parquet").name)]:
+        p.unlink(missing_ok=True)
     shutil.rmtree(work / MANIFEST_DIR, ignore_errors=True)
 
 

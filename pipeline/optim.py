@@ -1,6 +1,7 @@
-"""The learning-rate schedule shared by every LATMOS trainer (the Lightning acceptance stage, the
-automata benchmark's and the planner's plain loops): optional linear warm-up, then cosine decay to
-a floor. Torch-free, so importing it costs nothing."""
+"""The learning-rate schedule of the LATMOS trainers (the Lightning acceptance stage and the
+automata benchmark's loop; the planner writes the same schedule with its own float ordering, to
+retrain its documented models bit for bit): optional linear warm-up, then cosine decay to a floor.
+Torch-free, so importing it costs nothing."""
 
 from __future__ import annotations
 

@@ -217,6 +217,9 @@ def train_stage(features: str | Path, augment_dir: str | Path, out_dir: str | Pa
     resample = None
     if summary.is_file():
         aug = read_json(summary)
+        missing = [key for key in ("k_train", "mode", "swap_prob") if key not in aug]
+        if missing:
+            raise LatmosDataError(f"{summary}: no {', '.join(missing)} (written by another version?); rerun augment")
         k, mode, swap = int(aug["k_train"]), str(aug["mode"]), float(aug["swap_prob"])
 
         def resample(epoch: int):
@@ -225,6 +228,7 @@ def train_stage(features: str | Path, augment_dir: str | Path, out_dir: str | Pa
     res = fit_acceptance(table.embeddings, tr, va, _model_config(model, table.dim, table.provenance), train,
                          out_dir, seed=seed, ckpt_path=ckpt_path, progress=progress, resample_train=resample)
     return {"model_dir": str(res.model_dir), "val": res.val_metrics, "epochs": res.epochs,
+            "resampled_negatives": resample is not None,
             "fit_seconds": round(res.seconds, 1), "train_sequences_per_second": round(res.train_sequences_per_second, 1)}
 
 

@@ -114,3 +114,17 @@ def test_bad_input_one_line_errors(tiny_world, tiny_table, tmp_path, capsys):
     bad.write_text("train: {max_epoch: 3}\n")
     assert main(["run", "--config", str(bad), "--out", str(tmp_path / "r4")]) == 2
     assert "unknown keys ['max_epoch']" in capsys.readouterr().err
+
+
+def test_train_stage_rejects_an_incomplete_augment_summary(tiny_table, tmp_path, capsys):
+    from pipeline.run import augment_stage
+
+    aug = tmp_path / "aug"
+    augment_stage(tiny_table, aug, k_train=1, k_val=1)
+    s = json.loads((aug / "augment_summary.json").read_text())
+    del s["swap_prob"]
+    (aug / "augment_summary.json").write_text(json.dumps(s))
+    assert main(["train", "--features", str(tiny_table), "--augment", str(aug), "--out", str(tmp_path / "t"),
+                 "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "augment_summary.json: no swap_prob" in err and "\n" not in err
