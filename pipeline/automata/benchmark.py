@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.automata.baselines import run_alergia, run_rpni, run_spectral, symbolize
-from pipeline.automata.data import BenchmarkData, Split, make_dataset, sequence_keys
+from pipeline.automata.data import BenchmarkData, Split, make_dataset, not_in, sequence_keys
 from pipeline.automata.dfa import DFA, load_dfa, load_task
 from pipeline.automata.extract import agreement, extract_best, label_dfa
 from pipeline.automata.train import (
@@ -198,14 +198,12 @@ def run_baselines(task: str | DFA | None = None, variant: str = "base", seed: in
     dfa = resolve_task(task, task_file)
     bd = _cell_data(dfa, variant, protocol, seed, data or {})
     label_kind = "accept" if protocol == "paper" else "live"
-    true_train = dfa.prefix_labels(bd.train.symbols, label_kind).astype(np.float32)
     if protocol == "positive" and "rpni" in methods:
         # the upper reference gets the richer sequence set: the paper's full random tails (same
         # positives and deviations), every prefix with its true liveness label; sequences that are
         # also test sequences are dropped (the test set is deduplicated against LATMOS's training set)
         full = _cell_data(dfa, variant, protocol, seed, {**(data or {}), "neg_tail": "full"}).train
-        test_keys = set(sequence_keys(bd.test.symbols))
-        keep = np.array([k not in test_keys for k in sequence_keys(full.symbols)], dtype=bool)
+        keep = not_in(full.symbols, set(sequence_keys(bd.test.symbols)))
         n_dropped = int((~keep).sum())
         full = Split(full.symbols[keep], full.labels[keep], full.obs[keep])
     rows = []
@@ -232,6 +230,7 @@ def run_baselines(task: str | DFA | None = None, variant: str = "base", seed: in
                                       "n_train": len(full), "dropped_test_copies": n_dropped},
                              run_rpni(tr_r, true_r, te_r, vocab_r)))
             else:
+                true_train = dfa.prefix_labels(bd.train.symbols, label_kind).astype(np.float32)
                 runs.append(("rpni", {"labels": f"true {label_kind}"}, run_rpni(tr, true_train, te, vocab)))
         for name, extra, r in runs:
             m = sequence_metrics(r["pred"], bd.test.labels, bd.test.mask)

@@ -29,7 +29,7 @@ import numpy as np
 from pipeline.automata.dfa import DFA
 from pipeline.errors import LatmosConfigError
 
-__all__ = ["Split", "BenchmarkData", "parse_variant", "random_walks", "random_sequences", "novel_holdout",
+__all__ = ["Split", "BenchmarkData", "not_in", "parse_variant", "random_walks", "random_sequences", "novel_holdout",
            "synthesize_negatives", "make_dataset", "sequence_keys"]
 
 PROTOCOLS = ("paper", "positive")
@@ -220,9 +220,13 @@ def _obs(dfa: DFA, symbols: np.ndarray, noise_var: float, rng: np.random.Generat
     return (obs * (symbols >= 0)[..., None]).astype(np.float32)
 
 
+def not_in(symbols: np.ndarray, exclude: set[bytes]) -> np.ndarray:
+    """Bool per sequence: its :func:`sequence_keys` key is not in ``exclude``."""
+    return np.array([k not in exclude for k in sequence_keys(symbols)], dtype=bool)
+
+
 def _dedup(symbols: np.ndarray, exclude: set[bytes]) -> tuple[np.ndarray, int]:
-    keys = sequence_keys(symbols)
-    keep = np.array([k not in exclude for k in keys], dtype=bool)
+    keep = not_in(symbols, exclude)
     return symbols[keep], int((~keep).sum())
 
 
