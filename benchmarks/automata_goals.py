@@ -45,8 +45,14 @@ def main(path: str) -> int:
         by = defaultdict(list)
         for c in cs:
             by[c["task"]].append(c["accuracy"])
+        extra = ""
+        guarded = [c["extraction"]["guards"]["agreement"] for c in cs if "guards" in c.get("extraction", {})]
+        if guarded:
+            plain = [c["extraction"]["agreement"] for c in cs if "extraction" in c]
+            extra = (f"; its extracted DFA {_mean(plain):.3f}, with Boolean guards {_mean(guarded):.3f} "
+                     f"(n={len(guarded)})")
         out.append(f"- Table II {variant}, LATMOS attention ≥ {goal}: mean {a:.3f} "
-                   f"({', '.join(f'{t} {_mean(v):.3f}' for t, v in sorted(by.items()))}) — "
+                   f"({', '.join(f'{t} {_mean(v):.3f}' for t, v in sorted(by.items()))}){extra} — "
                    f"**{'met' if a >= goal else 'missed'}**")
     rp = {(c["task"], c["seed"]): c["accuracy"] for c in cells
           if c.get("model") == "rpni" and c.get("protocol") == "positive" and c.get("symbolize") == "exact"}

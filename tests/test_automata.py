@@ -309,15 +309,24 @@ def test_run_cell_same_seed_same_result():
 def test_benchmark_writes_tables(tmp_path):
     from pipeline.automata.benchmark import run_benchmark
 
-    spec = {"tasks": ["ltl1"], "backbones": ["gru"], "hidden_factors": [1], "rank_factors": [1],
-            "table2_variants": ["noisy-0.1"], "table2_hidden_factor": 1, "table2_rank_factor": 1,
+    spec = {"tasks": ["ltl1"], "backbones": ["attention"], "hidden_factors": [1], "rank_factors": [1],
+            "table2_variants": ["novel"], "table2_hidden_factor": 1, "table2_rank_factor": 1,
             "positive_tasks": ["ltl1"], "positive_backbones": ["gru"], "positive_hidden_factor": 1,
             "extract": True, "data": {"n_train": 40, "n_test": 30, "max_len": 5}, "train": {"epochs": 1}}
     res = run_benchmark(spec, 1, tmp_path, progress=False)
     for f in ("results.json", "table1.md", "table2.md", "table_positive.md", "table_extraction.md",
               "accuracy_vs_hidden.png"):
         assert (tmp_path / f).is_file(), f
-    assert "LATMOS (gru)" in res["tables"]["table1"]
+    assert "LATMOS (attention)" in res["tables"]["table1"]
+    # novel attention cells extract too, with and without Boolean guards for never-seen pairs
+    assert "LATMOS (attention) → extracted DFA, Boolean guards" in res["tables"]["table2"]
+    assert "paper, novel" in res["tables"]["table_extraction"]
+    ex_cells = [c for c in res["cells"] if "extraction" in c]
+    assert {c["variant"] for c in ex_cells if c["protocol"] == "paper"} == {"base", "novel"}
+    for c in ex_cells:  # the positive protocol keeps "never taken = dead", so no guards there
+        assert ("guards" in c["extraction"]) == (c["protocol"] == "paper")
+        if c["protocol"] == "paper":
+            assert 0.0 <= c["extraction"]["guards"]["agreement"] <= 1.0
     assert json.loads((tmp_path / "results.json").read_text())["cells"]
     n_cells = len(list((tmp_path / "cells").iterdir()))
     run_benchmark(spec, 1, tmp_path, progress=False)  # cached: nothing recomputed
@@ -352,3 +361,24 @@ def test_cli_cell_json_and_errors(tmp_path, capsys):
 
 def test_valuation_bits_order():
     assert valuation_bits(2).tolist() == [[0, 0], [0, 1], [1, 0], [1, 1]]
+
+
+def test_generalise_guards_decides_unseen_valuations_by_boolean_guards():
+    from pipeline.automata.extract import generalise_guards
+
+    # atoms (p, q); symbol v has bits valuation_bits(2)[v]: 0 = 00, 1 = 01, 2 = 10, 3 = 11.
+    # State 0 goes to 1 iff p; state 1 goes to 2 iff q, else stays; state 2 is an accepting sink.
+    truth = DFA(["p", "q"], np.array([[0, 0, 1, 1], [1, 2, 1, 2], [2, 2, 2, 2]]), 0, np.array([False, False, True]))
+    # training never takes (0, 11), (1, 01) nor anything out of 2 but 00
+    train = np.array([[0, 1, 2, 0, 3, 0], [2, 2, 2, -1, -1, -1]])  # 0 -00-> 0 -01-> 0 -10-> 1 -00-> 1 -11-> 2 -00-> 2
+    wrong = truth.delta.copy()
+    wrong[0, 3], wrong[1, 1], wrong[2, 1:] = 0, 1, 0  # what a model might have guessed
+    guessed = DFA(["p", "q"], wrong, 0, truth.accepting.copy())
+    for how in ("tree", "linear"):
+        fixed = generalise_guards(guessed, train, how)
+        assert np.array_equal(fixed.delta, truth.delta), how  # guards p, q; 2's one seen target for all
+    nn = generalise_guards(guessed, train, "nn").delta
+    assert nn[2].tolist() == [2, 2, 2, 2] and nn[0, 3] in (0, 1)  # 11 is as near to 01 as to 10
+    assert np.array_equal(generalise_guards(guessed, np.zeros((0, 6), dtype=np.int64)).delta, wrong)  # nothing seen
+    with pytest.raises(ValueError, match="unknown guard learner"):
+        generalise_guards(guessed, train, "forest")

@@ -22,7 +22,7 @@ import numpy as np
 from pipeline.automata.baselines import run_alergia, run_rpni, run_spectral, symbolize
 from pipeline.automata.data import BenchmarkData, Split, make_dataset, not_in, sequence_keys
 from pipeline.automata.dfa import DFA, load_dfa, load_task
-from pipeline.automata.extract import agreement, extract_best, label_dfa
+from pipeline.automata.extract import agreement, extract_best, generalise_guards, label_dfa
 from pipeline.automata.train import (
     TrainConfig,
     build_model,
@@ -179,10 +179,21 @@ def _extract(model, dfa: DFA, bd: BenchmarkData, seed: int, out_dir: str | Path 
            "model_agreement_train": ex.model_agreement,
            "method": max(scores, key=lambda k: (scores[k], k == "latent")), "model_agreement_by_method": scores,
            "equivalent": bool(ex.dfa.equivalent(truth)), **agreement(ex.dfa, bd.test.labels, bd.test.symbols)}
+    guarded = None
+    if not positive:
+        # (state, valuation) pairs the training data never took: decided by a Boolean guard over the
+        # valuations the state was seen with, instead of the model's guess (helps on ``novel``). Not in
+        # the positive protocol, where a transition no positive takes is the evidence of a dead step.
+        guarded = generalise_guards(ex.dfa, bd.train.symbols, "tree").minimize()
+        g = agreement(guarded, bd.test.labels, bd.test.symbols)
+        res["guards"] = {"agreement": g["agreement"], "step_agreement": g["step_agreement"],
+                         "n_states": guarded.n_states, "learner": "tree"}
     if out_dir is not None:
         ex.dfa.save_dot(Path(out_dir) / "extracted.dot")
         ex.dfa.save_json(Path(out_dir) / "extracted.json")
         res["dot"] = str(Path(out_dir) / "extracted.dot")
+        if guarded is not None:
+            guarded.save_json(Path(out_dir) / "extracted_guards.json")
     return res
 
 
@@ -280,9 +291,11 @@ def _plan(preset: dict[str, Any], seeds: list[int]) -> list[tuple[str, dict[str,
                                               protocol="paper",
                                               extract=bool(preset["extract"]) and hf == max(preset["hidden_factors"]))))
                 for v in preset["table2_variants"]:
+                    # novel, attention: also the extracted automaton, with and without Boolean guards
                     jobs.append(("cell", dict(task=task, variant=v, backbone=bb,
                                               hidden_factor=preset["table2_hidden_factor"], seed=seed,
-                                              protocol="paper", extract=False)))
+                                              protocol="paper",
+                                              extract=bool(preset["extract"]) and v == "novel" and bb == "attention")))
         for task in preset["positive_tasks"]:
             jobs.append(("baselines", dict(task=task, variant="base", seed=seed, protocol="positive",
                                            rank_factors=(preset["table2_rank_factor"],))))
@@ -449,7 +462,20 @@ def write_tables(cells: list[dict[str, Any]], spec: dict[str, Any], out: Path) -
         vals = [_ms(_avg_over_tasks(_select(paper_cells, variant=v, model=f"latmos-{bb}", hidden_factor=hf2)))
                 for v in variants]
         lines.append(f"| LATMOS ({bb}) | " + " | ".join(vals) + " |")
-    lines += ["", "Thresholded rows: the baselines given a hand-made denoiser (bit = obs > 0.5); "
+        for label, pick in (("extracted DFA", lambda e: e), ("extracted DFA, Boolean guards", lambda e: e.get("guards"))):
+            vals = []
+            for v in variants:
+                scored = [{"seed": c["seed"], "accuracy": pick(c["extraction"])["agreement"]}
+                          for c in _select(paper_cells, variant=v, model=f"latmos-{bb}", hidden_factor=hf2)
+                          if "extraction" in c and pick(c["extraction"]) is not None]
+                vals.append(_ms(_avg_over_tasks(scored)))
+            if any(v != "–" for v in vals):
+                lines.append(f"| LATMOS ({bb}) → {label} | " + " | ".join(vals) + " |")
+    lines += ["", "Extracted rows: the DFA read from the trained model on its training sequences "
+              "(`extract_best`); with Boolean guards, every (state, valuation) pair that training never "
+              "took is re-decided by a decision tree over the valuations seen in that state "
+              "(`generalise_guards`) instead of by the model.",
+              "", "Thresholded rows: the baselines given a hand-made denoiser (bit = obs > 0.5); "
               "the plain rows match symbols exactly, as the paper's baselines do."]
     tables["table2"] = "\n".join(lines) + "\n"
     # ---- positive-only
@@ -477,9 +503,11 @@ def write_tables(cells: list[dict[str, Any]], spec: dict[str, Any], out: Path) -
              "held-out test sequences).", "",
              "| task | protocol | model | seed | agreement (seq) | agreement (step) | extracted states | true states | equivalent |",
              "|---|---|---|---|---|---|---|---|---|"]
-    for c in sorted(ex, key=lambda c: (c["protocol"], c["task"], c["model"], c["seed"])):
+    for c in sorted(ex, key=lambda c: (c["protocol"], c["variant"] != "base", c["variant"], c["task"], c["model"],
+                                        c["seed"])):
         e = c["extraction"]
-        lines.append(f"| {c['task']} | {c['protocol']} | {c['model']} | {c['seed']} | {e['agreement']:.3f} | "
+        proto = c["protocol"] if c["variant"] == "base" else f"{c['protocol']}, {c['variant']}"
+        lines.append(f"| {c['task']} | {proto} | {c['model']} | {c['seed']} | {e['agreement']:.3f} | "
                      f"{e['step_agreement']:.3f} | {e['n_states']} | {e['n_states_true']} | {e['equivalent']} |")
     tables["table_extraction"] = "\n".join(lines) + "\n"
     for k, v in tables.items():

@@ -26,7 +26,8 @@ from pipeline.automata.dfa import DFA, valuation_bits
 from pipeline.automata.train import predict_proba, sequence_metrics
 from pipeline.model import TaskModel
 
-__all__ = ["ExtractionResult", "extract_dfa", "extract_dfa_signature", "extract_best", "label_dfa", "agreement"]
+__all__ = ["ExtractionResult", "extract_dfa", "extract_dfa_signature", "extract_best", "label_dfa", "agreement",
+           "generalise_guards"]
 
 #: cluster counts tried (48 and 64 were added when an SSM cell chose 32, the top of the range, at
 #: 0.990 agreement with its model; with 64 it chose 48 at 1.000)
@@ -276,3 +277,46 @@ def extract_best(model: TaskModel, atoms: list[str], symbols: np.ndarray, seed: 
     sig = extract_dfa_signature(model, atoms, symbols, seed=seed, name=name, threshold=threshold)
     scores = {"latent": lat.model_agreement, "signature": sig.model_agreement}
     return (sig if sig.model_agreement > lat.model_agreement else lat), scores
+
+
+def generalise_guards(dfa: DFA, symbols: np.ndarray, how: str = "tree") -> DFA:
+    """Re-decide the transitions that ``symbols`` (the training sequences) never take, by a
+    per-state guard over the valuation bits.
+
+    Used on a DFA extracted from a model (with the model's training sequences as ``symbols``) it replaces
+    the model's guess for a never-seen (state, valuation) pair with a Boolean guard; used on the
+    true DFA it gives the oracle-state ceiling of the ``novel`` variant
+    (``benchmarks/automata_novel_ceiling.py``).
+
+    A DFA from a temporal formula has guards that are Boolean formulas over the atoms, so a
+    valuation never seen in a state should go where a small guard consistent with the seen ones
+    sends it. Per state: if every seen valuation goes to one state, every unseen one does too;
+    otherwise ``how`` decides: ``tree`` (CART grown until pure: a Boolean formula over the atoms),
+    ``linear`` (nearly hard-margin multinomial logistic regression) or ``nn`` (the Hamming-nearest
+    seen valuation, first on ties). States that no training sequence leaves keep their transitions.
+    """
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.tree import DecisionTreeClassifier
+
+    if how not in ("tree", "linear", "nn"):
+        raise ValueError(f"unknown guard learner {how!r}; choose tree, linear or nn")
+
+    bits = valuation_bits(dfa.n_atoms).astype(np.float64)
+    mask = symbols >= 0
+    states = dfa.run(symbols)[:, :-1]
+    seen = np.zeros(dfa.delta.shape, dtype=bool)
+    seen[states[mask], symbols[mask]] = True
+    delta = dfa.delta.copy()
+    for q in np.flatnonzero(seen.any(1) & ~seen.all(1)):
+        vs, unseen = np.flatnonzero(seen[q]), np.flatnonzero(~seen[q])
+        targets = dfa.delta[q, vs]
+        if len(np.unique(targets)) == 1:
+            delta[q, unseen] = targets[0]
+        elif how == "tree":
+            delta[q, unseen] = DecisionTreeClassifier(random_state=0).fit(bits[vs], targets).predict(bits[unseen])
+        elif how == "linear":
+            delta[q, unseen] = LogisticRegression(C=100.0, max_iter=3000).fit(bits[vs], targets).predict(bits[unseen])
+        else:
+            dist = (bits[unseen][:, None, :] != bits[vs][None, :, :]).sum(-1)
+            delta[q, unseen] = targets[dist.argmin(1)]
+    return DFA(list(dfa.atoms), delta, dfa.initial, dfa.accepting.copy(), dfa.name, dfa.formula)

@@ -23,8 +23,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from pipeline.errors import LatmosConfigError
 from pipeline.backbones import GRUBackbone
+from pipeline.errors import LatmosConfigError
 from pipeline.model import TaskModel, TaskModelConfig, tile_vocabulary
 from pipeline.planning.demos import DemoDataset, build_dataset, load_layouts
 from pipeline.planning.env import check_env_id
