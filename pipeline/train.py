@@ -154,6 +154,13 @@ def _merge_resumed_log(log_csv: Path, previous: pd.DataFrame) -> None:
         merged.to_csv(tmp, index=False)
 
 
+def train_feature_std(embeddings: np.ndarray, train: SequenceSet) -> list[float]:
+    """Per-dimension std of the segments that the training sequences use — the scale of
+    ``feature_noise``. Only training rows count (no statistics of validation or test rows), each
+    segment once however many sequences reuse it."""
+    return embeddings[np.unique(train.rows)].std(axis=0).astype(np.float64).tolist()
+
+
 def fit_acceptance(embeddings: np.ndarray, train: SequenceSet, val: SequenceSet, model_config: TaskModelConfig,
                    config: TrainConfig, out_dir: str | Path, seed: int = 0, ckpt_path: str | Path | None = None,
                    progress: bool = True, resample_train: Callable[[int], SequenceSet] | None = None) -> TrainResult:
@@ -184,9 +191,7 @@ def fit_acceptance(embeddings: np.ndarray, train: SequenceSet, val: SequenceSet,
     dm = SequenceDataModule(embeddings, train, val, config.batch_size, seed, config.num_workers, resample)
     world = config.devices if isinstance(config.devices, int) else 1
     steps_per_epoch = math.ceil(math.ceil(len(train) / config.batch_size) / max(1, world))
-    # the noise scale comes from the training split's segments only (no statistics of val rows)
-    feature_std = (embeddings[np.unique(train.rows)].std(axis=0).astype(np.float64).tolist()
-                   if config.feature_noise > 0 else None)
+    feature_std = train_feature_std(embeddings, train) if config.feature_noise > 0 else None
     module = AcceptanceModule(model_config.__dict__ | {"meta": dict(model_config.meta)}, config.lr,
                               config.weight_decay, config.warmup_steps, steps_per_epoch * config.max_epochs,
                               config.feature_noise, feature_std)

@@ -91,3 +91,16 @@ def test_instance_swapping_keeps_steps_and_split(table):
     assert (m["split"].to_numpy()[swapped.rows] == "train").all()
     with pytest.raises(LatmosConfigError):
         synthesize(m, "train", swap_prob=1.5)
+
+
+def test_feature_noise_scale_uses_training_rows_only():
+    from pipeline.augment import SequenceSet
+    from pipeline.train import train_feature_std
+
+    emb = np.zeros((6, 2), dtype=np.float32)
+    emb[[0, 1, 2], 0] = [0.0, 1.0, 2.0]  # rows the training sequences use
+    emb[[3, 4, 5]] = 1e6  # validation / test rows: must not move the scale
+    # rows 0 and 1 are reused by two sequences; each segment still counts once
+    train = SequenceSet(rows=np.array([0, 1, 0, 1, 2]), offsets=np.array([0, 2, 5]), deviation=np.array([-1, -1]),
+                        take=np.array([0, 0]), take_uids=np.array(["t"]), split="train")
+    assert np.allclose(train_feature_std(emb, train), [np.std([0.0, 1.0, 2.0]), 0.0])

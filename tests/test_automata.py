@@ -382,3 +382,19 @@ def test_generalise_guards_decides_unseen_valuations_by_boolean_guards():
     assert np.array_equal(generalise_guards(guessed, np.zeros((0, 6), dtype=np.int64)).delta, wrong)  # nothing seen
     with pytest.raises(ValueError, match="unknown guard learner"):
         generalise_guards(guessed, train, "forest")
+
+
+@pytest.mark.parametrize("field,value,needle", [
+    ("epochs", 0, "epochs must be an integer >= 1"), ("batch_size", 2.5, "batch_size must be an integer"),
+    ("patience", True, "patience must be an integer"), ("lr", 0.0, "lr must be a finite number > 0"),
+    ("lr", float("nan"), "lr must be"), ("weight_decay", -0.1, "weight_decay must be a finite number >= 0"),
+    ("neg_weight", 0, "neg_weight must be"), ("grad_clip", float("inf"), "grad_clip must be"),
+    ("max_seconds", 0, "max_seconds must be a number (inf = no cap) > 0"),
+    ("input_noise", -1.0, "input_noise must be a finite variance >= 0"), ("threads", 0, "threads must be None"),
+])
+def test_automata_train_config_is_checked(field, value, needle):
+    from pipeline.automata.train import TrainConfig
+
+    with pytest.raises(LatmosConfigError, match=needle.replace("(", r"\(").replace(")", r"\)")):
+        TrainConfig(**{field: value})
+    TrainConfig(max_seconds=float("inf"), threads=None, weight_decay=0.0, input_noise=0.0)  # the edges that are fine

@@ -61,8 +61,22 @@ class TrainConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.input_noise) and self.input_noise >= 0):
-            raise LatmosConfigError(f"input_noise must be a finite variance >= 0, got {self.input_noise}")
+        for name in ("epochs", "batch_size", "patience"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise LatmosConfigError(f"{name} must be an integer >= 1, got {v!r}")
+        for name, low, strict in (("lr", 0.0, True), ("max_seconds", 0.0, True), ("grad_clip", 0.0, True),
+                                  ("neg_weight", 0.0, True), ("weight_decay", 0.0, False),
+                                  ("input_noise", 0.0, False)):
+            v = getattr(self, name)
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and \
+                (math.isfinite(v) or (name == "max_seconds" and v == math.inf)) and (v > low if strict else v >= low)
+            if not ok:
+                what = {"input_noise": "a finite variance", "max_seconds": "a number (inf = no cap)"}.get(name, "a finite number")
+                raise LatmosConfigError(f"{name} must be {what} {'>' if strict else '>='} {low:g}, got {v!r}")
+        if self.threads is not None and (isinstance(self.threads, bool) or not isinstance(self.threads, int)
+                                         or self.threads < 1):
+            raise LatmosConfigError(f"threads must be None or an integer >= 1, got {self.threads!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
