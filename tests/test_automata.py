@@ -304,6 +304,14 @@ def test_run_cell_same_seed_same_result():
     for k in ("accuracy", "step_accuracy", "final_loss", "n_train", "n_test"):
         assert a[k] == b[k], k
     assert a["protocol"] == "paper" and a["hidden_dim"] == 7
+    # the same data handed in as splits give the same cell; splits of another protocol are refused
+    from pipeline.automata.benchmark import _cell_data, resolve_task
+
+    bd = _cell_data(resolve_task("ltl1"), "base", "paper", 3, kw["data"])
+    c = run_cell(**kw, splits=bd)
+    assert all(a[k] == c[k] for k in ("accuracy", "step_accuracy", "final_loss", "n_train", "n_test"))
+    with pytest.raises(LatmosConfigError, match="splits are paper/base, the cell is positive/base"):
+        run_cell(**{**kw, "protocol": "positive"}, splits=bd)
 
 
 def test_benchmark_writes_tables(tmp_path):

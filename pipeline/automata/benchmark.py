@@ -108,7 +108,8 @@ def _cell_data(dfa: DFA, variant: str, protocol: str, seed: int, data_kw: dict[s
 def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str = "attention",
              hidden_factor: float = 12, seed: int = 0, protocol: str = "paper", task_file: str | Path | None = None,
              data: dict[str, Any] | None = None, train: dict[str, Any] | None = None, extract: bool = False,
-             out_dir: str | Path | None = None, progress: bool = False) -> dict[str, Any]:
+             out_dir: str | Path | None = None, progress: bool = False,
+             splits: BenchmarkData | None = None) -> dict[str, Any]:
     """Train and test LATMOS on one cell.
 
     Args:
@@ -123,6 +124,9 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
         train: overrides of :class:`TrainConfig` fields.
         extract: also extract a DFA from the trained model and compare it with the ground truth.
         out_dir: where to write the model and the extracted DFA (DOT + JSON); nothing written if None.
+        splits: train/test data to use instead of generating them from ``data`` (e.g. the cell's own
+            data with other training labels, as ``benchmarks/automata_positive_ceiling.py`` does);
+            its protocol must be ``protocol``.
 
     Returns:
         The cell's result: ``accuracy`` (sequence-level acceptance accuracy on the test set),
@@ -130,7 +134,9 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
     """
     dfa = resolve_task(task, task_file)
     t0 = time.perf_counter()
-    bd = _cell_data(dfa, variant, protocol, seed, data or {})
+    if splits is not None and (splits.protocol != protocol or splits.variant != variant):
+        raise LatmosConfigError(f"splits are {splits.protocol}/{splits.variant}, the cell is {protocol}/{variant}")
+    bd = splits if splits is not None else _cell_data(dfa, variant, protocol, seed, data or {})
     tcfg = TrainConfig(seed=seed)
     if protocol == "positive":
         tcfg = replace(tcfg, **POSITIVE_TRAIN)
