@@ -312,6 +312,8 @@ def test_run_cell_same_seed_same_result():
     assert all(a[k] == c[k] for k in ("accuracy", "step_accuracy", "final_loss", "n_train", "n_test"))
     with pytest.raises(LatmosConfigError, match="splits are paper/base, the cell is positive/base"):
         run_cell(**{**kw, "protocol": "positive"}, splits=bd)
+    with pytest.raises(LatmosConfigError, match="splits were made on task 'ltl1', the cell's task is 'ltl0'"):
+        run_cell(**{**kw, "task": "ltl0"}, splits=bd)
 
 
 def test_benchmark_writes_tables(tmp_path):
@@ -406,3 +408,4 @@ def test_automata_train_config_is_checked(field, value, needle):
     with pytest.raises(LatmosConfigError, match=needle.replace("(", r"\(").replace(")", r"\)")):
         TrainConfig(**{field: value})
     TrainConfig(max_seconds=float("inf"), threads=None, weight_decay=0.0, input_noise=0.0)  # the edges that are fine
+    TrainConfig(epochs=np.int64(3), lr=np.float32(1e-3))  # numpy scalars (from arrays, JSON round trips) too

@@ -136,6 +136,8 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
     t0 = time.perf_counter()
     if splits is not None and (splits.protocol != protocol or splits.variant != variant):
         raise LatmosConfigError(f"splits are {splits.protocol}/{splits.variant}, the cell is {protocol}/{variant}")
+    if splits is not None and not np.array_equal(splits.dfa.delta, dfa.delta):
+        raise LatmosConfigError(f"splits were made on task {splits.dfa.name!r}, the cell's task is {dfa.name!r}")
     bd = splits if splits is not None else _cell_data(dfa, variant, protocol, seed, data or {})
     tcfg = TrainConfig(seed=seed)
     if protocol == "positive":

@@ -9,6 +9,7 @@ Same seed → same result (on the same machine and thread count).
 from __future__ import annotations
 
 import math
+import numbers
 import time
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -63,18 +64,18 @@ class TrainConfig:
     def __post_init__(self) -> None:
         for name in ("epochs", "batch_size", "patience"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
                 raise LatmosConfigError(f"{name} must be an integer >= 1, got {v!r}")
         for name, low, strict in (("lr", 0.0, True), ("max_seconds", 0.0, True), ("grad_clip", 0.0, True),
                                   ("neg_weight", 0.0, True), ("weight_decay", 0.0, False),
                                   ("input_noise", 0.0, False)):
             v = getattr(self, name)
-            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and \
+            ok = isinstance(v, numbers.Real) and not isinstance(v, bool) and \
                 (math.isfinite(v) or (name == "max_seconds" and v == math.inf)) and (v > low if strict else v >= low)
             if not ok:
                 what = {"input_noise": "a finite variance", "max_seconds": "a number (inf = no cap)"}.get(name, "a finite number")
                 raise LatmosConfigError(f"{name} must be {what} {'>' if strict else '>='} {low:g}, got {v!r}")
-        if self.threads is not None and (isinstance(self.threads, bool) or not isinstance(self.threads, int)
+        if self.threads is not None and (isinstance(self.threads, bool) or not isinstance(self.threads, numbers.Integral)
                                          or self.threads < 1):
             raise LatmosConfigError(f"threads must be None or an integer >= 1, got {self.threads!r}")
 
