@@ -46,9 +46,10 @@ def main(path: str) -> int:
         for c in cs:
             by[c["task"]].append(c["accuracy"])
         extra = ""
-        guarded = [c["extraction"]["guards"]["agreement"] for c in cs if "guards" in c.get("extraction", {})]
-        if guarded:
-            plain = [c["extraction"]["agreement"] for c in cs if "extraction" in c]
+        with_guards = [c for c in cs if "guards" in c.get("extraction", {})]
+        if with_guards:  # the same cells for both
+            guarded = [c["extraction"]["guards"]["agreement"] for c in with_guards]
+            plain = [c["extraction"]["agreement"] for c in with_guards]
             extra = (f"; its extracted DFA {_mean(plain):.3f}, with Boolean guards {_mean(guarded):.3f} "
                      f"(n={len(guarded)})")
         out.append(f"- Table II {variant}, LATMOS attention ≥ {goal}: mean {a:.3f} "

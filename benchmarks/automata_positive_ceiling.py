@@ -8,8 +8,9 @@ labels, to separate what the labels cost from what the model and its budget cost
 * ``protocol``: the cell as the benchmark runs it (positives + synthesized negatives);
 * ``clean``: the same, with every synthesized 0-label that is in truth live dropped (a perfect
   cleaner of the negatives — an oracle, not a method);
-* ``true``: RPNI's own training set (positives + the paper's full random tails) with the true
-  liveness label of every prefix — LATMOS supervised exactly as RPNI is;
+* ``true``: RPNI's own training set (positives + the paper's full random tails, test copies
+  dropped: ``reference_sequences``) with the true liveness label of every prefix — LATMOS
+  supervised exactly as RPNI is;
 * ``states``: no model at all — the true DFA states, and a prefix is live iff every
   (state, valuation) step it takes is taken by some positive trace: how much of the answer the
   positives hold.
@@ -27,7 +28,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from pipeline.automata.benchmark import POSITIVE_TRAIN, _cell_data, resolve_task, run_cell
+from pipeline.automata.benchmark import POSITIVE_TRAIN, _cell_data, reference_sequences, resolve_task, run_cell
 from pipeline.automata.data import BenchmarkData, Split
 from pipeline.automata.train import sequence_metrics
 
@@ -45,7 +46,7 @@ def relabelled(bd: BenchmarkData, how: str, seed: int) -> BenchmarkData:
         keep = ~wrong
         return replace(bd, train=Split(tr.symbols[keep], tr.labels[keep], tr.obs[keep]))
     if how == "true":
-        full = _cell_data(dfa, bd.variant, bd.protocol, seed, {"neg_tail": "full"}).train
+        full, _ = reference_sequences(bd, seed)  # RPNI's sequences, test copies dropped
         live = (dfa.prefix_labels(full.symbols, "live") > 0) & full.mask
         return replace(bd, train=Split(full.symbols, live.astype(np.float32), full.obs))
     raise ValueError(f"unknown labels {how!r}; choose {', '.join(LABELS)}")
@@ -53,10 +54,7 @@ def relabelled(bd: BenchmarkData, how: str, seed: int) -> BenchmarkData:
 
 def states_ceiling(bd: BenchmarkData) -> float:
     dfa = bd.dfa
-    pos = bd.train.symbols[: bd.info["n_train_positive"]]
-    m = pos >= 0
-    seen = np.zeros(dfa.delta.shape, dtype=bool)
-    seen[dfa.run(pos)[:, :-1][m], pos[m]] = True
+    seen = dfa.taken(bd.train.symbols[: bd.info["n_train_positive"]])
     ts = bd.test.symbols
     tm = ts >= 0
     ok = seen[dfa.run(ts)[:, :-1], np.maximum(ts, 0)] | ~tm
@@ -85,8 +83,9 @@ def main() -> None:
                          train=train, splits=relabelled(bd, how, args.seed))
             row = {"labels": how, **{k: r[k] for k in ("accuracy", "step_accuracy", "stopped", "train_seconds",
                                                        "n_train")}, "epochs_run": r["epochs"]}
+        cap = None if math.isinf(args.max_seconds) else args.max_seconds  # JSON has no Infinity
         print(json.dumps({"task": args.task, "seed": args.seed, "backbone": args.backbone,
-                          "hidden_factor": args.hidden_factor, **train, **row}), flush=True)
+                          "hidden_factor": args.hidden_factor, **train, "max_seconds": cap, **row}), flush=True)
 
 
 if __name__ == "__main__":

@@ -284,6 +284,13 @@ def test_baselines_run_and_rpni_is_exact():
     pos = run_baselines("ltl1", "base", 0, "positive", methods=("rpni",),
                         data={"n_train": 200, "n_test": 100, "max_len": 6})
     assert pos[0]["train_negatives"] == "full random tails" and pos[0]["accuracy"] == 1.0
+    from pipeline.automata.benchmark import _cell_data, reference_sequences, resolve_task
+    from pipeline.automata.data import sequence_keys
+
+    bd = _cell_data(resolve_task("ltl1"), "base", "positive", 0, {"n_train": 200, "n_test": 100, "max_len": 6})
+    ref, dropped = reference_sequences(bd, 0, {"n_train": 200, "n_test": 100, "max_len": 6})
+    assert not set(sequence_keys(ref.symbols)) & set(sequence_keys(bd.test.symbols))  # no test copies
+    assert pos[0]["n_train"] == len(ref) and pos[0]["dropped_test_copies"] == dropped
 
 
 def test_splearn_numpy2_alias_only_inside_adapter():
@@ -308,19 +315,22 @@ def test_run_cell_same_seed_same_result():
     from pipeline.automata.benchmark import _cell_data, resolve_task
 
     bd = _cell_data(resolve_task("ltl1"), "base", "paper", 3, kw["data"])
-    c = run_cell(**kw, splits=bd)
+    c = run_cell(**{**kw, "data": None}, splits=bd)
     assert all(a[k] == c[k] for k in ("accuracy", "step_accuracy", "final_loss", "n_train", "n_test"))
     with pytest.raises(LatmosConfigError, match="splits are paper/base, the cell is positive/base"):
         run_cell(**{**kw, "protocol": "positive"}, splits=bd)
     with pytest.raises(LatmosConfigError, match="splits were made on task 'ltl1', the cell's task is 'ltl0'"):
         run_cell(**{**kw, "task": "ltl0"}, splits=bd)
+    with pytest.raises(LatmosConfigError, match="not both"):
+        run_cell(**{**kw, "data": {"n_train": 5}}, splits=bd)
+    assert run_cell(**{**kw, "data": None}, splits=bd)["data"] == "splits passed in"
 
 
 def test_benchmark_writes_tables(tmp_path):
     from pipeline.automata.benchmark import run_benchmark
 
     spec = {"tasks": ["ltl1"], "backbones": ["attention"], "hidden_factors": [1], "rank_factors": [1],
-            "table2_variants": ["novel"], "table2_hidden_factor": 1, "table2_rank_factor": 1,
+            "table2_variants": ["noisy-0.1", "novel"], "table2_hidden_factor": 1, "table2_rank_factor": 1,
             "positive_tasks": ["ltl1"], "positive_backbones": ["gru"], "positive_hidden_factor": 1,
             "extract": True, "data": {"n_train": 40, "n_test": 30, "max_len": 5}, "train": {"epochs": 1}}
     res = run_benchmark(spec, 1, tmp_path, progress=False)
@@ -331,6 +341,7 @@ def test_benchmark_writes_tables(tmp_path):
     # novel attention cells extract too, with and without Boolean guards for never-seen pairs
     assert "LATMOS (attention) → extracted DFA, Boolean guards" in res["tables"]["table2"]
     assert "paper, novel" in res["tables"]["table_extraction"]
+    assert "thresholded obs" in res["tables"]["table2"]  # noisy: the baselines with the bit denoiser too
     ex_cells = [c for c in res["cells"] if "extraction" in c]
     assert {c["variant"] for c in ex_cells if c["protocol"] == "paper"} == {"base", "novel"}
     for c in ex_cells:  # the positive protocol keeps "never taken = dead", so no guards there
@@ -399,7 +410,7 @@ def test_generalise_guards_decides_unseen_valuations_by_boolean_guards():
     ("patience", True, "patience must be an integer"), ("lr", 0.0, "lr must be a finite number > 0"),
     ("lr", float("nan"), "lr must be"), ("weight_decay", -0.1, "weight_decay must be a finite number >= 0"),
     ("neg_weight", 0, "neg_weight must be"), ("grad_clip", float("inf"), "grad_clip must be"),
-    ("max_seconds", 0, "max_seconds must be a number (inf = no cap) > 0"),
+    ("max_seconds", 0, "max_seconds must be > 0 (inf = no cap)"), ("seed", -1, "seed must be an integer >= 0"),
     ("input_noise", -1.0, "input_noise must be a finite variance >= 0"), ("threads", 0, "threads must be None"),
 ])
 def test_automata_train_config_is_checked(field, value, needle):
@@ -409,3 +420,4 @@ def test_automata_train_config_is_checked(field, value, needle):
         TrainConfig(**{field: value})
     TrainConfig(max_seconds=float("inf"), threads=None, weight_decay=0.0, input_noise=0.0)  # the edges that are fine
     TrainConfig(epochs=np.int64(3), lr=np.float32(1e-3))  # numpy scalars (from arrays, JSON round trips) too
+    assert json.loads(json.dumps(TrainConfig(max_seconds=float("inf")).to_dict(), allow_nan=False))["max_seconds"] is None

@@ -35,7 +35,7 @@ from pipeline.automata.train import (
 from pipeline.errors import LatmosConfigError
 from pipeline.io import atomic_write_json, atomic_write_text, read_json
 
-__all__ = ["run_cell", "run_baselines", "run_benchmark", "reextract", "PRESETS", "resolve_task", "DEFAULTS"]
+__all__ = ["run_cell", "run_baselines", "reference_sequences", "run_benchmark", "reextract", "PRESETS", "resolve_task", "DEFAULTS"]
 
 #: data and training defaults of a cell (the paper preset uses these)
 DEFAULTS: dict[str, Any] = {"n_train": 1000, "n_test": 1000, "max_len": 12}
@@ -124,9 +124,10 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
         train: overrides of :class:`TrainConfig` fields.
         extract: also extract a DFA from the trained model and compare it with the ground truth.
         out_dir: where to write the model and the extracted DFA (DOT + JSON); nothing written if None.
-        splits: train/test data to use instead of generating them from ``data`` (e.g. the cell's own
-            data with other training labels, as ``benchmarks/automata_positive_ceiling.py`` does);
-            its protocol must be ``protocol``.
+        splits: train/test data to use instead of generating them (e.g. the cell's own data with
+            other training labels, as ``benchmarks/automata_positive_ceiling.py`` does); made on the
+            same task, variant and protocol, and not together with ``data``. The result's ``data``
+            then says ``"splits passed in"``.
 
     Returns:
         The cell's result: ``accuracy`` (sequence-level acceptance accuracy on the test set),
@@ -134,10 +135,15 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
     """
     dfa = resolve_task(task, task_file)
     t0 = time.perf_counter()
-    if splits is not None and (splits.protocol != protocol or splits.variant != variant):
-        raise LatmosConfigError(f"splits are {splits.protocol}/{splits.variant}, the cell is {protocol}/{variant}")
-    if splits is not None and not np.array_equal(splits.dfa.delta, dfa.delta):
-        raise LatmosConfigError(f"splits were made on task {splits.dfa.name!r}, the cell's task is {dfa.name!r}")
+    if splits is not None:
+        if splits.protocol != protocol or splits.variant != variant:
+            raise LatmosConfigError(f"splits are {splits.protocol}/{splits.variant}, the cell is {protocol}/{variant}")
+        sd = splits.dfa
+        if not (sd.initial == dfa.initial and np.array_equal(sd.delta, dfa.delta)
+                and np.array_equal(sd.accepting, dfa.accepting)):
+            raise LatmosConfigError(f"splits were made on task {sd.name!r}, the cell's task is {dfa.name!r}")
+        if data:
+            raise LatmosConfigError("give data overrides or prepared splits, not both")
     bd = splits if splits is not None else _cell_data(dfa, variant, protocol, seed, data or {})
     tcfg = TrainConfig(seed=seed)
     if protocol == "positive":
@@ -164,7 +170,7 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
         "final_loss": fit["final_loss"],
         **({"decision": f"running min of P(accept) > {POSITIVE_THRESHOLD}"} if protocol == "positive" else {}),
         **{k: v for k, v in bd.info.items()},
-        "train_config": tcfg.to_dict(), "data": {**DEFAULTS, **(data or {})},
+        "train_config": tcfg.to_dict(), "data": {**DEFAULTS, **(data or {})} if splits is None else "splits passed in",
     }
     if out_dir is not None:
         model.save_pretrained(Path(out_dir) / "model")
@@ -176,7 +182,9 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
 
 def _extract(model, dfa: DFA, bd: BenchmarkData, seed: int, out_dir: str | Path | None) -> dict[str, Any]:
     """Extract a DFA from ``model`` (on the training sequences), compare it with the ground truth on
-    the test set, and write it (DOT + JSON) to ``out_dir`` if given."""
+    the test set, and write it (DOT + JSON) to ``out_dir`` if given. On the paper protocol also the
+    same DFA with Boolean guards for never-seen (state, valuation) pairs (``guards``;
+    ``extracted_guards.json``)."""
     positive = bd.protocol == "positive"
     ex, scores = extract_best(model, dfa.atoms, bd.train.symbols, seed=seed, name=f"{dfa.name}-extracted",
                               threshold=POSITIVE_THRESHOLD if positive else 0.5)
@@ -205,6 +213,21 @@ def _extract(model, dfa: DFA, bd: BenchmarkData, seed: int, out_dir: str | Path 
     return res
 
 
+def reference_sequences(bd: BenchmarkData, seed: int, data: dict[str, Any] | None = None) -> tuple[Split, int]:
+    """The positive protocol's upper reference (RPNI) trains on a richer sequence set than LATMOS:
+    the same positives and deviations with the paper's full random tails. Sequences that are also
+    test sequences are dropped (the test set was deduplicated against LATMOS's training set only).
+    Labels are left as synthesized; a caller that wants the true ones takes
+    ``bd.dfa.prefix_labels(split.symbols, "live")``.
+
+    Returns:
+        (the split, how many test copies were dropped).
+    """
+    full = _cell_data(bd.dfa, bd.variant, bd.protocol, seed, {**(data or {}), "neg_tail": "full"}).train
+    keep = not_in(full.symbols, set(sequence_keys(bd.test.symbols)))
+    return Split(full.symbols[keep], full.labels[keep], full.obs[keep]), int((~keep).sum())
+
+
 def run_baselines(task: str | DFA | None = None, variant: str = "base", seed: int = 0, protocol: str = "paper",
                   rank_factors: list[float] | tuple[float, ...] = (1,), task_file: str | Path | None = None,
                   data: dict[str, Any] | None = None, symbolize_modes: tuple[str, ...] = ("exact", "threshold"),
@@ -218,13 +241,7 @@ def run_baselines(task: str | DFA | None = None, variant: str = "base", seed: in
     bd = _cell_data(dfa, variant, protocol, seed, data or {})
     label_kind = "accept" if protocol == "paper" else "live"
     if protocol == "positive" and "rpni" in methods:
-        # the upper reference gets the richer sequence set: the paper's full random tails (same
-        # positives and deviations), every prefix with its true liveness label; sequences that are
-        # also test sequences are dropped (the test set is deduplicated against LATMOS's training set)
-        full = _cell_data(dfa, variant, protocol, seed, {**(data or {}), "neg_tail": "full"}).train
-        keep = not_in(full.symbols, set(sequence_keys(bd.test.symbols)))
-        n_dropped = int((~keep).sum())
-        full = Split(full.symbols[keep], full.labels[keep], full.obs[keep])
+        full, n_dropped = reference_sequences(bd, seed, data)
     rows = []
     for mode in symbolize_modes:
         if mode == "threshold" and bd.info.get("noise_var", 0) == 0:

@@ -104,6 +104,15 @@ class DFA:
             states[:, i + 1] = np.where(s >= 0, nxt, states[:, i])
         return states
 
+    def taken(self, symbols: np.ndarray) -> np.ndarray:
+        """``[n_states, n_symbols]`` bool: the (state, valuation) transitions that ``symbols [N, T]``
+        (``-1`` = padding) take."""
+        symbols = np.asarray(symbols, dtype=np.int64)
+        mask = symbols >= 0
+        seen = np.zeros(self.delta.shape, dtype=bool)
+        seen[self.run(symbols)[:, :-1][mask], symbols[mask]] = True
+        return seen
+
     def live_states(self) -> np.ndarray:
         """``[n_states]`` bool: an accepting state is reachable (in zero or more steps)."""
         live = self.accepting.copy()

@@ -302,10 +302,7 @@ def generalise_guards(dfa: DFA, symbols: np.ndarray, how: str = "tree") -> DFA:
         raise ValueError(f"unknown guard learner {how!r}; choose tree, linear or nn")
 
     bits = valuation_bits(dfa.n_atoms).astype(np.float64)
-    mask = symbols >= 0
-    states = dfa.run(symbols)[:, :-1]
-    seen = np.zeros(dfa.delta.shape, dtype=bool)
-    seen[states[mask], symbols[mask]] = True
+    seen = dfa.taken(symbols)
     delta = dfa.delta.copy()
     for q in np.flatnonzero(seen.any(1) & ~seen.all(1)):
         vs, unseen = np.flatnonzero(seen[q]), np.flatnonzero(~seen[q])

@@ -73,14 +73,23 @@ class TrainConfig:
             ok = isinstance(v, numbers.Real) and not isinstance(v, bool) and \
                 (math.isfinite(v) or (name == "max_seconds" and v == math.inf)) and (v > low if strict else v >= low)
             if not ok:
-                what = {"input_noise": "a finite variance", "max_seconds": "a number (inf = no cap)"}.get(name, "a finite number")
+                what = "a finite variance" if name == "input_noise" else "a finite number"
+                if name == "max_seconds":
+                    raise LatmosConfigError(f"max_seconds must be > 0 (inf = no cap), got {v!r}")
                 raise LatmosConfigError(f"{name} must be {what} {'>' if strict else '>='} {low:g}, got {v!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, numbers.Integral) or self.seed < 0:
+            raise LatmosConfigError(f"seed must be an integer >= 0, got {self.seed!r}")
         if self.threads is not None and (isinstance(self.threads, bool) or not isinstance(self.threads, numbers.Integral)
                                          or self.threads < 1):
             raise LatmosConfigError(f"threads must be None or an integer >= 1, got {self.threads!r}")
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        """Plain data for results files; an unlimited ``max_seconds`` is written as ``None`` (JSON has
+        no infinity)."""
+        d = asdict(self)
+        if math.isinf(d["max_seconds"]):
+            d["max_seconds"] = None
+        return d
 
 
 def model_config(obs_dim: int, n_states: int, backbone: str, hidden_factor: float, max_len: int,
