@@ -403,6 +403,16 @@ def test_generalise_guards_decides_unseen_valuations_by_boolean_guards():
     assert np.array_equal(generalise_guards(guessed, np.zeros((0, 6), dtype=np.int64)).delta, wrong)  # nothing seen
     with pytest.raises(ValueError, match="unknown guard learner"):
         generalise_guards(guessed, train, "forest")
+    # depth-limited: the one-atom guards p and q fit in depth 1, so the result is the same ...
+    assert np.array_equal(generalise_guards(guessed, train, "tree", max_depth=1).delta, truth.delta)
+    # ... but a guard that needs two atoms (00 -> 0; 01, 10 -> 1: an 'or') does not fit, and the
+    # unseen 11 keeps the given (model's) transition
+    orlike = DFA(["p", "q"], np.array([[0, 1, 1, 2], [1, 1, 1, 1], [2, 2, 2, 2]]), 0, np.array([False, True, False]))
+    seqs = np.array([[0, 0], [1, -1], [2, -1]])
+    assert generalise_guards(orlike, seqs, "tree", max_depth=1).delta[0, 3] == 2
+    assert generalise_guards(orlike, seqs, "tree").delta[0, 3] == 1
+    with pytest.raises(ValueError, match="max_depth"):
+        generalise_guards(guessed, train, "nn", max_depth=2)
 
 
 @pytest.mark.parametrize("field,value,needle", [

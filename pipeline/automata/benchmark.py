@@ -52,6 +52,11 @@ POSITIVE_THRESHOLD = 0.2
 #: never seen on it (tuned on three other LTLf formulas, never on the benchmark tasks: sequence
 #: accuracy 0.57/0.50/0.41 without, 0.67/0.66/0.53 with)
 NOVEL_INPUT_NOISE = 0.05
+#: extracted automata, paper protocol: a never-seen (state, valuation) pair is re-decided by a
+#: decision-tree guard of at most this depth that explains every seen valuation of the state, else
+#: it keeps the model's guess (tuned on the three tuning formulas of NOVEL_INPUT_NOISE, seeds 0–1,
+#: never on the benchmark tasks: unlimited depth 0.690, depth 1 0.725, depth 2 0.779; model 0.604)
+GUARD_MAX_DEPTH = 2
 #: dropout of the LATMOS cells on noisy variants
 NOISY_DROPOUT = 0.1
 
@@ -200,10 +205,10 @@ def _extract(model, dfa: DFA, bd: BenchmarkData, seed: int, out_dir: str | Path 
         # (state, valuation) pairs the training data never took: decided by a Boolean guard over the
         # valuations the state was seen with, instead of the model's guess (helps on ``novel``). Not in
         # the positive protocol, where a transition no positive takes is the evidence of a dead step.
-        guarded = generalise_guards(ex.dfa, bd.train.symbols, "tree").minimize()
+        guarded = generalise_guards(ex.dfa, bd.train.symbols, "tree", max_depth=GUARD_MAX_DEPTH).minimize()
         g = agreement(guarded, bd.test.labels, bd.test.symbols)
         res["guards"] = {"agreement": g["agreement"], "step_agreement": g["step_agreement"],
-                         "n_states": guarded.n_states, "learner": "tree"}
+                         "n_states": guarded.n_states, "learner": f"tree, depth <= {GUARD_MAX_DEPTH}"}
     if out_dir is not None:
         ex.dfa.save_dot(Path(out_dir) / "extracted.dot")
         ex.dfa.save_json(Path(out_dir) / "extracted.json")

@@ -279,7 +279,7 @@ def extract_best(model: TaskModel, atoms: list[str], symbols: np.ndarray, seed: 
     return (sig if sig.model_agreement > lat.model_agreement else lat), scores
 
 
-def generalise_guards(dfa: DFA, symbols: np.ndarray, how: str = "tree") -> DFA:
+def generalise_guards(dfa: DFA, symbols: np.ndarray, how: str = "tree", max_depth: int | None = None) -> DFA:
     """Re-decide the transitions that ``symbols`` (the training sequences) never take, by a
     per-state guard over the valuation bits.
 
@@ -294,12 +294,18 @@ def generalise_guards(dfa: DFA, symbols: np.ndarray, how: str = "tree") -> DFA:
     otherwise ``how`` decides: ``tree`` (CART grown until pure: a Boolean formula over the atoms),
     ``linear`` (nearly hard-margin multinomial logistic regression) or ``nn`` (the Hamming-nearest
     seen valuation, first on ties). States that no training sequence leaves keep their transitions.
+
+    ``max_depth`` (``tree`` only): a guard may test at most this many atoms along any branch, and is
+    used only where it explains every seen valuation of the state; elsewhere the unseen transitions
+    keep what ``dfa`` had (an extracted DFA: the model's guess). ``None`` = grow until pure.
     """
     from sklearn.linear_model import LogisticRegression
     from sklearn.tree import DecisionTreeClassifier
 
     if how not in ("tree", "linear", "nn"):
         raise ValueError(f"unknown guard learner {how!r}; choose tree, linear or nn")
+    if max_depth is not None and (how != "tree" or max_depth < 1):
+        raise ValueError(f"max_depth {max_depth!r}: only for how='tree', and >= 1")
 
     bits = valuation_bits(dfa.n_atoms).astype(np.float64)
     seen = dfa.taken(symbols)
@@ -310,7 +316,9 @@ def generalise_guards(dfa: DFA, symbols: np.ndarray, how: str = "tree") -> DFA:
         if len(np.unique(targets)) == 1:
             delta[q, unseen] = targets[0]
         elif how == "tree":
-            delta[q, unseen] = DecisionTreeClassifier(random_state=0).fit(bits[vs], targets).predict(bits[unseen])
+            tree = DecisionTreeClassifier(random_state=0, max_depth=max_depth).fit(bits[vs], targets)
+            if max_depth is None or (tree.predict(bits[vs]) == targets).all():
+                delta[q, unseen] = tree.predict(bits[unseen])
         elif how == "linear":
             delta[q, unseen] = LogisticRegression(C=100.0, max_iter=3000).fit(bits[vs], targets).predict(bits[unseen])
         else:
