@@ -22,3 +22,31 @@ class LatmosConfigError(LatmosError):
 
 class LatmosModelError(LatmosError):
     """A model directory is not a LATMOS TaskModel or does not fit the data."""
+
+
+
+def require_int(name: str, value: object, low: int = 1, none_ok: bool = False) -> None:
+    """A setting that must be an integer ``>= low`` (numpy integers count; ``bool`` does not);
+    with ``none_ok``, ``None`` is accepted too."""
+    import numbers
+
+    if none_ok and value is None:
+        return
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
+        raise LatmosConfigError(f"{name} must be {'None or ' if none_ok else ''}an integer >= {low}, got {value!r}")
+
+
+def require_real(name: str, value: object, low: float = 0.0, strict: bool = True, allow_inf: bool = False,
+                 kind: str = "a finite number") -> None:
+    """A setting that must be a finite real ``> low`` (``>= low`` when not ``strict``); with
+    ``allow_inf``, ``inf`` is accepted too (meaning "no cap")."""
+    import math
+    import numbers
+
+    ok = (isinstance(value, numbers.Real) and not isinstance(value, bool)
+          and (math.isfinite(value) or (allow_inf and value == math.inf))
+          and (value > low if strict else value >= low))
+    if not ok:
+        bound = f"{'>' if strict else '>='} {low:g}"
+        what = f"{bound} (inf = no cap)" if allow_inf else f"{kind} {bound}"
+        raise LatmosConfigError(f"{name} must be {what}, got {value!r}")

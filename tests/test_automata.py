@@ -331,6 +331,7 @@ def test_benchmark_writes_tables(tmp_path):
 
     spec = {"tasks": ["ltl1"], "backbones": ["attention"], "hidden_factors": [1], "rank_factors": [1],
             "table2_variants": ["noisy-0.1", "novel"], "table2_hidden_factor": 1, "table2_rank_factor": 1,
+            "table2_extract": {"novel": ["attention"]},
             "positive_tasks": ["ltl1"], "positive_backbones": ["gru"], "positive_hidden_factor": 1,
             "extract": True, "data": {"n_train": 40, "n_test": 30, "max_len": 5}, "train": {"epochs": 1}}
     res = run_benchmark(spec, 1, tmp_path, progress=False)

@@ -69,6 +69,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "table2_variants": ["noisy-0.1", "noisy-0.2", "novel"],
         "table2_hidden_factor": 12,
         "table2_rank_factor": 1,
+        # Table II cells that also extract an automaton (with and without Boolean guards): variant -> backbones
+        "table2_extract": {"novel": ["attention"]},
         "positive_tasks": ["ltl0", "ltl1", "ltl2", "random-10-2-s0", "random-10-2-s1", "random-10-2-s2"],
         "positive_backbones": ["gru", "attention"],
         "positive_hidden_factor": 4,
@@ -321,11 +323,10 @@ def _plan(preset: dict[str, Any], seeds: list[int]) -> list[tuple[str, dict[str,
                                               protocol="paper",
                                               extract=bool(preset["extract"]) and hf == max(preset["hidden_factors"]))))
                 for v in preset["table2_variants"]:
-                    # novel, attention: also the extracted automaton, with and without Boolean guards
+                    extract = bool(preset["extract"]) and bb in preset.get("table2_extract", {}).get(v, ())
                     jobs.append(("cell", dict(task=task, variant=v, backbone=bb,
                                               hidden_factor=preset["table2_hidden_factor"], seed=seed,
-                                              protocol="paper",
-                                              extract=bool(preset["extract"]) and v == "novel" and bb == "attention")))
+                                              protocol="paper", extract=extract)))
         for task in preset["positive_tasks"]:
             jobs.append(("baselines", dict(task=task, variant="base", seed=seed, protocol="positive",
                                            rank_factors=(preset["table2_rank_factor"],))))

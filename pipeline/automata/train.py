@@ -9,7 +9,6 @@ Same seed → same result (on the same machine and thread count).
 from __future__ import annotations
 
 import math
-import numbers
 import time
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -18,7 +17,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from pipeline.errors import LatmosConfigError
+from pipeline.errors import LatmosConfigError, require_int, require_real
 from pipeline.model import TaskModel, TaskModelConfig
 from pipeline.optim import lr_factor
 
@@ -63,25 +62,14 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         for name in ("epochs", "batch_size", "patience"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
-                raise LatmosConfigError(f"{name} must be an integer >= 1, got {v!r}")
-        for name, low, strict in (("lr", 0.0, True), ("max_seconds", 0.0, True), ("grad_clip", 0.0, True),
-                                  ("neg_weight", 0.0, True), ("weight_decay", 0.0, False),
-                                  ("input_noise", 0.0, False)):
-            v = getattr(self, name)
-            ok = isinstance(v, numbers.Real) and not isinstance(v, bool) and \
-                (math.isfinite(v) or (name == "max_seconds" and v == math.inf)) and (v > low if strict else v >= low)
-            if not ok:
-                what = "a finite variance" if name == "input_noise" else "a finite number"
-                if name == "max_seconds":
-                    raise LatmosConfigError(f"max_seconds must be > 0 (inf = no cap), got {v!r}")
-                raise LatmosConfigError(f"{name} must be {what} {'>' if strict else '>='} {low:g}, got {v!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, numbers.Integral) or self.seed < 0:
-            raise LatmosConfigError(f"seed must be an integer >= 0, got {self.seed!r}")
-        if self.threads is not None and (isinstance(self.threads, bool) or not isinstance(self.threads, numbers.Integral)
-                                         or self.threads < 1):
-            raise LatmosConfigError(f"threads must be None or an integer >= 1, got {self.threads!r}")
+            require_int(name, getattr(self, name))
+        require_int("seed", self.seed, low=0)
+        require_int("threads", self.threads, none_ok=True)
+        for name in ("lr", "grad_clip", "neg_weight"):
+            require_real(name, getattr(self, name))
+        require_real("max_seconds", self.max_seconds, allow_inf=True)
+        require_real("weight_decay", self.weight_decay, strict=False)
+        require_real("input_noise", self.input_noise, strict=False, kind="a finite variance")
 
     def to_dict(self) -> dict[str, Any]:
         """Plain data for results files; an unlimited ``max_seconds`` is written as ``None`` (JSON has

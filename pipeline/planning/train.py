@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 
 from pipeline.backbones import GRUBackbone
-from pipeline.errors import LatmosConfigError
+from pipeline.errors import LatmosConfigError, require_int
 from pipeline.model import TaskModel, TaskModelConfig, tile_vocabulary
 from pipeline.planning.demos import DemoDataset, build_dataset, load_layouts
 from pipeline.planning.env import check_env_id
@@ -113,8 +113,7 @@ class PlannerTrainConfig:
         if not self.train_seeds:
             raise LatmosConfigError("no training seeds")
         for name in ("num_starts", "max_neg_len", "hidden_dim", "num_layers", "epochs", "batch_size", "image_size"):
-            if int(getattr(self, name)) < 1:
-                raise LatmosConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+            require_int(name, getattr(self, name))
 
 
 @dataclass
