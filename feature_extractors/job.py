@@ -375,7 +375,7 @@ def _finish_part(work: Path, c: int, results: list[TakeResult], prov: dict[str, 
 def add_extract_arguments(parser: argparse.ArgumentParser, common: bool = False) -> argparse.ArgumentParser:
     """Add the source options and the sharding/resume options of ``latmos extract`` to ``parser``.
 
-    With ``common=True`` also ``--source``, ``--root``, ``--out`` and ``--split``. Every option
+    With ``common=True`` also ``--source``, ``--root``, ``--out``, ``--split`` and ``--no-progress``. Every option
     defaults to None/unset, so a source's own defaults apply; :func:`extract_kwargs` turns the parsed
     namespace into keyword arguments of :func:`extract_features`.
     """

@@ -160,7 +160,6 @@ class _CNNEncoder(nn.Module):
             raise LatmosModelError(f"cnn encoder batch_norm must be true or false, got {batch_norm!r}")
         self.conv = nn.Sequential(*layers)
         self.pool, self.patch = pool, patch
-        self.map_hw = (h, w)
         feat = c if pool == "mean" else c * h * w
         # optional BatchNorm of the pooled features: removes what all frames share (the background,
         # which otherwise dominates the code and, through the input LayerNorm, shrinks the few
@@ -181,9 +180,7 @@ class _CNNEncoder(nn.Module):
 
     def split_tiles(self, x: torch.Tensor) -> torch.Tensor:
         """Frames ``[N, C, H, W]`` → their tiles, flattened in the conv weights' order ``[N, h*w, C*P*P]``."""
-        n, c, _, _ = x.shape
-        (h, w), p = self.map_hw, self.patch
-        return x.reshape(n, c, h, p, w, p).permute(0, 2, 4, 1, 3, 5).reshape(n, h * w, c * p * p)
+        return split_tiles(x, self.patch)
 
     def tile_codes(self, tiles: torch.Tensor) -> torch.Tensor:
         """The patch convs as matmuls on flattened tiles ``[..., C*P*P]`` (uint8 or float) → ``[..., C']``."""
@@ -243,6 +240,17 @@ class _CNNEncoder(nn.Module):
         return self._head(codes[ids].transpose(1, 2), keypoints)
 
 
+def split_tiles(frames, patch: int):
+    """Frames ``[N, C, H, W]`` (numpy array or tensor) → ``[N, h*w, C*P*P]``: row-major cells, each
+    tile flattened channel-major like a conv weight — the one tile order of the patch encoder and
+    :func:`tile_vocabulary`."""
+    n, c, hh, ww = frames.shape
+    h, w = hh // patch, ww // patch
+    x = frames.reshape(n, c, h, patch, w, patch)
+    x = x.permute(0, 2, 4, 1, 3, 5) if isinstance(x, torch.Tensor) else x.transpose(0, 2, 4, 1, 3, 5)
+    return x.reshape(n, h * w, c * patch * patch)
+
+
 def tile_vocabulary(frames: np.ndarray, patch: int) -> tuple[np.ndarray, np.ndarray]:
     """Split uint8 frames ``[N, C, H, W]`` into ``patch``-sized tiles and index their distinct contents.
 
@@ -257,8 +265,7 @@ def tile_vocabulary(frames: np.ndarray, patch: int) -> tuple[np.ndarray, np.ndar
     if hh % patch or ww % patch:
         raise LatmosModelError(f"tile size {patch} does not divide the frame size {hh}x{ww}")
     h, w = hh // patch, ww // patch
-    tiles = np.ascontiguousarray(frames.reshape(n, c, h, patch, w, patch).transpose(0, 2, 4, 1, 3, 5)
-                                 .reshape(n * h * w, c * patch * patch))
+    tiles = np.ascontiguousarray(split_tiles(frames, patch).reshape(n * h * w, c * patch * patch))
     k = tiles.shape[1]
     words = np.pad(tiles, ((0, 0), (0, (-k) % 4))).view(np.uint32) if k % 4 else tiles.view(np.uint32)
     coef = np.random.default_rng(0x7A11E5).integers(1, 2**63, words.shape[1], dtype=np.uint64) | np.uint64(1)

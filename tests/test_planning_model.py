@@ -261,3 +261,7 @@ def test_cli_in_process_bad_input(tmp_path, capsys):
     for channels, msg in (("0,4", "non-empty list of positive ints"), ("8,x", "expects comma-separated integers")):
         rc, _, err = _main(capsys, "train", "--obs", "image", "--cnn-channels", channels, "--out", str(tmp_path / "y"))
         assert rc == 2 and msg in err and len(err.strip().splitlines()) == 1
+    rc, _, err = _main(capsys, "train", "--obs", "vector", "--cnn-channels", "8,8", "--out", str(tmp_path / "z"))
+    assert rc == 2 and "--cnn-channels needs --obs image" in err and len(err.strip().splitlines()) == 1
+    with pytest.raises(LatmosConfigError, match="non-empty list of positive ints"):  # a JSON/YAML 2.5 is not cut to 2
+        PlannerTrainConfig(obs_type="image", cnn_channels=[8, 2.5]).validate()

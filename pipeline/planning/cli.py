@@ -106,6 +106,8 @@ def _train(args: argparse.Namespace) -> int:
             setattr(cfg, name, getattr(args, arg))
     if args.cnn_channels is not None:
         cfg.cnn_channels = _int_list(args.cnn_channels, "--cnn-channels")
+        if not (cfg.obs_type == "image" and cfg.image_encoder in ("patch", "cnn")):  # else silently unused
+            raise LatmosConfigError("--cnn-channels needs --obs image and the patch or cnn image encoder")
     log = None if args.quiet else (lambda m: print(m, file=sys.stderr))
     res = train_planner(cfg, args.out, progress=not args.quiet, log=log, threads=args.threads or 1)
     final = res.history[-1] if res.history else {}

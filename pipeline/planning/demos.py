@@ -21,7 +21,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.errors import LatmosConfigError
 from pipeline.planning.env import (
     Layout,
     TaskState,
@@ -57,13 +56,11 @@ class DemoDataset:
     labels: list[np.ndarray]
     is_positive: np.ndarray
     obs_shape: list[int]
-    parent: np.ndarray | None = None
-    branch: np.ndarray | None = None
+    parent: np.ndarray
+    branch: np.ndarray
 
     def groups(self) -> list[np.ndarray]:
         """Sequence indices per demonstration: the positive first, then the negatives branching from it."""
-        if self.parent is None:
-            raise LatmosConfigError("this demonstration set has no parent/branch structure (build it with build_dataset)")
         order = np.argsort(self.parent, kind="stable")
         cuts = np.flatnonzero(np.diff(self.parent[order])) + 1
         return [g[np.argsort(~self.is_positive[g], kind="stable")] for g in np.split(order, cuts)]

@@ -14,6 +14,7 @@ training seeds and image size so that ``plan eval`` can check them.
 from __future__ import annotations
 
 import math
+import numbers
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -106,8 +107,10 @@ class PlannerTrainConfig:
         if self.batching == "tree" and self.dropout > 0:
             # sequences sharing a prefix would share its dropout mask: no longer the per-sequence loss
             raise LatmosConfigError("prefix-tree batches (batching='tree') need dropout 0")
-        if self.cnn_channels is not None and (not self.cnn_channels or min(int(c) for c in self.cnn_channels) < 1):
-            raise LatmosConfigError(f"cnn_channels must be a non-empty list of positive ints, got {self.cnn_channels!r}")
+        if self.cnn_channels is not None:
+            if not self.cnn_channels or not all(isinstance(c, numbers.Integral) and not isinstance(c, bool) and c >= 1
+                                                for c in self.cnn_channels):
+                raise LatmosConfigError(f"cnn_channels must be a non-empty list of positive ints, got {self.cnn_channels!r}")
         if self.keypoints and not (self.obs_type == "image" and self.image_encoder == "patch"):
             raise LatmosConfigError("keypoints need image observations and the patch image encoder")
         if not self.train_seeds:
