@@ -248,13 +248,19 @@ def tree_loss(model: TaskModel, table: torch.Tensor, data: DemoDataset, group_li
                                    [data.labels[j][k:] for (_, j), k in zip(negs, branch)])
     # per-step weights: 1/len of every sequence that contains the step (a positive's prefix step is in
     # the positive and in each negative branching after it); multiplicities count steps as _loss does
-    w_pos, mult = p_mask.double() / p_mask.sum(1, keepdim=True), p_mask.long()
-    w_tail = torch.zeros(t_mask.shape, dtype=torch.float64)
-    for r, ((gi, j), k) in enumerate(zip(negs, branch)):
-        n = len(data.sequences[j])
-        w_tail[r] = t_mask[r] / n
-        w_pos[gi, :k] += 1.0 / n
-        mult[gi, :k] += 1
+    # (vectorised: +1/n and +1 on [0, k) of the positive's row, as differences at 0 and k, then cumsum)
+    g_of = np.array([gi for gi, _ in negs], dtype=np.int64)
+    k_of = np.array(branch, dtype=np.int64)
+    inv_n = 1.0 / np.array([len(data.sequences[j]) for _, j in negs], dtype=np.float64)
+    n_groups, width = p_mask.shape
+    d_w, d_m = np.zeros((n_groups, width + 1)), np.zeros((n_groups, width + 1), dtype=np.int64)
+    np.add.at(d_w, (g_of, 0), inv_n)
+    np.add.at(d_w, (g_of, k_of), -inv_n)
+    np.add.at(d_m, (g_of, 0), 1)
+    np.add.at(d_m, (g_of, k_of), -1)
+    w_pos = p_mask.double() / p_mask.sum(1, keepdim=True) + torch.from_numpy(np.cumsum(d_w, 1)[:, :width])
+    mult = p_mask.long() + torch.from_numpy(np.cumsum(d_m, 1)[:, :width])
+    w_tail = t_mask.double() * torch.from_numpy(inv_n)[:, None]
     x_pos, x_tail = _embed_distinct(model, table, tiles, (p_idx, p_mask), (t_idx, t_mask))
     dev = x_pos.device
     p_lab, t_lab, t_mask = p_lab.to(dev), t_lab.to(dev), t_mask.to(dev)
