@@ -7,6 +7,9 @@ with status 2.
 
 from __future__ import annotations
 
+import math
+import numbers
+
 
 class LatmosError(Exception):
     """Base class of all user-facing LATMOS errors."""
@@ -24,12 +27,9 @@ class LatmosModelError(LatmosError):
     """A model directory is not a LATMOS TaskModel or does not fit the data."""
 
 
-
 def require_int(name: str, value: object, low: int = 1, none_ok: bool = False) -> None:
     """A setting that must be an integer ``>= low`` (numpy integers count; ``bool`` does not);
     with ``none_ok``, ``None`` is accepted too."""
-    import numbers
-
     if none_ok and value is None:
         return
     if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
@@ -40,9 +40,6 @@ def require_real(name: str, value: object, low: float = 0.0, strict: bool = True
                  kind: str = "a finite number") -> None:
     """A setting that must be a finite real ``> low`` (``>= low`` when not ``strict``); with
     ``allow_inf``, ``inf`` is accepted too (meaning "no cap")."""
-    import math
-    import numbers
-
     ok = (isinstance(value, numbers.Real) and not isinstance(value, bool)
           and (math.isfinite(value) or (allow_inf and value == math.inf))
           and (value > low if strict else value >= low))
