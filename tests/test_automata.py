@@ -376,6 +376,15 @@ def test_cli_cell_json_and_errors(tmp_path, capsys):
     rc = main(["automata", "--task-file", str(bad), "--json"])
     err = capsys.readouterr().err
     assert rc == 2 and "state '0' has no transition for key '1'" in err and err.count("\n") == 1
+    rc = main(["automata", "--task", "ltl0", "--variant", "novel", "--novel-frac", "0.1", "--backbone", "gru",
+               "--hidden-factor", "1", "--n-train", "40", "--n-test", "20", "--max-len", "5", "--epochs", "1", "--json"])
+    small = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rc == 0 and small["data"]["novel_frac"] == 0.1 and small["heldout_transitions"] >= 1
+    for bad_args, msg in ((["--variant", "novel", "--novel-frac", "1.5"], "novel_frac 1.5: the held-out share"),
+                          (["--variant", "base", "--novel-frac", "0.1"], "--novel-frac applies to one cell")):
+        rc = main(["automata", "--task", "ltl0", *bad_args, "--json"])
+        err = capsys.readouterr().err
+        assert rc == 2 and msg in err and err.count("\n") == 1
     rc = main(["automata", "--task-file", str(write(tmp_path, GOOD, "good.json")), "--model", "baselines",
                "--n-train", "40", "--n-test", "20", "--max-len", "4", "--json"])
     assert rc == 0 and {r["model"] for r in json.loads(capsys.readouterr().out)} == {"alergia", "spectral", "rpni"}

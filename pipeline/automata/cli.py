@@ -48,6 +48,8 @@ def add_subparser(subparsers) -> None:
     c.add_argument("--n-train", type=int, help="training walks (default 1000)")
     c.add_argument("--n-test", type=int, help="test sequences (default 1000)")
     c.add_argument("--max-len", type=int, help="longest walk (default 12)")
+    c.add_argument("--novel-frac", type=float,
+                   help="--variant novel: share of the reachable (state, valuation) transitions held out of training (default 0.25)")
     c.add_argument("--epochs", type=int, help="maximum training epochs")
     c.add_argument("--max-seconds", type=float, help="training wall-clock cap")
     c.add_argument("--extract", action="store_true", help="extract a DFA from the trained model (DOT/JSON into --out)")
@@ -61,7 +63,7 @@ def add_subparser(subparsers) -> None:
 
 def _data_kw(args) -> dict:
     kw = {}
-    for name, key in (("n_train", "n_train"), ("n_test", "n_test"), ("max_len", "max_len")):
+    for name, key in (("n_train", "n_train"), ("n_test", "n_test"), ("max_len", "max_len"), ("novel_frac", "novel_frac")):
         v = getattr(args, name)
         if v is not None:
             kw[key] = v
@@ -87,6 +89,8 @@ def handle(args) -> int:
             d = load_task(name)
             print(f"{name}\t{d.n_states} states\t{d.n_atoms} atoms\t{d.formula}")
         return 0
+    if args.novel_frac is not None and (args.preset or args.variant != "novel"):
+        raise LatmosConfigError("--novel-frac applies to one cell with --variant novel only")
     if args.preset:
         if args.out is None:
             raise LatmosConfigError("--preset needs --out DIR")

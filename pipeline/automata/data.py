@@ -261,6 +261,8 @@ def make_dataset(dfa: DFA, variant: str = "base", protocol: str = "paper", n_tra
         raise LatmosConfigError(f"protocol {protocol!r}: choose {' or '.join(PROTOCOLS)}")
     if n_train < 1 or n_test < 1 or max_len < 1:
         raise LatmosConfigError("n_train, n_test and max_len must be positive")
+    if not 0.0 < novel_frac < 1.0:
+        raise LatmosConfigError(f"novel_frac {novel_frac!r}: the held-out share of transitions must be in (0, 1)")
     rng = np.random.default_rng(seed)
     allowed = novel_holdout(dfa, rng, novel_frac) if kind == "novel" else None
     info: dict[str, Any] = {"max_len": max_len, "noise_var": var}
