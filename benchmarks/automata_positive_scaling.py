@@ -1,0 +1,53 @@
+"""Positive-only protocol on random DFAs: does the gap to RPNI close with more positives? (issue 4)
+
+The benchmark trains on 1000 accepted walks (the paper's count). This script trains the same cell
+(GRU, hidden factor 4, seed 0, the protocol's 20 epochs and weight decay) on more accepted walks
+and reports sequence-level accuracy on the cell's test set (liveness labels), with the share of
+synthesized 0-labels that are in fact live. The wall-clock cap is lifted (``max_seconds`` 900) so
+that every size gets its 20 epochs. Cells are cached as JSON under ``--out``.
+
+    python benchmarks/automata_positive_scaling.py [--sizes 1000 3000 10000] [--out runs/positive_scaling]
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from pipeline.automata.benchmark import run_cell
+from pipeline.io import atomic_write_json, read_json
+
+TASKS = ("random-10-2-s0", "random-10-2-s1", "random-10-2-s2")
+KEYS = ("task", "n_train_positive", "n_train", "accuracy", "step_accuracy", "epochs", "stopped", "train_seconds",
+        "train_label_noise")
+
+
+def cell(task: str, n: int, out: Path) -> dict:
+    path = out / f"{task}_n{n}.json"
+    if path.exists():
+        return read_json(path)
+    r = run_cell(task, "base", "gru", 4, 0, protocol="positive", data={"n_train": n}, train={"max_seconds": 900})
+    res = {k: r[k] for k in KEYS}
+    atomic_write_json(path, res)
+    return res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[1000, 3000, 10000])
+    ap.add_argument("--tasks", nargs="+", default=list(TASKS))
+    ap.add_argument("--out", default="runs/positive_scaling")
+    args = ap.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    print("| accepted walks | " + " | ".join(args.tasks) + " | live share of 0-labels | train seconds |")
+    print("|---|" + "---|" * (len(args.tasks) + 2))
+    for n in args.sizes:
+        cs = [cell(t, n, out) for t in args.tasks]
+        noise = sum(c["train_label_noise"] for c in cs) / len(cs)
+        secs = max(c["train_seconds"] for c in cs)
+        print(f"| {n} | " + " | ".join(f"{c['accuracy']:.3f}" for c in cs) + f" | {noise:.2f} | ≤ {secs:.0f} |")
+
+
+if __name__ == "__main__":
+    main()
