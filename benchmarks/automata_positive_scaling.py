@@ -3,8 +3,10 @@
 The benchmark trains on 1000 accepted walks (the paper's count). This script trains the same cell
 (GRU, hidden factor 4, seed 0, the protocol's 20 epochs and weight decay) on more accepted walks
 and reports sequence-level accuracy on the cell's test set (liveness labels), with the share of
-synthesized 0-labels that are in fact live. The wall-clock cap is lifted (``max_seconds`` 900) so
-that every size gets its 20 epochs. Cells are cached as JSON under ``--out``.
+synthesized 0-labels that are in fact live and the fewest epochs any of the row's runs got. The
+wall-clock cap is raised to 900 s (``max_seconds``) so that the larger sizes are not cut short (the
+plateau rule still applies). Each size draws its own test set after its training walks (test
+sequences that occur in training are removed). Seed 0 only. Cells are cached as JSON under ``--out``.
 
     python benchmarks/automata_positive_scaling.py [--sizes 1000 3000 10000] [--out runs/positive_scaling]
 """
@@ -40,13 +42,14 @@ def main() -> None:
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    print("| accepted walks | " + " | ".join(args.tasks) + " | live share of 0-labels | train seconds |")
-    print("|---|" + "---|" * (len(args.tasks) + 2))
+    print("| accepted walks | " + " | ".join(args.tasks) + " | live share of 0-labels | epochs (fewest) | train seconds |")
+    print("|---|" + "---|" * (len(args.tasks) + 3))
     for n in args.sizes:
         cs = [cell(t, n, out) for t in args.tasks]
         noise = sum(c["train_label_noise"] for c in cs) / len(cs)
         secs = max(c["train_seconds"] for c in cs)
-        print(f"| {n} | " + " | ".join(f"{c['accuracy']:.3f}" for c in cs) + f" | {noise:.2f} | ≤ {secs:.0f} |")
+        epochs = min(c["epochs"] for c in cs)
+        print(f"| {n} | " + " | ".join(f"{c['accuracy']:.3f}" for c in cs) + f" | {noise:.2f} | {epochs} | ≤ {secs:.0f} |")
 
 
 if __name__ == "__main__":

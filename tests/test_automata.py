@@ -379,8 +379,13 @@ def test_cli_cell_json_and_errors(tmp_path, capsys):
     rc = main(["automata", "--task", "ltl0", "--variant", "novel", "--novel-frac", "0.1", "--backbone", "gru",
                "--hidden-factor", "1", "--n-train", "40", "--n-test", "20", "--max-len", "5", "--epochs", "1", "--json"])
     small = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert rc == 0 and small["data"]["novel_frac"] == 0.1 and small["heldout_transitions"] >= 1
+    # ltl0 has 16 reachable (state, valuation) pairs held out at the default 0.25, 6 at 0.1
+    assert rc == 0 and small["novel_frac"] == 0.1 and small["heldout_transitions"] == 6
+    rc = main(["automata", "--task", "ltl0", "--variant", "novel", "--novel-frac", "0.1", "--model", "baselines",
+               "--n-train", "40", "--n-test", "20", "--max-len", "5", "--json"])
+    assert rc == 0 and {r["heldout_transitions"] for r in json.loads(capsys.readouterr().out)} == {6}
     for bad_args, msg in ((["--variant", "novel", "--novel-frac", "1.5"], "novel_frac 1.5: the held-out share"),
+                          (["--variant", "novel", "--novel-frac", "0.01"], "novel_frac 0.01 holds out no transition of ltl0"),
                           (["--variant", "base", "--novel-frac", "0.1"], "--novel-frac applies to one cell")):
         rc = main(["automata", "--task", "ltl0", *bad_args, "--json"])
         err = capsys.readouterr().err

@@ -256,7 +256,8 @@ def run_baselines(task: str | DFA | None = None, variant: str = "base", seed: in
         tr, te, vocab = symbolize(bd.train.obs, bd.train.mask, bd.test.obs, bd.test.mask, mode)
         base = {"task": dfa.name, "variant": variant, "protocol": protocol, "seed": seed, "symbolize": mode,
                 "n_train": len(bd.train), "n_test": len(bd.test), "vocab": vocab,
-                "test_overlap_raw": bd.info.get("test_overlap_raw")}
+                "test_overlap_raw": bd.info.get("test_overlap_raw"),
+                **{k: bd.info[k] for k in ("novel_frac", "heldout_transitions") if k in bd.info}}
         runs: list[tuple[str, dict[str, Any], dict[str, Any]]] = []
         if "alergia" in methods:
             runs.append(("alergia", {}, run_alergia(tr, bd.train.labels, te, vocab, protocol)))

@@ -262,12 +262,18 @@ def make_dataset(dfa: DFA, variant: str = "base", protocol: str = "paper", n_tra
     if n_train < 1 or n_test < 1 or max_len < 1:
         raise LatmosConfigError("n_train, n_test and max_len must be positive")
     if not 0.0 < novel_frac < 1.0:
-        raise LatmosConfigError(f"novel_frac {novel_frac!r}: the held-out share of transitions must be in (0, 1)")
+        raise LatmosConfigError(f"novel_frac {float(novel_frac):g}: the held-out share of transitions must be in (0, 1)")
     rng = np.random.default_rng(seed)
     allowed = novel_holdout(dfa, rng, novel_frac) if kind == "novel" else None
     info: dict[str, Any] = {"max_len": max_len, "noise_var": var}
     if allowed is not None:
-        info["heldout_transitions"] = int((dfa.reachable()[:, None] & ~allowed).sum())
+        held = int((dfa.reachable()[:, None] & ~allowed).sum())
+        if held == 0:
+            n_pairs = int(dfa.reachable().sum()) * dfa.n_symbols
+            raise LatmosConfigError(f"novel_frac {float(novel_frac):g} holds out no transition of {dfa.name} "
+                                    f"({n_pairs} reachable (state, valuation) pairs); give a larger share")
+        info["novel_frac"] = float(novel_frac)
+        info["heldout_transitions"] = held
 
     if protocol == "paper":
         train_sym = random_walks(dfa, n_train, max_len, rng, allowed=allowed)
