@@ -379,7 +379,7 @@ def test_cli_cell_json_and_errors(tmp_path, capsys):
     rc = main(["automata", "--task", "ltl0", "--variant", "novel", "--novel-frac", "0.1", "--backbone", "gru",
                "--hidden-factor", "1", "--n-train", "40", "--n-test", "20", "--max-len", "5", "--epochs", "1", "--json"])
     small = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    # ltl0 has 16 reachable (state, valuation) pairs held out at the default 0.25, 6 at 0.1
+    # ltl0 holds out 16 of its reachable (state, valuation) pairs at the default 0.25, 6 at 0.1
     assert rc == 0 and small["novel_frac"] == 0.1 and small["heldout_transitions"] == 6
     rc = main(["automata", "--task", "ltl0", "--variant", "novel", "--novel-frac", "0.1", "--model", "baselines",
                "--n-train", "40", "--n-test", "20", "--max-len", "5", "--json"])
