@@ -265,6 +265,18 @@ def test_signature_extraction_recovers_parity(trained_parity):
     assert agreement(best.dfa, data.test.labels, data.test.symbols)["agreement"] > 0.9
 
 
+def test_merge_small_signature_classes():
+    from pipeline.automata.extract import merge_small_classes
+
+    classes = np.array([[1, 0, 0, 0], [1, 0, 0, 1], [0, 1, 1, 1], [0, 1, 1, 0]], dtype=bool)
+    cls = np.array([0, 0, 0, 1, 2, 2, 2, 2, 3])  # class 1 and class 3 have a single prefix each
+    kept, new = merge_small_classes(classes, cls, 3)
+    # class 1 is one bit from class 0, class 3 one bit from class 2: each joins its neighbour
+    assert kept.tolist() == classes[[0, 2]].tolist() and new.tolist() == [0, 0, 0, 0, 1, 1, 1, 1, 1]
+    assert merge_small_classes(classes, cls, 1)[1].tolist() == cls.tolist()  # nothing is that small
+    assert merge_small_classes(classes, cls, 9)[1].tolist() == cls.tolist()  # no class is that large
+
+
 def test_baselines_run_and_rpni_is_exact():
     from pipeline.automata.benchmark import run_baselines
 

@@ -34,6 +34,11 @@ __all__ = ["ExtractionResult", "extract_dfa", "extract_dfa_signature", "extract_
 DEFAULT_KS = (2, 3, 4, 5, 6, 8, 10, 12, 16, 20, 24, 32, 48, 64)
 #: agreements within this of the best count as ties (the smaller k wins)
 TIE = 0.002
+#: behaviour-signature extraction: candidate minimum class sizes (prefixes per signature class);
+#: ``extract_best`` keeps the candidate that agrees best with the model (ties within TIE: fewer
+#: states). A class that only one or two of up to 800 sampled prefixes have is more often an
+#: inconsistency of the model than a state of its own
+SIGNATURE_MIN_CLASS = (1, 3)
 
 
 @dataclass
@@ -42,6 +47,7 @@ class ExtractionResult:
     n_clusters: int
     model_agreement: float  # step agreement with the model's predictions on the training prefixes
     candidates: dict[int, float]
+    min_class_size: int | None = None  # signature extraction: classes smaller than this were merged
 
 
 def label_dfa(dfa: DFA, kind: str = "accept") -> DFA:
@@ -195,10 +201,27 @@ def _batch_accept(model: TaskModel, bits: np.ndarray, seqs: list[np.ndarray], th
     return out
 
 
+def merge_small_classes(classes: np.ndarray, cls: np.ndarray, min_size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Signature classes ``classes [C, L]`` (bool rows) with members ``cls [N]`` (class index per
+    prefix): every class with fewer than ``min_size`` members is merged into the nearest class (in
+    Hamming distance of the signatures, first on ties) that has at least ``min_size``. Returns the
+    kept classes and the members' new indices into them; nothing changes when no class is that
+    large or every class is."""
+    sizes = np.bincount(cls, minlength=len(classes))
+    big = np.flatnonzero(sizes >= min_size)
+    if len(big) == 0 or len(big) == len(classes):
+        return classes, cls
+    remap = big[(classes[:, None, :] != classes[big][None, :, :]).sum(-1).argmin(1)]
+    remap[big] = big
+    kept, new_cls = np.unique(remap[cls], return_inverse=True)
+    return classes[kept], new_cls.ravel()
+
+
 @torch.no_grad()
 def extract_dfa_signature(model: TaskModel, atoms: list[str], symbols: np.ndarray, seed: int = 0,
                           threshold: float = 0.5, max_prefixes: int = 800, reps: int = 3,
-                          name: str = "extracted") -> ExtractionResult:
+                          name: str = "extracted",
+                          min_class_sizes: tuple[int, ...] = SIGNATURE_MIN_CLASS) -> ExtractionResult:
     """Extraction by behaviour: prefixes are grouped by the model's verdicts on a fixed suffix set.
 
     The "state" of an attention model is its whole key/value cache, not the last latent vector, so
@@ -207,7 +230,10 @@ def extract_dfa_signature(model: TaskModel, atoms: list[str], symbols: np.ndarra
     two-step (small alphabets) and random short suffixes) — Myhill–Nerode classes as far as the
     suffix set tells them apart. Transitions are read by asking the model where ``rep·v`` goes for
     up to ``reps`` representatives per class (majority; an unseen signature goes to the nearest
-    class in Hamming distance); the DFA is minimised.
+    class in Hamming distance); the DFA is minimised. For each size in ``min_class_sizes`` the
+    classes of fewer prefixes are first merged into their nearest larger class
+    (:func:`merge_small_classes`); the candidate that agrees best with the model on ``symbols`` is
+    kept (within ``TIE`` of the best: the one with fewer states).
     """
     k_atoms = len(atoms)
     bits = valuation_bits(k_atoms)
@@ -233,35 +259,45 @@ def extract_dfa_signature(model: TaskModel, atoms: list[str], symbols: np.ndarra
         return np.concatenate([head[:, None], rest], axis=1)
 
     sig = signatures(prefixes)
-    classes, cls = np.unique(sig, axis=0, return_inverse=True)
-    cls = cls.ravel()
-    n_cls = len(classes)
-
-    def nearest(rows: np.ndarray) -> np.ndarray:
-        return (rows[:, None, :] != classes[None, :, :]).sum(-1).argmin(1)
-
-    # initial state: the empty prefix (signature of the single symbols decides where each goes)
-    init_targets = nearest(signatures([np.array([v]) for v in range(n_sym)]))
-    delta = np.zeros((n_cls + 1, n_sym), dtype=np.int64)
-    delta[n_cls] = init_targets
-    rep_list: list[tuple[int, np.ndarray]] = []
-    for c in range(n_cls):
-        members = np.flatnonzero(cls == c)
-        pick = members[np.argsort([len(prefixes[i]) for i in members], kind="stable")[:reps]]
-        rep_list += [(c, prefixes[i]) for i in pick]
-    ext = [np.append(u, v) for _, u in rep_list for v in range(n_sym)]
-    tgt = nearest(signatures(ext)).reshape(len(rep_list), n_sym)
-    votes = np.zeros((n_cls, n_sym, n_cls), dtype=np.int64)
-    for (c, _), row in zip(rep_list, tgt):
-        votes[c, np.arange(n_sym), row] += 1
-    delta[:n_cls] = votes.argmax(-1)
-    accepting = np.append(classes[:, 0], False)
-    dfa = DFA(list(atoms), delta, n_cls, accepting, name)
+    all_classes, all_cls = np.unique(sig, axis=0, return_inverse=True)
     mask = symbols >= 0
     obs = bits[np.maximum(symbols, 0)] * mask[..., None]
-    p = predict_proba(model, obs, mask)
-    agree = float((dfa.prefix_labels(symbols, "accept")[mask] == (p[mask] > threshold)).mean())
-    return ExtractionResult(dfa.minimize(), n_cls, agree, {n_cls: agree})
+    accepted = predict_proba(model, obs, mask)[mask] > threshold
+    init_sig = signatures([np.array([v]) for v in range(n_sym)])  # where the empty prefix goes under each symbol
+
+    def build(classes: np.ndarray, cls: np.ndarray, min_size: int) -> ExtractionResult:
+        n_cls = len(classes)
+
+        def nearest(rows: np.ndarray) -> np.ndarray:
+            return (rows[:, None, :] != classes[None, :, :]).sum(-1).argmin(1)
+
+        delta = np.zeros((n_cls + 1, n_sym), dtype=np.int64)
+        delta[n_cls] = nearest(init_sig)
+        rep_list: list[tuple[int, np.ndarray]] = []
+        for c in range(n_cls):
+            members = np.flatnonzero(cls == c)
+            pick = members[np.argsort([len(prefixes[i]) for i in members], kind="stable")[:reps]]
+            rep_list += [(c, prefixes[i]) for i in pick]
+        ext = [np.append(u, v) for _, u in rep_list for v in range(n_sym)]
+        tgt = nearest(signatures(ext)).reshape(len(rep_list), n_sym)
+        votes = np.zeros((n_cls, n_sym, n_cls), dtype=np.int64)
+        for (c, _), row in zip(rep_list, tgt):
+            votes[c, np.arange(n_sym), row] += 1
+        delta[:n_cls] = votes.argmax(-1)
+        dfa = DFA(list(atoms), delta, n_cls, np.append(classes[:, 0], False), name)
+        agree = float((dfa.prefix_labels(symbols, "accept")[mask] == accepted).mean())
+        return ExtractionResult(dfa.minimize(), n_cls, agree, {n_cls: agree}, min_size)
+
+    results: list[ExtractionResult] = []
+    for min_size in min_class_sizes:
+        classes, cls = merge_small_classes(all_classes, all_cls.ravel(), min_size)
+        if any(len(classes) == r.n_clusters for r in results):
+            continue  # merging changed nothing (the class count decides: merges only remove classes)
+        results.append(build(classes, cls, min_size))
+    top = max(r.model_agreement for r in results)
+    best = min((r for r in results if r.model_agreement >= top - TIE), key=lambda r: (r.dfa.n_states, r.min_class_size))
+    best.candidates = {r.n_clusters: r.model_agreement for r in results}
+    return best
 
 
 def extract_best(model: TaskModel, atoms: list[str], symbols: np.ndarray, seed: int = 0,
