@@ -260,6 +260,13 @@ def test_signature_extraction_recovers_parity(trained_parity):
     d, data, model, _ = trained_parity
     ex = extract_dfa_signature(model, d.atoms, data.train.symbols, max_prefixes=200)
     assert ex.dfa.equivalent(label_dfa(d)) and ex.model_agreement > 0.99
+    one = extract_dfa_signature(model, d.atoms, data.train.symbols, max_prefixes=200, min_class_sizes=(1,))
+    assert one.min_class_size == 1 and list(one.candidates) == [one.n_clusters]
+    # a repeated size, or one that merges nothing, is not a second candidate
+    many = extract_dfa_signature(model, d.atoms, data.train.symbols, max_prefixes=200, min_class_sizes=(1, 1, 3))
+    assert 1 <= len(many.candidates) <= 2 and many.model_agreement >= max(many.candidates.values()) - 0.002
+    with pytest.raises(ValueError, match="min_class_sizes"):
+        extract_dfa_signature(model, d.atoms, data.train.symbols, min_class_sizes=())
     best, scores = extract_best(model, d.atoms, data.train.symbols)
     assert set(scores) == {"latent", "signature"} and best.model_agreement == max(scores.values())
     assert agreement(best.dfa, data.test.labels, data.test.symbols)["agreement"] > 0.9
@@ -268,11 +275,12 @@ def test_signature_extraction_recovers_parity(trained_parity):
 def test_merge_small_signature_classes():
     from pipeline.automata.extract import merge_small_classes
 
-    classes = np.array([[1, 0, 0, 0], [1, 0, 0, 1], [0, 1, 1, 1], [0, 1, 1, 0]], dtype=bool)
-    cls = np.array([0, 0, 0, 1, 2, 2, 2, 2, 3])  # class 1 and class 3 have a single prefix each
+    classes = np.array([[1, 1, 1, 1], [0, 0, 0, 0], [1, 0, 0, 0], [0, 0, 1, 1]], dtype=bool)
+    cls = np.array([0, 0, 0, 1, 2, 3, 3, 3])  # classes 1 and 2 have a single prefix each
     kept, new = merge_small_classes(classes, cls, 3)
-    # class 1 is one bit from class 0, class 3 one bit from class 2: each joins its neighbour
-    assert kept.tolist() == classes[[0, 2]].tolist() and new.tolist() == [0, 0, 0, 0, 1, 1, 1, 1, 1]
+    # class 1 (0000) is 2 bits from class 3 and 4 from class 0: it joins class 3, not the class before it;
+    # class 2 (1000) is 1 bit from the small class 1 but joins a large one: 3 bits from both, the first wins
+    assert kept.tolist() == classes[[0, 3]].tolist() and new.tolist() == [0, 0, 0, 1, 0, 1, 1, 1]
     assert merge_small_classes(classes, cls, 1)[1].tolist() == cls.tolist()  # nothing is that small
     assert merge_small_classes(classes, cls, 9)[1].tolist() == cls.tolist()  # no class is that large
 

@@ -200,6 +200,9 @@ def _extract(model, dfa: DFA, bd: BenchmarkData, seed: int, out_dir: str | Path 
     truth = label_dfa(dfa, "live" if positive else "accept")
     res = {"n_states": ex.dfa.n_states, "n_states_true": truth.n_states, "n_clusters": ex.n_clusters,
            "model_agreement_train": ex.model_agreement,
+           # signature extraction: the class-size candidate kept and every candidate's agreement by class count
+           **({"signature_min_class": ex.min_class_size, "signature_candidates": ex.candidates}
+              if ex.min_class_size is not None else {}),
            "method": max(scores, key=lambda k: (scores[k], k == "latent")), "model_agreement_by_method": scores,
            "equivalent": bool(ex.dfa.equivalent(truth)), **agreement(ex.dfa, bd.test.labels, bd.test.symbols)}
     guarded = None

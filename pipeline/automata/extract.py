@@ -235,6 +235,8 @@ def extract_dfa_signature(model: TaskModel, atoms: list[str], symbols: np.ndarra
     (:func:`merge_small_classes`); the candidate that agrees best with the model on ``symbols`` is
     kept (within ``TIE`` of the best: the one with fewer states).
     """
+    if not min_class_sizes or any(int(m) < 1 for m in min_class_sizes):
+        raise ValueError(f"min_class_sizes {min_class_sizes!r}: give one or more sizes >= 1")
     k_atoms = len(atoms)
     bits = valuation_bits(k_atoms)
     n_sym = 2**k_atoms
