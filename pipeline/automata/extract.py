@@ -27,7 +27,7 @@ from pipeline.automata.train import predict_proba, sequence_metrics
 from pipeline.model import TaskModel
 
 __all__ = ["ExtractionResult", "extract_dfa", "extract_dfa_signature", "extract_best", "label_dfa", "agreement",
-           "generalise_guards"]
+           "generalise_guards", "merge_small_classes"]
 
 #: cluster counts tried (48 and 64 were added when an SSM cell chose 32, the top of the range, at
 #: 0.990 agreement with its model; with 64 it chose 48 at 1.000)
@@ -35,8 +35,8 @@ DEFAULT_KS = (2, 3, 4, 5, 6, 8, 10, 12, 16, 20, 24, 32, 48, 64)
 #: agreements within this of the best count as ties (the smaller k wins)
 TIE = 0.002
 #: behaviour-signature extraction: candidate minimum class sizes (prefixes per signature class);
-#: ``extract_best`` keeps the candidate that agrees best with the model (ties within TIE: fewer
-#: states). A class that only one or two of up to 800 sampled prefixes have is more often an
+#: ``extract_dfa_signature`` keeps the candidate that agrees best with the model (ties within TIE:
+#: fewer states). A class that only one or two of up to 800 sampled prefixes have is more often an
 #: inconsistency of the model than a state of its own
 SIGNATURE_MIN_CLASS = (1, 3)
 
@@ -254,11 +254,18 @@ def extract_dfa_signature(model: TaskModel, atoms: list[str], symbols: np.ndarra
     if len(prefixes) > max_prefixes:
         prefixes = [prefixes[i] for i in rng.choice(len(prefixes), size=max_prefixes, replace=False)]
 
+    known: dict[bytes, np.ndarray] = {}  # signature per prefix: the class-size candidates share representatives
+
     def signatures(us: list[np.ndarray]) -> np.ndarray:
-        seqs = [u for u in us] + [np.concatenate([u, s]) for u in us for s in suffixes]
-        acc = _batch_accept(model, bits, seqs, threshold)
-        head, rest = acc[:len(us)], acc[len(us):].reshape(len(us), len(suffixes))
-        return np.concatenate([head[:, None], rest], axis=1)
+        keys = [u.astype(np.int16).tobytes() for u in us]
+        new = list({k: u for k, u in zip(keys, us) if k not in known}.items())
+        if new:
+            fresh = [u for _, u in new]
+            seqs = fresh + [np.concatenate([u, s]) for u in fresh for s in suffixes]
+            acc = _batch_accept(model, bits, seqs, threshold)
+            head, rest = acc[:len(fresh)], acc[len(fresh):].reshape(len(fresh), len(suffixes))
+            known.update(zip((k for k, _ in new), np.concatenate([head[:, None], rest], axis=1)))
+        return np.stack([known[k] for k in keys])
 
     sig = signatures(prefixes)
     all_classes, all_cls = np.unique(sig, axis=0, return_inverse=True)
