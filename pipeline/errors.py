@@ -27,12 +27,17 @@ class LatmosModelError(LatmosError):
     """A model directory is not a LATMOS TaskModel or does not fit the data."""
 
 
+def is_int(value: object, low: int = 1) -> bool:
+    """An integer ``>= low`` (numpy integers count; ``bool`` does not)."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool) and value >= low
+
+
 def require_int(name: str, value: object, low: int = 1, none_ok: bool = False) -> None:
-    """A setting that must be an integer ``>= low`` (numpy integers count; ``bool`` does not);
-    with ``none_ok``, ``None`` is accepted too."""
+    """A setting that must be an integer ``>= low`` (:func:`is_int`); with ``none_ok``, ``None`` is
+    accepted too."""
     if none_ok and value is None:
         return
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
+    if not is_int(value, low):
         raise LatmosConfigError(f"{name} must be {'None or ' if none_ok else ''}an integer >= {low}, got {value!r}")
 
 

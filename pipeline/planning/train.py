@@ -14,7 +14,6 @@ training seeds and image size so that ``plan eval`` can check them.
 from __future__ import annotations
 
 import math
-import numbers
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -25,7 +24,7 @@ import torch
 import torch.nn.functional as F
 
 from pipeline.backbones import GRUBackbone
-from pipeline.errors import LatmosConfigError, require_int
+from pipeline.errors import LatmosConfigError, is_int, require_int
 from pipeline.model import TaskModel, TaskModelConfig, tile_vocabulary
 from pipeline.planning.demos import DemoDataset, build_dataset, load_layouts
 from pipeline.planning.env import check_env_id
@@ -108,8 +107,7 @@ class PlannerTrainConfig:
             # sequences sharing a prefix would share its dropout mask: no longer the per-sequence loss
             raise LatmosConfigError("prefix-tree batches (batching='tree') need dropout 0")
         if self.cnn_channels is not None:
-            if not self.cnn_channels or not all(isinstance(c, numbers.Integral) and not isinstance(c, bool) and c >= 1
-                                                for c in self.cnn_channels):
+            if not self.cnn_channels or not all(is_int(c) for c in self.cnn_channels):
                 raise LatmosConfigError(f"cnn_channels must be a non-empty list of positive ints, got {self.cnn_channels!r}")
         if self.keypoints and not (self.obs_type == "image" and self.image_encoder == "patch"):
             raise LatmosConfigError("keypoints need image observations and the patch image encoder")
