@@ -70,6 +70,13 @@ def main(path: str) -> int:
         lines.append(f"{task}: {m} {a:.3f} vs RPNI {r:.3f}")
     out.append(f"- Positive-only LATMOS within 0.02 of RPNI (true liveness labels): {'; '.join(lines)} — "
                f"**{'met' if ok and lines else 'missed'}**")
+    same = defaultdict(list)  # context, not a goal: RPNI given exactly LATMOS's training set and labels
+    for c in cells:
+        if c.get("model") == "rpni-synthesized" and c.get("protocol") == "positive" and c.get("symbolize") == "exact":
+            same[c["task"]].append(c["accuracy"])
+    if same:
+        out.append("  (Like for like, RPNI on LATMOS's own training set with the synthesized labels: "
+                   + "; ".join(f"{t} {_mean(v):.3f}" for t, v in sorted(same.items())) + ".)")
     ex = [c for c in lat if "extraction" in c and c["protocol"] == "paper" and c["variant"] == "base"]
     ag = [c["extraction"]["agreement"] for c in ex]
     parts = []

@@ -303,14 +303,24 @@ def test_baselines_run_and_rpni_is_exact():
     # positive protocol: RPNI (the upper reference) learns liveness from the full random tails
     pos = run_baselines("ltl1", "base", 0, "positive", methods=("rpni",),
                         data={"n_train": 200, "n_test": 100, "max_len": 6})
+    assert [r["model"] for r in pos] == ["rpni", "rpni-synthesized"]
     assert pos[0]["train_negatives"] == "full random tails" and pos[0]["accuracy"] == 1.0
+    from pipeline.automata.baselines import run_rpni
     from pipeline.automata.benchmark import _cell_data, reference_sequences, resolve_task
     from pipeline.automata.data import sequence_keys
+    from pipeline.automata.train import prefix_closed, sequence_metrics
 
     bd = _cell_data(resolve_task("ltl1"), "base", "positive", 0, {"n_train": 200, "n_test": 100, "max_len": 6})
     ref, dropped = reference_sequences(bd, 0, {"n_train": 200, "n_test": 100, "max_len": 6})
     assert not set(sequence_keys(ref.symbols)) & set(sequence_keys(bd.test.symbols))  # no test copies
     assert pos[0]["n_train"] == len(ref) and pos[0]["dropped_test_copies"] == dropped
+    # like for like: RPNI on LATMOS's own training set and synthesized labels, prefix-closed decision
+    syn = pos[1]
+    assert syn["labels"] == "synthesized" and syn["n_train"] == len(bd.train)
+    raw = run_rpni(bd.train.symbols, bd.train.labels, bd.test.symbols, bd.dfa.n_symbols)["pred"]
+    closed = prefix_closed(raw.astype(np.float32), bd.test.mask) > 0.5
+    assert (closed != raw).any()  # the decision rule matters on this cell ...
+    assert syn["accuracy"] == sequence_metrics(closed, bd.test.labels, bd.test.mask)["accuracy"]  # ... and is applied
 
 
 def test_splearn_numpy2_alias_only_inside_adapter():
@@ -381,6 +391,18 @@ def test_benchmark_writes_tables(tmp_path):
     assert [c["extraction"]["agreement"] for c in again["cells"] if "extraction" in c] == \
         [e["agreement"] for e in before]
     assert again["missing_cells"] == 0
+    # --only runs a subset (forced: recomputed) and still tables the whole preset from the cache
+    pos_cell = next(iter((tmp_path / "cells").glob("cell_*protocol=positive*.json")))
+    stamp = pos_cell.stat().st_mtime_ns
+    other = {f: f.stat().st_mtime_ns for f in (tmp_path / "cells").iterdir() if "protocol=positive" not in f.name}
+    sub = run_benchmark(spec, 1, tmp_path, progress=False, only="protocol=positive", force=True)
+    assert pos_cell.stat().st_mtime_ns != stamp
+    assert {f: f.stat().st_mtime_ns for f in other} == other  # nothing else recomputed
+    assert len(sub["cells"]) == len(again["cells"]) and sub["missing_cells"] == 0
+    assert sub["tables"]["table1"] == again["tables"]["table1"]
+    (tmp_path / "cells" / pos_cell.name).unlink()
+    part = run_benchmark(spec, 1, tmp_path, progress=False, only="protocol=paper")
+    assert part["missing_cells"] == 1 and not pos_cell.exists()  # the unselected, uncached cell: missing
 
 
 def test_cli_cell_json_and_errors(tmp_path, capsys):
@@ -406,13 +428,20 @@ def test_cli_cell_json_and_errors(tmp_path, capsys):
     assert rc == 0 and {r["heldout_transitions"] for r in json.loads(capsys.readouterr().out)} == {6}
     for bad_args, msg in ((["--variant", "novel", "--novel-frac", "1.5"], "novel_frac 1.5: the held-out share"),
                           (["--variant", "novel", "--novel-frac", "0.01"], "novel_frac 0.01 holds out no transition of ltl0"),
-                          (["--variant", "base", "--novel-frac", "0.1"], "--novel-frac applies to one cell")):
+                          (["--variant", "base", "--novel-frac", "0.1"], "--novel-frac applies to one cell"),
+                          (["--seeds", "3"], "--seeds applies to --preset only"),
+                          (["--model", "baselines", "--epochs", "3"], "--epochs and --max-seconds apply to LATMOS")):
         rc = main(["automata", "--task", "ltl0", *bad_args, "--json"])
         err = capsys.readouterr().err
         assert rc == 2 and msg in err and err.count("\n") == 1
     rc = main(["automata", "--task-file", str(write(tmp_path, GOOD, "good.json")), "--model", "baselines",
                "--n-train", "40", "--n-test", "20", "--max-len", "4", "--json"])
     assert rc == 0 and {r["model"] for r in json.loads(capsys.readouterr().out)} == {"alergia", "spectral", "rpni"}
+    # a task whose every possible test sequence is a training one: an error, not accuracy 0 on 0 sequences
+    rc = main(["automata", "--task-file", str(write(tmp_path, GOOD, "good.json")), "--n-train", "40",
+               "--max-len", "1", "--epochs", "1", "--json"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "t: no test sequence is left (all " in err and err.count("\n") == 1
 
 
 def test_valuation_bits_order():

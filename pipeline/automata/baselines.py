@@ -20,7 +20,10 @@ Acceptance rules:
 * ALERGIA, ``positive`` protocol: a Markov chain over the positive traces (``'mc'``); a prefix is
   predicted live iff it has non-zero probability (every step has a successor with that symbol).
 * RPNI (``run_RPNI(..., 'dfa')``): trained on every training prefix with its *true* label (accepting
-  for ``paper``; liveness for ``positive`` — the upper reference of the positive-only claim).
+  for ``paper``; liveness for ``positive`` — the upper reference of the positive-only claim). On the
+  ``positive`` protocol also ``rpni-synthesized``: the same algorithm given exactly what LATMOS
+  trains on (positives + synthesized negatives with their synthesized labels) and LATMOS's
+  prefix-closed decision — the like-for-like comparison of the two learners.
 * Spectral (``splearn.Spectral``, rank = round(rank factor × number of states)): a weighted
   automaton fitted on the accepted (``paper``) or positive (``positive``) training prefixes; a prefix
   is accepted if its weight exceeds a threshold chosen per prefix length on *training* prefixes

@@ -245,7 +245,9 @@ def run_baselines(task: str | DFA | None = None, variant: str = "base", seed: in
     """ALERGIA, spectral learning (one row per rank factor) and RPNI on the same data as :func:`run_cell`.
 
     ``symbolize_modes``: ``exact`` (symbols = exact observation vectors, the paper's setting) and/or
-    ``threshold`` (bits = obs > 0.5; only differs on noisy data, so skipped elsewhere).
+    ``threshold`` (bits = obs > 0.5; only differs on noisy data, so skipped elsewhere). On the
+    ``positive`` protocol ``rpni`` gives two rows: ``rpni`` (true liveness labels, full random tails:
+    the upper reference) and ``rpni-synthesized`` (LATMOS's own training set and labels).
     """
     dfa = resolve_task(task, task_file)
     bd = _cell_data(dfa, variant, protocol, seed, data or {})
@@ -276,6 +278,12 @@ def run_baselines(task: str | DFA | None = None, variant: str = "base", seed: in
                 runs.append(("rpni", {"labels": f"true {label_kind}", "train_negatives": "full random tails",
                                       "n_train": len(full), "dropped_test_copies": n_dropped},
                              run_rpni(tr_r, true_r, te_r, vocab_r)))
+                # like for like: RPNI on exactly what LATMOS trains on (positives + synthesized
+                # negatives, their synthesized labels), with LATMOS's prefix-closed decision
+                r = run_rpni(tr, bd.train.labels, te, vocab)
+                r["pred"] = prefix_closed(r["pred"].astype(np.float32), bd.test.mask) > 0.5
+                runs.append(("rpni-synthesized", {"labels": "synthesized", "train_negatives": "as LATMOS",
+                                                  "decision": "prefix-closed"}, r))
             else:
                 true_train = dfa.prefix_labels(bd.train.symbols, label_kind).astype(np.float32)
                 runs.append(("rpni", {"labels": f"true {label_kind}"}, run_rpni(tr, true_train, te, vocab)))
@@ -353,7 +361,9 @@ def run_benchmark(preset: str | dict[str, Any] = "quick", seeds: int | list[int]
         force: recompute cached cells.
         progress: show a progress bar.
         only: run only jobs whose id contains this substring (e.g. ``protocol=positive``); a
-            comma-separated string requires all its parts; a list means any of its entries.
+            comma-separated string requires all its parts; a list means any of its entries. The
+            tables and ``results.json`` still cover the whole preset: the other jobs are read from
+            the cache (as ``cached_only``), and those not there are counted as missing.
         train: extra :class:`TrainConfig` overrides for every LATMOS cell.
         cached_only: compute nothing; build the tables from the cells already in ``out/cells``
             (missing cells are counted in ``results.json["missing_cells"]``).
@@ -373,10 +383,11 @@ def run_benchmark(preset: str | dict[str, Any] = "quick", seeds: int | list[int]
     data_kw = spec.get("data", {})
     train_kw = {**spec.get("train", {}), **(train or {})}
     jobs = _plan(spec, seed_list)
-    if only:
-        alts = [only] if isinstance(only, str) else list(only)
-        jobs = [j for j in jobs if any(all(part in _cell_id(j[0], **j[1]) for part in alt.split(","))
-                                       for alt in alts)]
+    alts = ([only] if isinstance(only, str) else list(only)) if only else []
+
+    def chosen(kind: str, kw: dict[str, Any]) -> bool:
+        return not alts or any(all(part in _cell_id(kind, **kw) for part in alt.split(",")) for alt in alts)
+
     cells: list[dict[str, Any]] = []
     missing = 0
     from pipeline.progress import progress_bar
@@ -386,18 +397,19 @@ def run_benchmark(preset: str | dict[str, Any] = "quick", seeds: int | list[int]
         for kind, kw in jobs:
             cid = _cell_id(kind, **kw, **({"data": data_kw} if data_kw != DEFAULTS else {}))
             cid = cid if len(cid) < 200 else cid[:200]
-            if cached_only and not (out / "cells" / f"{cid}.json").is_file():
+            if (cached_only or not chosen(kind, kw)) and not (out / "cells" / f"{cid}.json").is_file():
                 missing += 1
                 bar.update(1)
                 continue
+            force_this = force and chosen(kind, kw) and not cached_only
             if kind == "cell":
                 cell_dir = out / "models" / cid
                 res = _cached(out, cid, lambda kw=kw, d=cell_dir: run_cell(**kw, data=data_kw, train=train_kw,
                                                                            out_dir=d if kw.get("extract") else None),
-                              force)
+                              force_this)
                 cells.append(res)
             else:
-                rows = _cached(out, cid, lambda kw=kw: run_baselines(**kw, data=data_kw), force)
+                rows = _cached(out, cid, lambda kw=kw: run_baselines(**kw, data=data_kw), force_this)
                 cells.extend(rows)
             bar.update(1)
     tables = write_tables(cells, spec, out)
@@ -506,12 +518,14 @@ def write_tables(cells: list[dict[str, Any]], spec: dict[str, Any], out: Path) -
                 vals.append(_ms(_avg_over_tasks(scored)))
             if any(v != "–" for v in vals):
                 lines.append(f"| LATMOS ({bb}) → {label} | " + " | ".join(vals) + " |")
-    lines += ["", "Extracted rows: the DFA read from the trained model on its training sequences "
-              "(`extract_best`); with Boolean guards, every (state, valuation) pair that training never "
-              "took is re-decided by a decision tree over the valuations seen in that state "
-              "(`generalise_guards`) instead of by the model.",
-              "", "Thresholded rows: the baselines given a hand-made denoiser (bit = obs > 0.5); "
-              "the plain rows match symbols exactly, as the paper's baselines do."]
+    if any("→ extracted DFA" in line for line in lines):
+        lines += ["", "Extracted rows: the DFA read from the trained model on its training sequences "
+                  "(`extract_best`); with Boolean guards, every (state, valuation) pair that training never "
+                  "took is re-decided by a decision tree over the valuations seen in that state "
+                  "(`generalise_guards`) instead of by the model."]
+    if any("thresholded obs" in line for line in lines):
+        lines += ["", "Thresholded rows: the baselines given a hand-made denoiser (bit = obs > 0.5); "
+                  "the plain rows match symbols exactly, as the paper's baselines do."]
     tables["table2"] = "\n".join(lines) + "\n"
     # ---- positive-only
     ptasks = spec["positive_tasks"]
@@ -523,6 +537,8 @@ def write_tables(cells: list[dict[str, Any]], spec: dict[str, Any], out: Path) -
         lines.append(f"| LATMOS ({bb}), positives + synthesized negatives, prefix-closed decision | "
                      + " | ".join(vals) + " |")
     for label, sel in [("RPNI, true liveness labels, full random tails (upper reference)", dict(model="rpni")),
+                       ("RPNI on LATMOS's training set (synthesized labels), prefix-closed decision",
+                        dict(model="rpni-synthesized")),
                        ("ALERGIA (MC on positives; live = non-zero probability)", dict(model="alergia")),
                        (f"Sp-Learn rank factor {rf2}", dict(model="spectral"))]:
         vals = [_ms([c["accuracy"] for c in _select(pos, task=t, symbolize="exact", **sel)]) for t in ptasks]

@@ -24,11 +24,12 @@ def add_subparser(subparsers) -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     g = p.add_argument_group("whole benchmark")
     g.add_argument("--preset", choices=["paper", "quick"], help="run a preset grid and write tables into --out")
-    g.add_argument("--seeds", type=int, default=1, help="number of seeds (0..n-1) for --preset (default 1)")
+    g.add_argument("--seeds", type=int, help="number of seeds (0..n-1) for --preset (default 1)")
     g.add_argument("--out", type=Path, help="output directory (--preset: required; a cell: model + extracted DFA)")
     g.add_argument("--only", action="append",
                    help="--preset: run only cells whose id contains this text (comma = and; repeat = or), "
-                        "e.g. protocol=positive or backbone=attention,hidden_factor=12")
+                        "e.g. protocol=positive or backbone=attention,hidden_factor=12; the tables still "
+                        "cover the whole preset, from the cells already in --out")
     g.add_argument("--cached-only", action="store_true",
                    help="--preset: compute nothing, build the tables from the cells already in --out")
     g.add_argument("--force", action="store_true", help="--preset: recompute cached cells")
@@ -45,7 +46,8 @@ def add_subparser(subparsers) -> None:
     c.add_argument("--hidden-factor", type=float, default=12.0, help="hidden size / number of DFA states")
     c.add_argument("--rank-factor", type=float, action="append", help="Sp-Learn rank factor(s) (default 1)")
     c.add_argument("--seed", type=int, default=0)
-    c.add_argument("--n-train", type=int, help="training walks (default 1000)")
+    c.add_argument("--n-train", type=int, help="training walks (default 1000); --protocol positive: accepted walks, "
+                                               "and the result's n_train also counts the synthesized negatives")
     c.add_argument("--n-test", type=int, help="test sequences (default 1000)")
     c.add_argument("--max-len", type=int, help="longest walk (default 12)")
     c.add_argument("--novel-frac", type=float,
@@ -91,10 +93,14 @@ def handle(args) -> int:
         return 0
     if args.novel_frac is not None and (args.preset or args.variant != "novel"):
         raise LatmosConfigError("--novel-frac applies to one cell with --variant novel only")
+    if args.seeds is not None and not args.preset:
+        raise LatmosConfigError("--seeds applies to --preset only; one cell takes --seed N")
+    if args.model == "baselines" and (args.epochs is not None or args.max_seconds is not None):
+        raise LatmosConfigError("--epochs and --max-seconds apply to LATMOS training, not to --model baselines")
     if args.preset:
         if args.out is None:
             raise LatmosConfigError("--preset needs --out DIR")
-        res = benchmark.run_benchmark(args.preset, args.seeds, args.out, force=args.force,
+        res = benchmark.run_benchmark(args.preset, args.seeds or 1, args.out, force=args.force,
                                       progress=not args.no_progress, only=args.only, train=_train_kw(args) or None,
                                       cached_only=args.cached_only)
         for name in ("table1", "table2", "table_positive", "table_extraction"):

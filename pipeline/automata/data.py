@@ -323,6 +323,11 @@ def make_dataset(dfa: DFA, variant: str = "base", protocol: str = "paper", n_tra
         need -= len(test_parts[-1])
         tries += 1
     test_sym = np.concatenate(test_parts) if test_parts else np.zeros((0, max_len), dtype=np.int64)
+    if len(test_sym) == 0:
+        why = (f"all {raw} sampled candidates also occur in training" if raw else
+               "no sampled candidate takes a held-out transition")
+        raise LatmosConfigError(f"{dfa.name}: no test sequence is left ({why}; max_len {max_len}, "
+                                f"{dfa.n_symbols} valuations); give a larger max_len")
     if len(test_sym) < n_test:
         info["test_shortfall"] = n_test - len(test_sym)
     info["test_overlap_raw"] = dup / max(1, raw)  # share of sampled test candidates already in training
