@@ -8,6 +8,8 @@ labels, to separate what the labels cost from what the model and its budget cost
 * ``protocol``: the cell as the benchmark runs it (positives + synthesized negatives);
 * ``clean``: the same, with every synthesized 0-label that is in truth live dropped (a perfect
   cleaner of the negatives — an oracle, not a method);
+* ``true-same``: LATMOS's own training sequences (positives + synthesized negatives) with the true
+  liveness label of every prefix (a perfect relabeller: the live "negatives" become positives);
 * ``true``: RPNI's own training set (positives + the paper's full random tails, test copies
   dropped: ``reference_sequences``) with the true liveness label of every prefix — LATMOS
   supervised exactly as RPNI is;
@@ -15,7 +17,7 @@ labels, to separate what the labels cost from what the model and its budget cost
   (state, valuation) step it takes is taken by some positive trace: how much of the answer the
   positives hold.
 
-    python benchmarks/automata_positive_ceiling.py --task random-10-2-s100 --labels protocol true \\
+    python benchmarks/automata_positive_ceiling.py --task random-10-2-s100 --labels protocol true-same true \\
         --epochs 80 --hidden-factor 4 [--seed 0] [--weight-decay 0] [--max-seconds inf]
 """
 
@@ -32,7 +34,7 @@ from pipeline.automata.benchmark import POSITIVE_TRAIN, _cell_data, reference_se
 from pipeline.automata.data import BenchmarkData, Split
 from pipeline.automata.train import sequence_metrics
 
-LABELS = ("protocol", "clean", "true", "states")
+LABELS = ("protocol", "clean", "true-same", "true", "states")
 
 
 def relabelled(bd: BenchmarkData, how: str, seed: int) -> BenchmarkData:
@@ -45,6 +47,9 @@ def relabelled(bd: BenchmarkData, how: str, seed: int) -> BenchmarkData:
         wrong = ((tr.labels < 0.5) & tr.mask & (dfa.prefix_labels(tr.symbols, "live") > 0)).any(1)
         keep = ~wrong
         return replace(bd, train=Split(tr.symbols[keep], tr.labels[keep], tr.obs[keep]))
+    if how == "true-same":
+        live = (dfa.prefix_labels(bd.train.symbols, "live") > 0) & bd.train.mask
+        return replace(bd, train=Split(bd.train.symbols, live.astype(np.float32), bd.train.obs))
     if how == "true":
         full, _ = reference_sequences(bd, seed)  # RPNI's sequences, test copies dropped
         live = (dfa.prefix_labels(full.symbols, "live") > 0) & full.mask
