@@ -316,7 +316,7 @@ def test_baselines_run_and_rpni_is_exact():
     assert pos[0]["n_train"] == len(ref) and pos[0]["dropped_test_copies"] == dropped
     # like for like: RPNI on LATMOS's own training set and synthesized labels, prefix-closed decision
     syn = pos[1]
-    assert syn["labels"] == "synthesized" and syn["n_train"] == len(bd.train)
+    assert syn["labels"] == "synthesized" and syn["decision"] == "prefix-closed"
     raw = run_rpni(bd.train.symbols, bd.train.labels, bd.test.symbols, bd.dfa.n_symbols)["pred"]
     closed = prefix_closed(raw.astype(np.float32), bd.test.mask) > 0.5
     assert (closed != raw).any()  # the decision rule matters on this cell ...
@@ -403,6 +403,15 @@ def test_benchmark_writes_tables(tmp_path):
     (tmp_path / "cells" / pos_cell.name).unlink()
     part = run_benchmark(spec, 1, tmp_path, progress=False, only="protocol=paper")
     assert part["missing_cells"] == 1 and not pos_cell.exists()  # the unselected, uncached cell: missing
+    with pytest.raises(LatmosConfigError, match="--only protocol=postive: no cell of the custom preset matches"):
+        run_benchmark(spec, 1, tmp_path, progress=False, only="protocol=postive")
+    # Table II footnotes only where their rows are: thresholded baselines (noisy), extracted DFAs (novel)
+    from pipeline.automata.benchmark import write_tables
+
+    noisy = write_tables(res["cells"], {**spec, "table2_variants": ["noisy-0.1"]}, tmp_path / "t_noisy")["table2"]
+    novel = write_tables(res["cells"], {**spec, "table2_variants": ["novel"]}, tmp_path / "t_novel")["table2"]
+    assert "Thresholded rows" in noisy and "Extracted rows" not in noisy
+    assert "Extracted rows" in novel and "Thresholded rows" not in novel
 
 
 def test_cli_cell_json_and_errors(tmp_path, capsys):
@@ -429,7 +438,8 @@ def test_cli_cell_json_and_errors(tmp_path, capsys):
     for bad_args, msg in ((["--variant", "novel", "--novel-frac", "1.5"], "novel_frac 1.5: the held-out share"),
                           (["--variant", "novel", "--novel-frac", "0.01"], "novel_frac 0.01 holds out no transition of ltl0"),
                           (["--variant", "base", "--novel-frac", "0.1"], "--novel-frac applies to one cell"),
-                          (["--seeds", "3"], "--seeds applies to --preset only"),
+                          (["--seeds", "3"], "--seeds N (N >= 1) applies to --preset only"),
+                          (["--preset", "quick", "--out", str(tmp_path / "q"), "--seeds", "0"], "--seeds N (N >= 1)"),
                           (["--model", "baselines", "--epochs", "3"], "--epochs and --max-seconds apply to LATMOS")):
         rc = main(["automata", "--task", "ltl0", *bad_args, "--json"])
         err = capsys.readouterr().err

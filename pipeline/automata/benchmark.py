@@ -308,13 +308,17 @@ def _cell_id(kind: str, **kw: Any) -> str:
     return re.sub(r"[^A-Za-z0-9=._+-]+", "", raw.replace(", ", "+").replace("/", "-"))
 
 
-def _cached(out: Path, cid: str, fn, force: bool = False):
+def _cached(out: Path, cid: str, fn, force: bool = False, compute: bool = True):
+    """The cached cell ``cid`` (recomputed by ``fn`` when ``force``, missing or unreadable); with
+    ``compute=False`` nothing is computed and a missing or unreadable cell gives ``None``."""
     path = out / "cells" / f"{cid}.json"
     if path.is_file() and not force:
         try:
             return json.loads(path.read_text())
         except json.JSONDecodeError:
             pass
+    if not compute:
+        return None
     res = fn()
     atomic_write_json(path, res)
     return res
@@ -388,6 +392,8 @@ def run_benchmark(preset: str | dict[str, Any] = "quick", seeds: int | list[int]
     def chosen(kind: str, kw: dict[str, Any]) -> bool:
         return not alts or any(all(part in _cell_id(kind, **kw) for part in alt.split(",")) for alt in alts)
 
+    if alts and not any(chosen(kind, kw) for kind, kw in jobs):
+        raise LatmosConfigError(f"--only {' / '.join(alts)}: no cell of the {name} preset matches")
     cells: list[dict[str, Any]] = []
     missing = 0
     from pipeline.progress import progress_bar
@@ -397,20 +403,21 @@ def run_benchmark(preset: str | dict[str, Any] = "quick", seeds: int | list[int]
         for kind, kw in jobs:
             cid = _cell_id(kind, **kw, **({"data": data_kw} if data_kw != DEFAULTS else {}))
             cid = cid if len(cid) < 200 else cid[:200]
-            if (cached_only or not chosen(kind, kw)) and not (out / "cells" / f"{cid}.json").is_file():
-                missing += 1
-                bar.update(1)
-                continue
-            force_this = force and chosen(kind, kw) and not cached_only
+            run_it = chosen(kind, kw) and not cached_only  # else only read from the cache
             if kind == "cell":
                 cell_dir = out / "models" / cid
-                res = _cached(out, cid, lambda kw=kw, d=cell_dir: run_cell(**kw, data=data_kw, train=train_kw,
+                got = _cached(out, cid, lambda kw=kw, d=cell_dir: run_cell(**kw, data=data_kw, train=train_kw,
                                                                            out_dir=d if kw.get("extract") else None),
-                              force_this)
-                cells.append(res)
+                              force and run_it, compute=run_it)
             else:
-                rows = _cached(out, cid, lambda kw=kw: run_baselines(**kw, data=data_kw), force_this)
-                cells.extend(rows)
+                got = _cached(out, cid, lambda kw=kw: run_baselines(**kw, data=data_kw), force and run_it,
+                              compute=run_it)
+            if got is None:
+                missing += 1
+            elif kind == "cell":
+                cells.append(got)
+            else:
+                cells.extend(got)
             bar.update(1)
     tables = write_tables(cells, spec, out)
     result = {"preset": name, "seeds": seed_list, "spec": spec, "wall_seconds": time.perf_counter() - t0,

@@ -93,14 +93,14 @@ def handle(args) -> int:
         return 0
     if args.novel_frac is not None and (args.preset or args.variant != "novel"):
         raise LatmosConfigError("--novel-frac applies to one cell with --variant novel only")
-    if args.seeds is not None and not args.preset:
-        raise LatmosConfigError("--seeds applies to --preset only; one cell takes --seed N")
-    if args.model == "baselines" and (args.epochs is not None or args.max_seconds is not None):
+    if args.seeds is not None and (not args.preset or args.seeds < 1):
+        raise LatmosConfigError("--seeds N (N >= 1) applies to --preset only; one cell takes --seed N")
+    if args.model == "baselines" and not args.preset and (args.epochs is not None or args.max_seconds is not None):
         raise LatmosConfigError("--epochs and --max-seconds apply to LATMOS training, not to --model baselines")
     if args.preset:
         if args.out is None:
             raise LatmosConfigError("--preset needs --out DIR")
-        res = benchmark.run_benchmark(args.preset, args.seeds or 1, args.out, force=args.force,
+        res = benchmark.run_benchmark(args.preset, 1 if args.seeds is None else args.seeds, args.out, force=args.force,
                                       progress=not args.no_progress, only=args.only, train=_train_kw(args) or None,
                                       cached_only=args.cached_only)
         for name in ("table1", "table2", "table_positive", "table_extraction"):

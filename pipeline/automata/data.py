@@ -326,8 +326,9 @@ def make_dataset(dfa: DFA, variant: str = "base", protocol: str = "paper", n_tra
     if len(test_sym) == 0:
         why = (f"all {raw} sampled candidates also occur in training" if raw else
                "no sampled candidate takes a held-out transition")
+        hint = "a larger max_len" + (" or novel_frac" if allowed is not None else "")
         raise LatmosConfigError(f"{dfa.name}: no test sequence is left ({why}; max_len {max_len}, "
-                                f"{dfa.n_symbols} valuations); give a larger max_len")
+                                f"{dfa.n_symbols} valuations); give {hint}")
     if len(test_sym) < n_test:
         info["test_shortfall"] = n_test - len(test_sym)
     info["test_overlap_raw"] = dup / max(1, raw)  # share of sampled test candidates already in training
