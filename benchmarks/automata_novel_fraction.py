@@ -5,7 +5,7 @@ The benchmark's ``novel`` holds out a seeded 25 % of the reachable (state, valua
 extraction) at other shares and reports, per share: the model, its extracted DFA, the extracted
 DFA with Boolean guards, and the oracle-state ceiling (the true states, unseen transitions guessed
 by the unlimited guard tree, as ``benchmarks/automata_novel_ceiling.py``). Sequence-level accuracy,
-mean over the three tasks, then mean ± std over seeds. Cells are cached as JSON under ``--out``.
+mean over the three tasks, then mean ± std over seeds. Cells are cached as JSON under ``--out``/cells.
 
     python benchmarks/automata_novel_fraction.py [--fracs 0.1 0.25] [--seeds 3] [--out runs/novel_fraction]
 """
@@ -17,27 +17,25 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.automata.benchmark import _cell_data, resolve_task, run_cell
+from pipeline.automata.benchmark import _cached, _cell_data, resolve_task, run_cell
 from pipeline.automata.extract import agreement, generalise_guards
-from pipeline.io import atomic_write_json, read_json
 
 TASKS = ("ltl0", "ltl1", "ltl2")
 
 
 def cell(task: str, seed: int, frac: float, out: Path) -> dict:
-    path = out / f"{task}_s{seed}_frac{frac:g}.json"
-    if path.exists():
-        return read_json(path)
-    r = run_cell(task, "novel", "attention", 12, seed, data={"novel_frac": frac}, extract=True)
-    dfa = resolve_task(task)
-    bd = _cell_data(dfa, "novel", "paper", seed, {"novel_frac": frac})
-    ceiling = agreement(generalise_guards(dfa, bd.train.symbols, "tree"), bd.test.labels, bd.test.symbols)["agreement"]
-    res = {"task": task, "seed": seed, "novel_frac": frac, "model": r["accuracy"],
-           "extracted": r["extraction"]["agreement"], "guards": r["extraction"]["guards"]["agreement"],
-           "oracle_ceiling": ceiling, "heldout_transitions": r["heldout_transitions"],
-           "train_seconds": r["train_seconds"]}
-    atomic_write_json(path, res)
-    return res
+    def run() -> dict:
+        dfa = resolve_task(task)
+        bd = _cell_data(dfa, "novel", "paper", seed, {"novel_frac": frac})  # one data set for the cell and the ceiling
+        r = run_cell(dfa, "novel", "attention", 12, seed, extract=True, splits=bd)
+        ceiling = agreement(generalise_guards(dfa, bd.train.symbols, "tree"), bd.test.labels,
+                            bd.test.symbols)["agreement"]
+        return {"task": task, "seed": seed, "novel_frac": frac, "model": r["accuracy"],
+                "extracted": r["extraction"]["agreement"], "guards": r["extraction"]["guards"]["agreement"],
+                "oracle_ceiling": ceiling, "heldout_transitions": r["heldout_transitions"],
+                "train_seconds": r["train_seconds"]}
+
+    return _cached(out, f"{task}_s{seed}_frac{frac:g}", run)
 
 
 def main() -> None:

@@ -6,7 +6,7 @@ and reports sequence-level accuracy on the cell's test set (liveness labels), wi
 synthesized 0-labels that are in fact live and the fewest epochs any of the row's runs got. The
 wall-clock cap is raised to 900 s (``max_seconds``) so that the larger sizes are not cut short (the
 plateau rule still applies). Each size draws its own test set after its training walks (test
-sequences that occur in training are removed). Seed 0 only. Cells are cached as JSON under ``--out``.
+sequences that occur in training are removed). Seed 0 only. Cells are cached as JSON under ``--out``/cells.
 
     python benchmarks/automata_positive_scaling.py [--sizes 1000 3000 10000] [--out runs/positive_scaling]
 """
@@ -16,8 +16,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from pipeline.automata.benchmark import run_cell
-from pipeline.io import atomic_write_json, read_json
+from pipeline.automata.benchmark import _cached, run_cell
 
 TASKS = ("random-10-2-s0", "random-10-2-s1", "random-10-2-s2")
 KEYS = ("task", "n_train_positive", "n_train", "accuracy", "step_accuracy", "epochs", "stopped", "train_seconds",
@@ -25,13 +24,11 @@ KEYS = ("task", "n_train_positive", "n_train", "accuracy", "step_accuracy", "epo
 
 
 def cell(task: str, n: int, out: Path) -> dict:
-    path = out / f"{task}_n{n}.json"
-    if path.exists():
-        return read_json(path)
-    r = run_cell(task, "base", "gru", 4, 0, protocol="positive", data={"n_train": n}, train={"max_seconds": 900})
-    res = {k: r[k] for k in KEYS}
-    atomic_write_json(path, res)
-    return res
+    def run() -> dict:
+        r = run_cell(task, "base", "gru", 4, 0, protocol="positive", data={"n_train": n}, train={"max_seconds": 900})
+        return {k: r[k] for k in KEYS}
+
+    return _cached(out, f"{task}_n{n}", run)
 
 
 def main() -> None:

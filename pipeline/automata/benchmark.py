@@ -309,10 +309,11 @@ def _cell_id(kind: str, **kw: Any) -> str:
 
 
 def _cached(out: Path, cid: str, fn, force: bool = False, compute: bool = True):
-    """The cached cell ``cid`` (recomputed by ``fn`` when ``force``, missing or unreadable); with
-    ``compute=False`` nothing is computed and a missing or unreadable cell gives ``None``."""
+    """The cell ``cid`` cached as ``out/cells/<cid>.json``, computed by ``fn`` (and written) when it
+    is missing or unreadable, or when ``force``. With ``compute=False`` nothing is computed (``force``
+    is ignored) and a missing or unreadable cell gives ``None``."""
     path = out / "cells" / f"{cid}.json"
-    if path.is_file() and not force:
+    if path.is_file() and not (force and compute):
         try:
             return json.loads(path.read_text())
         except json.JSONDecodeError:
@@ -403,21 +404,18 @@ def run_benchmark(preset: str | dict[str, Any] = "quick", seeds: int | list[int]
         for kind, kw in jobs:
             cid = _cell_id(kind, **kw, **({"data": data_kw} if data_kw != DEFAULTS else {}))
             cid = cid if len(cid) < 200 else cid[:200]
-            run_it = chosen(kind, kw) and not cached_only  # else only read from the cache
             if kind == "cell":
-                cell_dir = out / "models" / cid
-                got = _cached(out, cid, lambda kw=kw, d=cell_dir: run_cell(**kw, data=data_kw, train=train_kw,
-                                                                           out_dir=d if kw.get("extract") else None),
-                              force and run_it, compute=run_it)
+                d = out / "models" / cid
+                fn = lambda kw=kw, d=d: run_cell(**kw, data=data_kw, train=train_kw,  # noqa: E731
+                                                 out_dir=d if kw.get("extract") else None)
             else:
-                got = _cached(out, cid, lambda kw=kw: run_baselines(**kw, data=data_kw), force and run_it,
-                              compute=run_it)
+                fn = lambda kw=kw: run_baselines(**kw, data=data_kw)  # noqa: E731
+            # unselected cells (``only``) and ``cached_only`` runs are read from the cache, never computed
+            got = _cached(out, cid, fn, force, compute=chosen(kind, kw) and not cached_only)
             if got is None:
                 missing += 1
-            elif kind == "cell":
-                cells.append(got)
             else:
-                cells.extend(got)
+                cells.extend([got] if kind == "cell" else got)  # a baselines cell is a list of rows
             bar.update(1)
     tables = write_tables(cells, spec, out)
     result = {"preset": name, "seeds": seed_list, "spec": spec, "wall_seconds": time.perf_counter() - t0,
