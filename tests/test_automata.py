@@ -204,6 +204,25 @@ def test_dataset_variants_and_no_overlap():
     ends = d.run(pos.train.symbols[:n_pos])[np.arange(n_pos), pos.train.lengths[:n_pos]]
     assert d.accepting[ends].all() and (pos.train.labels[:n_pos][pos.train.mask[:n_pos]] == 1).all()
     assert np.array_equal(pos.test.labels > 0, d.prefix_labels(pos.test.symbols, "live"))
+    # longer training walks than test sequences: the test set is still disjoint from training
+    long = make_dataset(d, "base", "positive", n_train=100, n_test=100, max_len=4, train_max_len=12, seed=0)
+    assert long.train.lengths.max() > 4 >= long.test.lengths.max()
+    assert long.info["train_max_len"] == 12 and long.info["max_len"] == 4
+    train_keys = set(sequence_keys(long.train.symbols))
+    short_train = {k for k, n in zip(sequence_keys(long.train.symbols), long.train.lengths) if n <= 4}
+    assert short_train  # some training walks could be test sequences ...
+    assert not any(k in train_keys for k in sequence_keys(long.test.symbols))  # ... and none is
+    # keys ignore the padded width: the same sequence padded to 4 or to 12 columns is one key
+    row = np.array([[1, 0, -1, -1]])
+    assert sequence_keys(row) == sequence_keys(np.pad(row, ((0, 0), (0, 8)), constant_values=-1))
+    from pipeline.automata.benchmark import cell_data_kw
+
+    assert cell_data_kw("positive")["train_max_len"] == 36  # 3 x max_len by default ...
+    assert cell_data_kw("positive", {"max_len": 5})["train_max_len"] == 15
+    assert cell_data_kw("positive", {"train_max_len": 7})["train_max_len"] == 7  # ... unless given
+    assert "train_max_len" not in cell_data_kw("paper")
+    with pytest.raises(LatmosConfigError, match="train_max_len must be positive"):
+        make_dataset(d, "base", "positive", train_max_len=0)
     with pytest.raises(LatmosConfigError, match="variant"):
         make_dataset(d, "noisy-x")
 
@@ -301,7 +320,9 @@ def test_baselines_run_and_rpni_is_exact():
     assert exact and all("no test symbol was seen" in r.get("note", "") for r in exact)
     assert any(r["symbolize"] == "threshold" for r in noisy)
     # positive protocol: RPNI (the upper reference) learns liveness from the full random tails
-    pos = run_baselines("ltl1", "base", 0, "positive", methods=("rpni",),
+    with pytest.raises(LatmosConfigError, match=r"baseline methods \['rpny'\]: choose from alergia"):
+        run_baselines("ltl1", methods=("rpny",))
+    pos = run_baselines("ltl1", "base", 0, "positive", methods=("rpni", "rpni-synthesized"),
                         data={"n_train": 200, "n_test": 100, "max_len": 6})
     assert [r["model"] for r in pos] == ["rpni", "rpni-synthesized"]
     assert pos[0]["train_negatives"] == "full random tails" and pos[0]["accuracy"] == 1.0

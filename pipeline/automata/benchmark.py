@@ -35,7 +35,8 @@ from pipeline.automata.train import (
 from pipeline.errors import LatmosConfigError
 from pipeline.io import atomic_write_json, atomic_write_text, read_json
 
-__all__ = ["run_cell", "run_baselines", "reference_sequences", "run_benchmark", "reextract", "PRESETS", "resolve_task", "DEFAULTS"]
+__all__ = ["run_cell", "run_baselines", "reference_sequences", "run_benchmark", "reextract", "PRESETS", "resolve_task",
+           "DEFAULTS", "cell_data_kw"]
 
 #: data and training defaults of a cell (the paper preset uses these)
 DEFAULTS: dict[str, Any] = {"n_train": 1000, "n_test": 1000, "max_len": 12}
@@ -43,7 +44,14 @@ DEFAULTS: dict[str, Any] = {"n_train": 1000, "n_test": 1000, "max_len": 12}
 #: tasks): at most 20 epochs of cosine schedule (longer training memorises the training prefix tree
 #: and rejects live prefixes it has not seen; the plateau rule and the wall-clock cap still apply)
 #: and weight decay 0.1
-POSITIVE_TRAIN: dict[str, Any] = {"epochs": 20, "weight_decay": 0.1}
+POSITIVE_TRAIN: dict[str, Any] = {"epochs": 20, "weight_decay": 0.1, "max_seconds": 600.0}
+#: positive protocol: the accepted training walks are up to this many times ``max_len`` long (the
+#: test sequences stay at most ``max_len``; the issue allows walks longer than the paper's |S|):
+#: every prefix of an accepted walk is a live example, and longer walks show the model its states
+#: on longer paths. Tuned on random-10-2-s100 / s101, seed 0, 20 epochs, never on the benchmark
+#: tasks: factor 1 (max_len 12) 0.789 / 0.932, factor 2 0.812 / 0.969, factor 3 0.923 / 0.964.
+#: About three times the training steps of factor 1, hence the larger wall-clock cap above.
+POSITIVE_TRAIN_LEN_FACTOR = 3
 #: positive protocol: a prefix is live iff the running minimum of P(accept) over its prefixes exceeds
 #: this (tuned on random-8-2 DFAs, seeds 100+, never on the benchmark tasks)
 POSITIVE_THRESHOLD = 0.2
@@ -57,6 +65,8 @@ NOVEL_INPUT_NOISE = 0.05
 #: it keeps the model's guess (tuned on the three tuning formulas of NOVEL_INPUT_NOISE, seeds 0–1,
 #: never on the benchmark tasks: unlimited depth 0.690, depth 1 0.725, depth 2 0.779; model 0.604)
 GUARD_MAX_DEPTH = 2
+#: the baselines of :func:`run_baselines` (``rpni-synthesized``: positive protocol only)
+BASELINE_METHODS: tuple[str, ...] = ("alergia", "spectral", "rpni", "rpni-synthesized")
 #: dropout of the LATMOS cells on noisy variants
 NOISY_DROPOUT = 0.1
 
@@ -72,8 +82,13 @@ PRESETS: dict[str, dict[str, Any]] = {
         # Table II cells that also extract an automaton (with and without Boolean guards): variant -> backbones
         "table2_extract": {"novel": ["attention"]},
         "positive_tasks": ["ltl0", "ltl1", "ltl2", "random-10-2-s0", "random-10-2-s1", "random-10-2-s2"],
-        "positive_backbones": ["gru", "attention"],
+        # GRU only: the stronger positive-only backbone (random DFAs, 12-step walks: 0.85-0.93 against
+        # attention's 0.79-0.84), and with the long training walks a cell trains for minutes
+        "positive_backbones": ["gru"],
         "positive_hidden_factor": 4,
+        # no rpni-synthesized: on the long training walks (POSITIVE_TRAIN_LEN_FACTOR) RPNI's merging
+        # under the noisy synthesized labels takes far longer than the cell itself (see automata_results.md)
+        "positive_baselines": ["alergia", "spectral", "rpni"],
         "extract": True,
         "data": dict(DEFAULTS),
         "train": {},
@@ -107,9 +122,17 @@ def resolve_task(task: str | DFA | None = None, task_file: str | Path | None = N
     return load_task(task)
 
 
+def cell_data_kw(protocol: str, data: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The data settings a cell runs with: :data:`DEFAULTS`, then the overrides ``data``; on the
+    positive protocol ``train_max_len`` defaults to :data:`POSITIVE_TRAIN_LEN_FACTOR` × ``max_len``."""
+    kw = {**DEFAULTS, **(data or {})}
+    if protocol == "positive" and kw.get("train_max_len") is None:
+        kw["train_max_len"] = POSITIVE_TRAIN_LEN_FACTOR * int(kw["max_len"])
+    return kw
+
+
 def _cell_data(dfa: DFA, variant: str, protocol: str, seed: int, data_kw: dict[str, Any]) -> BenchmarkData:
-    kw = {**DEFAULTS, **data_kw}
-    return make_dataset(dfa, variant, protocol, seed=seed, **kw)
+    return make_dataset(dfa, variant, protocol, seed=seed, **cell_data_kw(protocol, data_kw))
 
 
 def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str = "attention",
@@ -127,7 +150,8 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
         seed: seeds data, initialisation and training.
         protocol: ``paper`` or ``positive``.
         task_file: a task JSON instead of ``task``.
-        data: overrides of ``n_train``, ``n_test``, ``max_len``, ``novel_frac``, ``neg_per_step``, ``neg_tail``.
+        data: overrides of ``n_train``, ``n_test``, ``max_len``, ``train_max_len``, ``novel_frac``,
+            ``neg_per_step``, ``neg_tail`` (see :func:`cell_data_kw`).
         train: overrides of :class:`TrainConfig` fields.
         extract: also extract a DFA from the trained model and compare it with the ground truth.
         out_dir: where to write the model and the extracted DFA (DOT + JSON); nothing written if None.
@@ -177,7 +201,7 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
         "final_loss": fit["final_loss"],
         **({"decision": f"running min of P(accept) > {POSITIVE_THRESHOLD}"} if protocol == "positive" else {}),
         **{k: v for k, v in bd.info.items()},
-        "train_config": tcfg.to_dict(), "data": {**DEFAULTS, **(data or {})} if splits is None else "splits passed in",
+        "train_config": tcfg.to_dict(), "data": cell_data_kw(protocol, data) if splits is None else "splits passed in",
     }
     if out_dir is not None:
         model.save_pretrained(Path(out_dir) / "model")
@@ -241,14 +265,18 @@ def reference_sequences(bd: BenchmarkData, seed: int, data: dict[str, Any] | Non
 def run_baselines(task: str | DFA | None = None, variant: str = "base", seed: int = 0, protocol: str = "paper",
                   rank_factors: list[float] | tuple[float, ...] = (1,), task_file: str | Path | None = None,
                   data: dict[str, Any] | None = None, symbolize_modes: tuple[str, ...] = ("exact", "threshold"),
-                  methods: tuple[str, ...] = ("alergia", "spectral", "rpni")) -> list[dict[str, Any]]:
+                  methods: tuple[str, ...] = BASELINE_METHODS) -> list[dict[str, Any]]:
     """ALERGIA, spectral learning (one row per rank factor) and RPNI on the same data as :func:`run_cell`.
 
     ``symbolize_modes``: ``exact`` (symbols = exact observation vectors, the paper's setting) and/or
     ``threshold`` (bits = obs > 0.5; only differs on noisy data, so skipped elsewhere). On the
-    ``positive`` protocol ``rpni`` gives two rows: ``rpni`` (true liveness labels, full random tails:
-    the upper reference) and ``rpni-synthesized`` (LATMOS's own training set and labels).
+    ``positive`` protocol ``rpni`` is the upper reference (true liveness labels, full random tails)
+    and ``rpni-synthesized`` RPNI on LATMOS's own training set and labels (slow there: RPNI has to
+    stay consistent with every noisy 0-label); the paper protocol has no ``rpni-synthesized`` row.
     """
+    unknown = set(methods) - set(BASELINE_METHODS)
+    if unknown:
+        raise LatmosConfigError(f"baseline methods {sorted(unknown)}: choose from {', '.join(BASELINE_METHODS)}")
     dfa = resolve_task(task, task_file)
     bd = _cell_data(dfa, variant, protocol, seed, data or {})
     label_kind = "accept" if protocol == "paper" else "live"
@@ -272,21 +300,22 @@ def run_baselines(task: str | DFA | None = None, variant: str = "base", seed: in
                 runs.append(("spectral", {"rank_factor": rf, "rank": rank},
                              run_spectral(tr, bd.train.labels, te, vocab, rank)))
         if "rpni" in methods:
-            if protocol == "positive":
+            if protocol == "positive":  # the upper reference
                 tr_r, te_r, vocab_r = symbolize(full.obs, full.mask, bd.test.obs, bd.test.mask, mode)
                 true_r = dfa.prefix_labels(full.symbols, label_kind).astype(np.float32)
                 runs.append(("rpni", {"labels": f"true {label_kind}", "train_negatives": "full random tails",
                                       "n_train": len(full), "dropped_test_copies": n_dropped},
                              run_rpni(tr_r, true_r, te_r, vocab_r)))
-                # like for like: RPNI on exactly what LATMOS trains on (positives + synthesized
-                # negatives, their synthesized labels), with LATMOS's prefix-closed decision
-                r = run_rpni(tr, bd.train.labels, te, vocab)
-                r["pred"] = prefix_closed(r["pred"].astype(np.float32), bd.test.mask) > 0.5
-                runs.append(("rpni-synthesized", {"labels": "synthesized", "train_negatives": "as LATMOS",
-                                                  "decision": "prefix-closed"}, r))
             else:
                 true_train = dfa.prefix_labels(bd.train.symbols, label_kind).astype(np.float32)
                 runs.append(("rpni", {"labels": f"true {label_kind}"}, run_rpni(tr, true_train, te, vocab)))
+        if "rpni-synthesized" in methods and protocol == "positive":
+            # like for like: RPNI on exactly what LATMOS trains on (positives + synthesized
+            # negatives, their synthesized labels), with LATMOS's prefix-closed decision
+            r = run_rpni(tr, bd.train.labels, te, vocab)
+            r["pred"] = prefix_closed(r["pred"].astype(np.float32), bd.test.mask) > 0.5
+            runs.append(("rpni-synthesized", {"labels": "synthesized", "train_negatives": "as LATMOS",
+                                              "decision": "prefix-closed"}, r))
         for name, extra, r in runs:
             m = sequence_metrics(r["pred"], bd.test.labels, bd.test.mask)
             row = {**base, "model": name, **extra, **m, "train_seconds": r["fit_seconds"]}
@@ -345,8 +374,10 @@ def _plan(preset: dict[str, Any], seeds: list[int]) -> list[tuple[str, dict[str,
                                               hidden_factor=preset["table2_hidden_factor"], seed=seed,
                                               protocol="paper", extract=extract)))
         for task in preset["positive_tasks"]:
+            methods = tuple(preset.get("positive_baselines", BASELINE_METHODS))
             jobs.append(("baselines", dict(task=task, variant="base", seed=seed, protocol="positive",
-                                           rank_factors=(preset["table2_rank_factor"],))))
+                                           rank_factors=(preset["table2_rank_factor"],),
+                                           **({"methods": methods} if methods != BASELINE_METHODS else {}))))
             for bb in preset["positive_backbones"]:
                 jobs.append(("cell", dict(task=task, variant="base", backbone=bb,
                                           hidden_factor=preset["positive_hidden_factor"], seed=seed,
@@ -402,7 +433,8 @@ def run_benchmark(preset: str | dict[str, Any] = "quick", seeds: int | list[int]
     t0 = time.perf_counter()
     with progress_bar(len(jobs), f"automata {name}", unit="cell", enable=progress) as bar:
         for kind, kw in jobs:
-            cid = _cell_id(kind, **kw, **({"data": data_kw} if data_kw != DEFAULTS else {}))
+            eff = cell_data_kw(kw["protocol"], data_kw)  # what the cell runs with, so a changed default is a new id
+            cid = _cell_id(kind, **kw, **({"data": eff} if eff != DEFAULTS else {}))
             cid = cid if len(cid) < 200 else cid[:200]
             if kind == "cell":
                 d = out / "models" / cid
@@ -625,7 +657,9 @@ def reextract(out: str | Path, pattern: str = "*") -> int:
         if "extraction" not in cell or not model_dir.is_dir():
             continue
         dfa = resolve_task(cell["task"])
-        bd = _cell_data(dfa, cell["variant"], cell["protocol"], cell["seed"], cell.get("data", DEFAULTS))
+        data = dict(cell.get("data", DEFAULTS))
+        data.setdefault("train_max_len", data.get("max_len"))  # cells from before train_max_len trained up to max_len
+        bd = _cell_data(dfa, cell["variant"], cell["protocol"], cell["seed"], data)
         model = TaskModel.from_pretrained(model_dir)
         cell["extraction"] = _extract(model, dfa, bd, cell["seed"], model_dir.parent)
         atomic_write_json(path, cell)

@@ -50,6 +50,9 @@ def add_subparser(subparsers) -> None:
                                                "and the result's n_train also counts the synthesized negatives")
     c.add_argument("--n-test", type=int, help="test sequences (default 1000)")
     c.add_argument("--max-len", type=int, help="longest walk (default 12)")
+    c.add_argument("--train-max-len", type=int,
+                   help="longest training walk, if not --max-len (test sequences stay <= --max-len; "
+                        "default: --max-len, and 3 x --max-len with --protocol positive)")
     c.add_argument("--novel-frac", type=float,
                    help="--variant novel: share of the reachable (state, valuation) transitions held out of training (default 0.25)")
     c.add_argument("--epochs", type=int, help="maximum training epochs")
@@ -65,7 +68,8 @@ def add_subparser(subparsers) -> None:
 
 def _data_kw(args) -> dict:
     kw = {}
-    for name, key in (("n_train", "n_train"), ("n_test", "n_test"), ("max_len", "max_len"), ("novel_frac", "novel_frac")):
+    for name, key in (("n_train", "n_train"), ("n_test", "n_test"), ("max_len", "max_len"), ("train_max_len", "train_max_len"),
+                      ("novel_frac", "novel_frac")):
         v = getattr(args, name)
         if v is not None:
             kw[key] = v

@@ -128,9 +128,12 @@ def random_sequences(n_symbols: int, n: int, max_len: int, rng: np.random.Genera
 
 
 def sequence_keys(symbols: np.ndarray) -> list[bytes]:
-    """Hashable identity of every row (padding included, so equal keys mean equal sequences)."""
+    """Hashable identity of every row: its symbols up to the trailing ``-1`` padding, so equal keys
+    mean equal sequences whatever the arrays' padded widths (training walks may be longer than test
+    sequences, ``train_max_len``)."""
     arr = np.ascontiguousarray(np.asarray(symbols, dtype=np.int16))
-    return [row.tobytes() for row in arr]
+    lengths = (arr >= 0).sum(1)
+    return [row[:n].tobytes() for row, n in zip(arr, lengths)]
 
 
 def synthesize_negatives(seqs: np.ndarray, pool_size: int, rng: np.random.Generator, k: int = 1,
@@ -238,7 +241,8 @@ def _uses_heldout(dfa: DFA, symbols: np.ndarray, allowed: np.ndarray) -> np.ndar
 
 def make_dataset(dfa: DFA, variant: str = "base", protocol: str = "paper", n_train: int = 1000,
                  n_test: int = 1000, max_len: int = 12, seed: int = 0, novel_frac: float = 0.25,
-                 random_test_frac: float = 0.5, neg_per_step: int = 1, neg_tail: str = "first") -> BenchmarkData:
+                 random_test_frac: float = 0.5, neg_per_step: int = 1, neg_tail: str = "first",
+                 train_max_len: int | None = None) -> BenchmarkData:
     """Build the train/test splits of one benchmark cell.
 
     Args:
@@ -249,6 +253,8 @@ def make_dataset(dfa: DFA, variant: str = "base", protocol: str = "paper", n_tra
         n_train: training walks (positive protocol: accepted traces) — the paper uses 1000.
         n_test: test sequences (after removing any that occur in training).
         max_len: longest walk (lengths uniform in 1..max_len; the paper's is |S|).
+        train_max_len: longest *training* walk (positive protocol: accepted trace), if not
+            ``max_len``; test sequences stay at most ``max_len`` long.
         seed: seeds everything (walks, noise, held-out transitions, negatives).
         novel_frac: share of transitions held out for ``novel``.
         random_test_frac: positive protocol: share of uniformly random test sequences.
@@ -259,13 +265,14 @@ def make_dataset(dfa: DFA, variant: str = "base", protocol: str = "paper", n_tra
     kind, var = parse_variant(variant)
     if protocol not in PROTOCOLS:
         raise LatmosConfigError(f"protocol {protocol!r}: choose {' or '.join(PROTOCOLS)}")
-    if n_train < 1 or n_test < 1 or max_len < 1:
-        raise LatmosConfigError("n_train, n_test and max_len must be positive")
+    train_len = max_len if train_max_len is None else train_max_len
+    if n_train < 1 or n_test < 1 or max_len < 1 or train_len < 1:
+        raise LatmosConfigError("n_train, n_test, max_len and train_max_len must be positive")
     if not 0.0 < novel_frac < 1.0:
         raise LatmosConfigError(f"novel_frac {float(novel_frac):g}: the held-out share of transitions must be in (0, 1)")
     rng = np.random.default_rng(seed)
     allowed = novel_holdout(dfa, rng, novel_frac) if kind == "novel" else None
-    info: dict[str, Any] = {"max_len": max_len, "noise_var": var}
+    info: dict[str, Any] = {"max_len": max_len, "train_max_len": train_len, "noise_var": var}
     if allowed is not None:
         held = int((dfa.reachable()[:, None] & ~allowed).sum())
         if held == 0:
@@ -276,7 +283,7 @@ def make_dataset(dfa: DFA, variant: str = "base", protocol: str = "paper", n_tra
         info["heldout_transitions"] = held
 
     if protocol == "paper":
-        train_sym = random_walks(dfa, n_train, max_len, rng, allowed=allowed)
+        train_sym = random_walks(dfa, n_train, train_len, rng, allowed=allowed)
         train_lab = dfa.prefix_labels(train_sym, "accept").astype(np.float32)
         info["n_train_sequences"] = n_train
     else:
@@ -284,7 +291,7 @@ def make_dataset(dfa: DFA, variant: str = "base", protocol: str = "paper", n_tra
         ok = live[dfa.delta] if allowed is None else (allowed & live[dfa.delta])
         pos_parts, got, tries = [], 0, 0
         while got < n_train and tries < 50:
-            walks = random_walks(dfa, 2 * n_train, max_len, rng, allowed=ok)
+            walks = random_walks(dfa, 2 * n_train, train_len, rng, allowed=ok)
             ends = dfa.run(walks)[np.arange(len(walks)), (walks >= 0).sum(1)]
             walks = walks[dfa.accepting[ends] & ((walks >= 0).sum(1) > 0)]
             pos_parts.append(walks)
@@ -292,7 +299,7 @@ def make_dataset(dfa: DFA, variant: str = "base", protocol: str = "paper", n_tra
             tries += 1
         pos = np.concatenate(pos_parts)[:n_train]
         if len(pos) < n_train:
-            raise LatmosConfigError(f"{dfa.name}: could not sample {n_train} accepted walks of length <= {max_len}")
+            raise LatmosConfigError(f"{dfa.name}: could not sample {n_train} accepted walks of length <= {train_len}")
         neg, neg_lab = synthesize_negatives(pos, dfa.n_symbols, rng, neg_per_step, neg_tail)
         train_sym = np.concatenate([pos, neg])
         train_lab = np.concatenate([(pos >= 0).astype(np.float32), neg_lab])
