@@ -76,9 +76,13 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=POSITIVE_TRAIN["epochs"])
     ap.add_argument("--weight-decay", type=float, default=POSITIVE_TRAIN["weight_decay"])
     ap.add_argument("--max-seconds", type=float, default=math.inf)
+    ap.add_argument("--train-max-len", type=int,
+                    help="longest training walk (default: the protocol's, 3 x 12; the results of "
+                         "before 2026-12-14 used 12)")
     args = ap.parse_args()
     dfa = resolve_task(args.task)
-    bd = _cell_data(dfa, "base", "positive", args.seed, {})
+    bd = _cell_data(dfa, "base", "positive", args.seed,
+                    {} if args.train_max_len is None else {"train_max_len": args.train_max_len})
     train = {"epochs": args.epochs, "weight_decay": args.weight_decay, "max_seconds": args.max_seconds}
     for how in args.labels:
         if how == "states":
@@ -90,6 +94,7 @@ def main() -> None:
                                                        "n_train")}, "epochs_run": r["epochs"]}
         cap = None if math.isinf(args.max_seconds) else args.max_seconds  # JSON has no Infinity
         print(json.dumps({"task": args.task, "seed": args.seed, "backbone": args.backbone,
+                          "train_max_len": bd.info["train_max_len"],
                           "hidden_factor": args.hidden_factor, **train, "max_seconds": cap, **row}), flush=True)
 
 

@@ -23,12 +23,14 @@ KEYS = ("task", "n_train_positive", "n_train", "accuracy", "step_accuracy", "epo
         "train_label_noise")
 
 
-def cell(task: str, n: int, out: Path) -> dict:
+def cell(task: str, n: int, out: Path, train_max_len: int | None = None) -> dict:
+    data = {"n_train": n, **({"train_max_len": train_max_len} if train_max_len else {})}
+
     def run() -> dict:
-        r = run_cell(task, "base", "gru", 4, 0, protocol="positive", data={"n_train": n}, train={"max_seconds": 900})
+        r = run_cell(task, "base", "gru", 4, 0, protocol="positive", data=data, train={"max_seconds": 900})
         return {k: r[k] for k in KEYS}
 
-    return _cached(out, f"{task}_n{n}", run)
+    return _cached(out, f"{task}_n{n}" + (f"_len{train_max_len}" if train_max_len else ""), run)
 
 
 def main() -> None:
@@ -36,13 +38,16 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=[1000, 3000, 10000])
     ap.add_argument("--tasks", nargs="+", default=list(TASKS))
     ap.add_argument("--out", default="runs/positive_scaling")
+    ap.add_argument("--train-max-len", type=int,
+                    help="longest training walk (default: the protocol's, 3 x 12; the results of "
+                         "before 2026-12-14 used 12)")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     print("| accepted walks | " + " | ".join(args.tasks) + " | live share of 0-labels | epochs (fewest) | train seconds |")
     print("|---|" + "---|" * (len(args.tasks) + 3))
     for n in args.sizes:
-        cs = [cell(t, n, out) for t in args.tasks]
+        cs = [cell(t, n, out, args.train_max_len) for t in args.tasks]
         noise = sum(c["train_label_noise"] for c in cs) / len(cs)
         secs = max(c["train_seconds"] for c in cs)
         epochs = min(c["epochs"] for c in cs)

@@ -218,7 +218,7 @@ def _extract(model, dfa: DFA, bd: BenchmarkData, seed: int, out_dir: str | Path 
     ``extracted_guards.json``)."""
     positive = bd.protocol == "positive"
     ex, scores = extract_best(model, dfa.atoms, bd.train.symbols, seed=seed, name=f"{dfa.name}-extracted",
-                              threshold=POSITIVE_THRESHOLD if positive else 0.5)
+                              threshold=POSITIVE_THRESHOLD if positive else 0.5, closed=positive)
     if positive:  # the same prefix-closed decision as the model's
         ex.dfa = ex.dfa.prefix_closed()
     truth = label_dfa(dfa, "live" if positive else "accept")

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from pipeline.automata.dfa import DFA, valuation_bits
-from pipeline.automata.train import predict_proba, sequence_metrics
+from pipeline.automata.train import predict_proba, prefix_closed, sequence_metrics
 from pipeline.model import TaskModel
 
 __all__ = ["ExtractionResult", "extract_dfa", "extract_dfa_signature", "extract_best", "label_dfa", "agreement",
@@ -76,7 +76,8 @@ def _assign(z: np.ndarray, centers: np.ndarray) -> np.ndarray:
 
 @torch.no_grad()
 def extract_dfa(model: TaskModel, atoms: list[str], symbols: np.ndarray, ks: tuple[int, ...] = DEFAULT_KS,
-                seed: int = 0, threshold: float = 0.5, max_points: int = 20000, name: str = "extracted") -> ExtractionResult:
+                seed: int = 0, threshold: float = 0.5, max_points: int = 20000, name: str = "extracted",
+                closed: bool = False) -> ExtractionResult:
     """Extract a DFA from ``model`` using the training ``symbols [N, T]`` (``-1`` padded).
 
     Args:
@@ -87,6 +88,8 @@ def extract_dfa(model: TaskModel, atoms: list[str], symbols: np.ndarray, ks: tup
         seed: k-means seed.
         threshold: P(accept) above which the model accepts.
         max_points: latents used to fit k-means (subsampled, seeded).
+        closed: read the model through the prefix-closed decision (running minimum of P(accept),
+            the positive protocol's): a prefix is accepted only if all its prefixes are.
     """
     k_atoms = len(atoms)
     bits = valuation_bits(k_atoms)
@@ -94,6 +97,8 @@ def extract_dfa(model: TaskModel, atoms: list[str], symbols: np.ndarray, ks: tup
     mask = symbols >= 0
     obs = bits[np.maximum(symbols, 0)] * mask[..., None]
     p, lat = predict_proba(model, obs, mask, return_latent=True)
+    if closed:
+        p = prefix_closed(p, mask)
     z = lat[mask].astype(np.float64)
     acc_model = p[mask] > threshold
     rng = np.random.default_rng(seed)
@@ -186,8 +191,8 @@ def _suffix_set(n_sym: int, rng: np.random.Generator, n_random: int = 16, max_le
 
 
 def _batch_accept(model: TaskModel, bits: np.ndarray, seqs: list[np.ndarray], threshold: float,
-                  batch: int = 4096) -> np.ndarray:
-    """Model acceptance of the *last* step of each sequence."""
+                  batch: int = 4096, closed: bool = False) -> np.ndarray:
+    """Model acceptance of the *last* step of each sequence (``closed``: of the running minimum)."""
     out = np.zeros(len(seqs), dtype=bool)
     for i in range(0, len(seqs), batch):
         chunk = seqs[i:i + batch]
@@ -197,6 +202,8 @@ def _batch_accept(model: TaskModel, bits: np.ndarray, seqs: list[np.ndarray], th
             arr[j, :len(s)] = s
         m = arr >= 0
         p = predict_proba(model, bits[np.maximum(arr, 0)] * m[..., None], m, batch_size=batch)
+        if closed:
+            p = prefix_closed(p, m)
         out[i:i + len(chunk)] = p[np.arange(len(chunk)), m.sum(1) - 1] > threshold
     return out
 
@@ -221,7 +228,7 @@ def merge_small_classes(classes: np.ndarray, cls: np.ndarray, min_size: int) -> 
 def extract_dfa_signature(model: TaskModel, atoms: list[str], symbols: np.ndarray, seed: int = 0,
                           threshold: float = 0.5, max_prefixes: int = 800, reps: int = 3,
                           name: str = "extracted",
-                          min_class_sizes: tuple[int, ...] = SIGNATURE_MIN_CLASS) -> ExtractionResult:
+                          min_class_sizes: tuple[int, ...] = SIGNATURE_MIN_CLASS, closed: bool = False) -> ExtractionResult:
     """Extraction by behaviour: prefixes are grouped by the model's verdicts on a fixed suffix set.
 
     The "state" of an attention model is its whole key/value cache, not the last latent vector, so
@@ -233,7 +240,9 @@ def extract_dfa_signature(model: TaskModel, atoms: list[str], symbols: np.ndarra
     class in Hamming distance); the DFA is minimised. For each size in ``min_class_sizes`` the
     classes of fewer prefixes are first merged into their nearest larger class
     (:func:`merge_small_classes`); the candidate that agrees best with the model on ``symbols`` is
-    kept (within ``TIE`` of the best: the one with fewer states).
+    kept (within ``TIE`` of the best: the one with fewer states). ``closed``: as in :func:`extract_dfa`
+    (then a prefix past a step the model rejects has the all-reject signature, whatever the raw
+    outputs after that step say).
     """
     if not min_class_sizes or any(int(m) < 1 for m in min_class_sizes):
         raise ValueError(f"min_class_sizes {min_class_sizes!r}: give one or more sizes >= 1")
@@ -262,7 +271,7 @@ def extract_dfa_signature(model: TaskModel, atoms: list[str], symbols: np.ndarra
         if new:
             fresh = [u for _, u in new]
             seqs = fresh + [np.concatenate([u, s]) for u in fresh for s in suffixes]
-            acc = _batch_accept(model, bits, seqs, threshold)
+            acc = _batch_accept(model, bits, seqs, threshold, closed=closed)
             head, rest = acc[:len(fresh)], acc[len(fresh):].reshape(len(fresh), len(suffixes))
             known.update(zip((k for k, _ in new), np.concatenate([head[:, None], rest], axis=1)))
         return np.stack([known[k] for k in keys])
@@ -271,7 +280,8 @@ def extract_dfa_signature(model: TaskModel, atoms: list[str], symbols: np.ndarra
     all_classes, all_cls = np.unique(sig, axis=0, return_inverse=True)
     mask = symbols >= 0
     obs = bits[np.maximum(symbols, 0)] * mask[..., None]
-    accepted = predict_proba(model, obs, mask)[mask] > threshold
+    pm = predict_proba(model, obs, mask)
+    accepted = (prefix_closed(pm, mask) if closed else pm)[mask] > threshold
     init_sig = signatures([np.array([v]) for v in range(n_sym)])  # where the empty prefix goes under each symbol
 
     def build(classes: np.ndarray, cls: np.ndarray, min_size: int) -> ExtractionResult:
@@ -310,16 +320,17 @@ def extract_dfa_signature(model: TaskModel, atoms: list[str], symbols: np.ndarra
 
 
 def extract_best(model: TaskModel, atoms: list[str], symbols: np.ndarray, seed: int = 0,
-                 name: str = "extracted", threshold: float = 0.5) -> tuple[ExtractionResult, dict[str, float]]:
+                 name: str = "extracted", threshold: float = 0.5,
+                 closed: bool = False) -> tuple[ExtractionResult, dict[str, float]]:
     """Run both extractions (latent k-means, behaviour signature) and keep the one that agrees
     better with the model's own predictions on ``symbols`` (no ground truth involved); a prefix is
-    accepted by the model when P(accept) > ``threshold``.
+    accepted by the model when P(accept) > ``threshold`` (``closed``: its running minimum).
 
     Returns:
         (the chosen result, ``{"latent": agreement, "signature": agreement}`` with the model).
     """
-    lat = extract_dfa(model, atoms, symbols, seed=seed, name=name, threshold=threshold)
-    sig = extract_dfa_signature(model, atoms, symbols, seed=seed, name=name, threshold=threshold)
+    lat = extract_dfa(model, atoms, symbols, seed=seed, name=name, threshold=threshold, closed=closed)
+    sig = extract_dfa_signature(model, atoms, symbols, seed=seed, name=name, threshold=threshold, closed=closed)
     scores = {"latent": lat.model_agreement, "signature": sig.model_agreement}
     return (sig if sig.model_agreement > lat.model_agreement else lat), scores
 
