@@ -32,12 +32,12 @@ def main(path: str) -> int:
     for c in base:
         per_task[c["task"]].append(c["accuracy"])
     secs = [c["train_seconds"] for c in base]
-    all_secs = [c["train_seconds"] for c in lat]
+    all_secs = [c["train_seconds"] for c in lat if c["protocol"] == "paper"]  # the positive protocol's cap is 600 s
     acc = _mean([c["accuracy"] for c in base])
     out.append(f"- Base, LATMOS attention (hidden factor 12) ≥ 0.99 in ≤ 60 s: mean {acc:.3f} "
                f"({', '.join(f'{t} {_mean(v):.3f} (n={len(v)})' for t, v in sorted(per_task.items()))}); "
                f"train seconds (wall) of these cells: max {max(secs):.1f}, median {np.median(secs):.1f} "
-               f"(all {len(all_secs)} LATMOS cells: max {max(all_secs):.1f}; the 55 s cap is checked at epoch ends) — "
+               f"(all {len(all_secs)} paper-protocol LATMOS cells: max {max(all_secs):.1f}; the 55 s cap is checked at epoch ends) — "
                f"**{'met' if acc >= 0.99 and max(secs) <= 60 else 'missed'}**")
     for variant, goal in (("noisy-0.1", 0.95), ("noisy-0.2", 0.90), ("novel", 0.95)):
         cs = sel(model="latmos-attention", variant=variant, protocol="paper", hidden_factor=12)

@@ -578,8 +578,10 @@ def write_tables(cells: list[dict[str, Any]], spec: dict[str, Any], out: Path) -
                         dict(model="rpni-synthesized")),
                        ("ALERGIA (MC on positives; live = non-zero probability)", dict(model="alergia")),
                        (f"Sp-Learn rank factor {rf2}", dict(model="spectral"))]:
-        vals = [_ms([c["accuracy"] for c in _select(pos, task=t, symbolize="exact", **sel)]) for t in ptasks]
-        lines.append(f"| {label} | " + " | ".join(vals) + " |")
+        got = [_select(pos, task=t, symbolize="exact", **sel) for t in ptasks]
+        if not any(got):
+            continue  # a baseline the preset does not run (the paper preset has no rpni-synthesized)
+        lines.append(f"| {label} | " + " | ".join(_ms([c["accuracy"] for c in g]) for g in got) + " |")
     noise = [c.get("train_label_noise") for c in pos if c.get("train_label_noise") is not None]
     if noise:
         lines += ["", f"Share of synthesized 0-labels that are in fact live prefixes: {100 * np.mean(noise):.0f} % "
