@@ -4,8 +4,10 @@ The benchmark trains on 1000 accepted walks (the paper's count). This script tra
 (GRU, hidden factor 4, seed 0, the protocol's 20 epochs and weight decay) on more accepted walks
 and reports sequence-level accuracy on the cell's test set (liveness labels), with the share of
 synthesized 0-labels that are in fact live and the fewest epochs any of the row's runs got. The
-wall-clock cap is raised to 900 s (``max_seconds``) so that the larger sizes are not cut short (the
-plateau rule still applies). Each size draws its own test set after its training walks (test
+wall-clock cap is raised to 900 s (``max_seconds``), which kept the larger sizes from being cut
+short with 12-step walks (``--train-max-len 12``, the published numbers); with the protocol's
+default 36-step walks 1000 walks already train for 5-9 minutes, so the larger sizes will hit it (the
+table's "epochs (fewest)" column shows it; the plateau rule still applies). Each size draws its own test set after its training walks (test
 sequences that occur in training are removed). Seed 0 only. Cells are cached as JSON under ``--out``/cells.
 
     python benchmarks/automata_positive_scaling.py [--sizes 1000 3000 10000] [--out runs/positive_scaling]
@@ -16,7 +18,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from pipeline.automata.benchmark import _cached, run_cell
+from pipeline.automata.benchmark import _cached, cell_data_kw, run_cell
 
 TASKS = ("random-10-2-s0", "random-10-2-s1", "random-10-2-s2")
 KEYS = ("task", "n_train_positive", "n_train", "accuracy", "step_accuracy", "epochs", "stopped", "train_seconds",
@@ -24,13 +26,14 @@ KEYS = ("task", "n_train_positive", "n_train", "accuracy", "step_accuracy", "epo
 
 
 def cell(task: str, n: int, out: Path, train_max_len: int | None = None) -> dict:
-    data = {"n_train": n, **({"train_max_len": train_max_len} if train_max_len else {})}
+    data = cell_data_kw("positive", {"n_train": n, "train_max_len": train_max_len})
 
     def run() -> dict:
         r = run_cell(task, "base", "gru", 4, 0, protocol="positive", data=data, train={"max_seconds": 900})
         return {k: r[k] for k in KEYS}
 
-    return _cached(out, f"{task}_n{n}" + (f"_len{train_max_len}" if train_max_len else ""), run)
+    # the walk length is part of the key: cells cached before it existed (12-step) are not reused
+    return _cached(out, f"{task}_n{n}_len{data['train_max_len']}", run)
 
 
 def main() -> None:

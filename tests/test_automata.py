@@ -208,10 +208,9 @@ def test_dataset_variants_and_no_overlap():
     long = make_dataset(d, "base", "positive", n_train=100, n_test=100, max_len=4, train_max_len=12, seed=0)
     assert long.train.lengths.max() > 4 >= long.test.lengths.max()
     assert long.info["train_max_len"] == 12 and long.info["max_len"] == 4
-    train_keys = set(sequence_keys(long.train.symbols))
-    short_train = {k for k, n in zip(sequence_keys(long.train.symbols), long.train.lengths) if n <= 4}
-    assert short_train  # some training walks could be test sequences ...
-    assert not any(k in train_keys for k in sequence_keys(long.test.symbols))  # ... and none is
+    as_tuples = lambda a: {tuple(r[r >= 0].tolist()) for r in a}  # noqa: E731  (independent of sequence_keys)
+    assert any(len(t) <= 4 for t in as_tuples(long.train.symbols))  # some training walks could be test sequences ...
+    assert not as_tuples(long.train.symbols) & as_tuples(long.test.symbols)  # ... and none is
     # keys ignore the padded width: the same sequence padded to 4 or to 12 columns is one key
     row = np.array([[1, 0, -1, -1]])
     assert sequence_keys(row) == sequence_keys(np.pad(row, ((0, 0), (0, 8)), constant_values=-1))
@@ -428,6 +427,9 @@ def test_benchmark_writes_tables(tmp_path):
     assert again["missing_cells"] == 0
     # --only runs a subset (forced: recomputed) and still tables the whole preset from the cache
     pos_cell = next(iter((tmp_path / "cells").glob("cell_*protocol=positive*.json")))
+    # cell ids carry the data a cell runs with: the positive protocol's longer training walks too
+    assert "train_max_len15" in pos_cell.name
+    assert not any("train_max_len" in f.name for f in (tmp_path / "cells").glob("*protocol=paper*"))
     stamp = pos_cell.stat().st_mtime_ns
     other = {f: f.stat().st_mtime_ns for f in (tmp_path / "cells").iterdir() if "protocol=positive" not in f.name}
     sub = run_benchmark(spec, 1, tmp_path, progress=False, only="protocol=positive", force=True)
@@ -475,13 +477,21 @@ def test_cli_cell_json_and_errors(tmp_path, capsys):
                           (["--variant", "base", "--novel-frac", "0.1"], "--novel-frac applies to one cell"),
                           (["--seeds", "3"], "--seeds N (N >= 1) applies to --preset only"),
                           (["--preset", "quick", "--out", str(tmp_path / "q"), "--seeds", "0"], "--seeds N (N >= 1)"),
-                          (["--model", "baselines", "--epochs", "3"], "--epochs and --max-seconds apply to LATMOS")):
+                          (["--model", "baselines", "--epochs", "3"], "--epochs and --max-seconds apply to LATMOS"),
+                          (["--preset", "quick", "--out", str(tmp_path / "q"), "--train-max-len", "20"],
+                           "--train-max-len applies to one cell")):
         rc = main(["automata", "--task", "ltl0", *bad_args, "--json"])
         err = capsys.readouterr().err
         assert rc == 2 and msg in err and err.count("\n") == 1
     rc = main(["automata", "--task-file", str(write(tmp_path, GOOD, "good.json")), "--model", "baselines",
                "--n-train", "40", "--n-test", "20", "--max-len", "4", "--json"])
     assert rc == 0 and {r["model"] for r in json.loads(capsys.readouterr().out)} == {"alergia", "spectral", "rpni"}
+    # --train-max-len reaches the cell (positive protocol default: 3 x --max-len)
+    for extra, want in (([], 12), (["--train-max-len", "7"], 7)):
+        rc = main(["automata", "--task", "ltl1", "--protocol", "positive", "--backbone", "gru", "--hidden-factor", "1",
+                   "--n-train", "30", "--n-test", "20", "--max-len", "4", *extra, "--epochs", "1", "--json"])
+        cell = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+        assert rc == 0 and cell["train_max_len"] == want == cell["data"]["train_max_len"] and cell["max_len"] == 4
     # a task whose every possible test sequence is a training one: an error, not accuracy 0 on 0 sequences
     rc = main(["automata", "--task-file", str(write(tmp_path, GOOD, "good.json")), "--n-train", "40",
                "--max-len", "1", "--epochs", "1", "--json"])

@@ -104,6 +104,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "positive_tasks": ["ltl1"],
         "positive_backbones": ["gru"],
         "positive_hidden_factor": 4,
+        "positive_baselines": ["alergia", "spectral", "rpni"],
         "extract": True,
         "data": {"n_train": 200, "n_test": 200, "max_len": 8},
         "train": {"epochs": 4, "max_seconds": 10.0},
@@ -257,7 +258,8 @@ def reference_sequences(bd: BenchmarkData, seed: int, data: dict[str, Any] | Non
     Returns:
         (the split, how many test copies were dropped).
     """
-    full = _cell_data(bd.dfa, bd.variant, bd.protocol, seed, {**(data or {}), "neg_tail": "full"}).train
+    lengths = {k: bd.info[k] for k in ("max_len", "train_max_len") if k in bd.info}  # the cell's walks
+    full = _cell_data(bd.dfa, bd.variant, bd.protocol, seed, {**lengths, **(data or {}), "neg_tail": "full"}).train
     keep = not_in(full.symbols, set(sequence_keys(bd.test.symbols)))
     return Split(full.symbols[keep], full.labels[keep], full.obs[keep]), int((~keep).sum())
 

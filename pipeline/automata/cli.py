@@ -95,6 +95,8 @@ def handle(args) -> int:
             d = load_task(name)
             print(f"{name}\t{d.n_states} states\t{d.n_atoms} atoms\t{d.formula}")
         return 0
+    if args.train_max_len is not None and args.preset:
+        raise LatmosConfigError("--train-max-len applies to one cell; a preset sets its own walk lengths")
     if args.novel_frac is not None and (args.preset or args.variant != "novel"):
         raise LatmosConfigError("--novel-frac applies to one cell with --variant novel only")
     if args.seeds is not None and (not args.preset or args.seeds < 1):
