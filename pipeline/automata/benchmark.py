@@ -358,6 +358,8 @@ def _cached(out: Path, cid: str, fn, force: bool = False, compute: bool = True):
 
 def _plan(preset: dict[str, Any], seeds: list[int]) -> list[tuple[str, dict[str, Any]]]:
     jobs: list[tuple[str, dict[str, Any]]] = []
+    methods = tuple(preset.get("positive_baselines", BASELINE_METHODS))
+    pos_methods = {"methods": methods} if methods != BASELINE_METHODS else {}  # the default keeps older cell ids
     for seed in seeds:
         for task in preset["tasks"]:
             jobs.append(("baselines", dict(task=task, variant="base", seed=seed, protocol="paper",
@@ -376,10 +378,8 @@ def _plan(preset: dict[str, Any], seeds: list[int]) -> list[tuple[str, dict[str,
                                               hidden_factor=preset["table2_hidden_factor"], seed=seed,
                                               protocol="paper", extract=extract)))
         for task in preset["positive_tasks"]:
-            methods = tuple(preset.get("positive_baselines", BASELINE_METHODS))
             jobs.append(("baselines", dict(task=task, variant="base", seed=seed, protocol="positive",
-                                           rank_factors=(preset["table2_rank_factor"],),
-                                           **({"methods": methods} if methods != BASELINE_METHODS else {}))))
+                                           rank_factors=(preset["table2_rank_factor"],), **pos_methods)))
             for bb in preset["positive_backbones"]:
                 jobs.append(("cell", dict(task=task, variant="base", backbone=bb,
                                           hidden_factor=preset["positive_hidden_factor"], seed=seed,
