@@ -304,6 +304,39 @@ def test_signature_extraction_recovers_parity(trained_parity):
     assert ex_c.dfa.prefix_closed().equivalent(label_dfa(d).prefix_closed())  # "1" then only "0"s
 
 
+def test_extraction_scores_candidates_on_given_sequences(trained_parity):
+    from pipeline.automata.extract import _model_decisions, extract_best, extract_dfa, extract_dfa_signature
+
+    d, data, model, _ = trained_parity
+    probes = np.random.default_rng(3).integers(0, 2, size=(50, 5))
+    probes[::2, 3:] = -1  # mixed lengths
+    mask, acc = _model_decisions(model, valuation_bits(1), probes, 0.5, False)
+    for fn in (extract_dfa, extract_dfa_signature):
+        ex = fn(model, d.atoms, data.train.symbols, score_symbols=probes)
+        # the reported agreement is with the model's verdicts on the probes, not on the training data
+        assert ex.model_agreement == pytest.approx(float((ex.dfa.prefix_labels(probes)[mask] == acc).mean()))
+    _, scores = extract_best(model, d.atoms, data.train.symbols, score_symbols=probes)
+    assert scores["signature"] == pytest.approx(extract_dfa_signature(model, d.atoms, data.train.symbols,
+                                                                      score_symbols=probes).model_agreement)
+
+
+def test_positive_extraction_probes_look_like_test_inputs():
+    from pipeline.automata.benchmark import extraction_probes
+    from pipeline.automata.data import make_dataset, sequence_keys
+
+    bd = make_dataset(load_task("ltl1"), "base", "positive", n_train=60, n_test=50, max_len=6, seed=0,
+                      train_max_len=18)
+    probes = extraction_probes(bd, seed=0, n=40)
+    assert probes.shape == (80, 6) and np.array_equal(probes, extraction_probes(bd, seed=0, n=40))
+    cut, rand = probes[:40], probes[40:]
+    train_cut = set(sequence_keys(bd.train.symbols[:, :6]))
+    assert len(set(sequence_keys(cut))) == 40 and set(sequence_keys(cut)) <= train_cut
+    lengths = (rand >= 0).sum(1)
+    assert lengths.min() >= 1 and lengths.max() <= 6 and rand.max() < bd.dfa.n_symbols
+    assert not np.array_equal(probes, extraction_probes(bd, seed=1, n=40))
+    assert len(extraction_probes(bd, seed=0, n=10**4)) == len(train_cut) + 10**4
+
+
 def test_merge_small_signature_classes():
     from pipeline.automata.extract import merge_small_classes
 
@@ -429,6 +462,11 @@ def test_benchmark_writes_tables(tmp_path):
     pos_cell = next(iter((tmp_path / "cells").glob("cell_*protocol=positive*.json")))
     # cell ids carry the data a cell runs with: the positive protocol's longer training walks too
     assert "train_max_len15" in pos_cell.name
+    from pipeline.automata.benchmark import POSITIVE_THRESHOLD
+
+    # ... and the positive protocol's decision threshold (a cell decided by another is not reused)
+    assert f"threshold={POSITIVE_THRESHOLD}" in pos_cell.name
+    assert not any("threshold" in f.name for f in (tmp_path / "cells").glob("baselines_*"))
     assert not any("train_max_len" in f.name for f in (tmp_path / "cells").glob("*protocol=paper*"))
     stamp = pos_cell.stat().st_mtime_ns
     other = {f: f.stat().st_mtime_ns for f in (tmp_path / "cells").iterdir() if "protocol=positive" not in f.name}

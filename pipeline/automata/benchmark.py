@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.automata.baselines import run_alergia, run_rpni, run_spectral, symbolize
-from pipeline.automata.data import BenchmarkData, Split, make_dataset, not_in, sequence_keys
+from pipeline.automata.data import BenchmarkData, Split, make_dataset, not_in, random_sequences, sequence_keys
 from pipeline.automata.dfa import DFA, load_dfa, load_task
 from pipeline.automata.extract import agreement, extract_best, generalise_guards, label_dfa
 from pipeline.automata.train import (
@@ -53,8 +53,12 @@ POSITIVE_TRAIN: dict[str, Any] = {"epochs": 20, "weight_decay": 0.1, "max_second
 #: About three times the training steps of factor 1, hence the larger wall-clock cap above.
 POSITIVE_TRAIN_LEN_FACTOR = 3
 #: positive protocol: a prefix is live iff the running minimum of P(accept) over its prefixes exceeds
-#: this (tuned on random-8-2 DFAs, seeds 100+, never on the benchmark tasks)
-POSITIVE_THRESHOLD = 0.2
+#: this. Retuned for the 36-step training walks on random-10-2-s100 / s101, seeds 0-1 (never on the
+#: benchmark tasks), where the errors at 0.2 were mostly live prefixes rejected: mean sequence
+#: accuracy 0.942 at 0.2, 0.955 at 0.05, 0.960 at 0.02 and 0.01, 0.963 at 0.005, 0.952 at 0.002
+#: (dead prefixes accepted); 0.02 keeps a margin from that edge. (0.2 was chosen on random-8-2 DFAs
+#: with 12-step walks.)
+POSITIVE_THRESHOLD = 0.02
 #: novel variant: variance of the Gaussian noise added afresh to every training batch's observations,
 #: a smoothness prior over the valuation space that helps generalise an edge's guard to valuations
 #: never seen on it (tuned on three other LTLf formulas, never on the benchmark tasks: sequence
@@ -212,6 +216,27 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
     return result
 
 
+#: positive protocol, extraction: candidate automata are compared with the model on this many of
+#: the training sequences cut to the test length plus as many uniformly random sequences
+EXTRACT_PROBES = 4000
+
+
+def extraction_probes(bd: BenchmarkData, seed: int, n: int = EXTRACT_PROBES) -> np.ndarray:
+    """Positive protocol: the sequences on which extracted candidates are scored against the model
+    (its verdicts, no labels). The training set itself misleads there: its walks are up to
+    ``train_max_len`` long and almost every prefix is live, so an automaton that accepts nearly
+    everything agrees with the model on ~98 % of its steps. The probes look like the test inputs
+    instead: up to ``n`` distinct training sequences cut to ``max_len`` and ``n`` uniformly random
+    sequences of length 1..``max_len`` (seeded; none is a test sequence's label source — no label is
+    read)."""
+    max_len = int(bd.info.get("max_len", bd.test.symbols.shape[1]))
+    rng = np.random.default_rng([seed, 7])
+    cut = bd.train.symbols[:, :max_len]
+    first = np.array(sorted({k: i for i, k in reversed(list(enumerate(sequence_keys(cut))))}.values()), dtype=np.int64)
+    cut = cut[np.sort(rng.choice(first, size=min(n, len(first)), replace=False))]
+    return np.concatenate([cut, random_sequences(bd.dfa.n_symbols, n, max_len, rng)])
+
+
 def _extract(model, dfa: DFA, bd: BenchmarkData, seed: int, out_dir: str | Path | None) -> dict[str, Any]:
     """Extract a DFA from ``model`` (on the training sequences), compare it with the ground truth on
     the test set, and write it (DOT + JSON) to ``out_dir`` if given. On the paper protocol also the
@@ -219,7 +244,8 @@ def _extract(model, dfa: DFA, bd: BenchmarkData, seed: int, out_dir: str | Path 
     ``extracted_guards.json``)."""
     positive = bd.protocol == "positive"
     ex, scores = extract_best(model, dfa.atoms, bd.train.symbols, seed=seed, name=f"{dfa.name}-extracted",
-                              threshold=POSITIVE_THRESHOLD if positive else 0.5, closed=positive)
+                              threshold=POSITIVE_THRESHOLD if positive else 0.5, closed=positive,
+                              score_symbols=extraction_probes(bd, seed) if positive else None)
     if positive:  # the same prefix-closed decision as the model's
         ex.dfa = ex.dfa.prefix_closed()
     truth = label_dfa(dfa, "live" if positive else "accept")
@@ -436,7 +462,10 @@ def run_benchmark(preset: str | dict[str, Any] = "quick", seeds: int | list[int]
     with progress_bar(len(jobs), f"automata {name}", unit="cell", enable=progress) as bar:
         for kind, kw in jobs:
             eff = cell_data_kw(kw["protocol"], data_kw)  # what the cell runs with, so a changed default is a new id
-            cid = _cell_id(kind, **kw, **({"data": eff} if eff != DEFAULTS else {}))
+            extra: dict[str, Any] = {"data": eff} if eff != DEFAULTS else {}
+            if kind == "cell" and kw["protocol"] == "positive":
+                extra["threshold"] = POSITIVE_THRESHOLD  # its decision rule (cells of another are not reused)
+            cid = _cell_id(kind, **kw, **extra)
             cid = cid if len(cid) < 200 else cid[:200]
             if kind == "cell":
                 d = out / "models" / cid

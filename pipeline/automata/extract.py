@@ -8,7 +8,8 @@
    never observed is asked of the model (a representative prefix of the cluster + the symbol). A
    cluster is accepting when the model accepts the majority of its prefixes.
 4. Keep the smallest ``k`` whose DFA agrees with the model's own predictions on the training data
-   within 0.002 of the best ``k`` — no ground truth is used — and minimise it.
+   (or on other sequences, ``score_symbols``) within 0.002 of the best ``k`` — no ground truth is
+   used — and minimise it.
 
 The result exports as DOT (``aalpy.utils.load_automaton_from_file(path, 'dfa')`` reads it) and as
 the task JSON format.
@@ -61,6 +62,16 @@ def label_dfa(dfa: DFA, kind: str = "accept") -> DFA:
     return DFA(list(dfa.atoms), delta, dfa.n_states, np.append(acc, False), dfa.name, dfa.formula).minimize()
 
 
+def _model_decisions(model: TaskModel, bits: np.ndarray, symbols: np.ndarray, threshold: float,
+                     closed: bool) -> tuple[np.ndarray, np.ndarray]:
+    """``(mask [N, T], accepted [n_steps])``: the model's verdict on every prefix of ``symbols``
+    (``closed``: through the running minimum of P(accept)), the reference a candidate DFA is scored
+    against."""
+    mask = symbols >= 0
+    p = predict_proba(model, bits[np.maximum(symbols, 0)] * mask[..., None], mask)
+    return mask, (prefix_closed(p, mask) if closed else p)[mask] > threshold
+
+
 def _kmeans(z: np.ndarray, k: int, seed: int) -> np.ndarray:
     from sklearn.cluster import KMeans
 
@@ -77,7 +88,7 @@ def _assign(z: np.ndarray, centers: np.ndarray) -> np.ndarray:
 @torch.no_grad()
 def extract_dfa(model: TaskModel, atoms: list[str], symbols: np.ndarray, ks: tuple[int, ...] = DEFAULT_KS,
                 seed: int = 0, threshold: float = 0.5, max_points: int = 20000, name: str = "extracted",
-                closed: bool = False) -> ExtractionResult:
+                closed: bool = False, score_symbols: np.ndarray | None = None) -> ExtractionResult:
     """Extract a DFA from ``model`` using the training ``symbols [N, T]`` (``-1`` padded).
 
     Args:
@@ -90,6 +101,8 @@ def extract_dfa(model: TaskModel, atoms: list[str], symbols: np.ndarray, ks: tup
         max_points: latents used to fit k-means (subsampled, seeded).
         closed: read the model through the prefix-closed decision (running minimum of P(accept),
             the positive protocol's): a prefix is accepted only if all its prefixes are.
+        score_symbols: the sequences on which each ``k``'s DFA is compared with the model (its
+            verdicts only, no labels); ``None`` = ``symbols``.
     """
     k_atoms = len(atoms)
     bits = valuation_bits(k_atoms)
@@ -108,6 +121,10 @@ def extract_dfa(model: TaskModel, atoms: list[str], symbols: np.ndarray, ks: tup
     sym = symbols[rows, cols]
     cand: dict[int, float] = {}
     results: dict[int, tuple[float, DFA]] = {}
+    if score_symbols is None:
+        score_symbols, score_mask, score_acc = symbols, mask, acc_model
+    else:
+        score_mask, score_acc = _model_decisions(model, bits, score_symbols, threshold, closed)
     n_distinct = len(np.unique(z[fit_idx].round(5), axis=0))
     for k in ks:
         if k > n_distinct:
@@ -130,7 +147,7 @@ def extract_dfa(model: TaskModel, atoms: list[str], symbols: np.ndarray, ks: tup
             accepting[c] = acc_model[sel].mean() > 0.5 if sel.any() else False
         full_delta = np.vstack([delta[:k], delta[k][None]])
         dfa = DFA(list(atoms), full_delta, k, accepting, name)
-        agree = float((dfa.prefix_labels(symbols, "accept")[mask] == acc_model).mean())
+        agree = float((dfa.prefix_labels(score_symbols, "accept")[score_mask] == score_acc).mean())
         cand[k] = agree
         results[k] = (agree, dfa)
     if not results:
@@ -228,7 +245,8 @@ def merge_small_classes(classes: np.ndarray, cls: np.ndarray, min_size: int) -> 
 def extract_dfa_signature(model: TaskModel, atoms: list[str], symbols: np.ndarray, seed: int = 0,
                           threshold: float = 0.5, max_prefixes: int = 800, reps: int = 3,
                           name: str = "extracted",
-                          min_class_sizes: tuple[int, ...] = SIGNATURE_MIN_CLASS, closed: bool = False) -> ExtractionResult:
+                          min_class_sizes: tuple[int, ...] = SIGNATURE_MIN_CLASS, closed: bool = False,
+                          score_symbols: np.ndarray | None = None) -> ExtractionResult:
     """Extraction by behaviour: prefixes are grouped by the model's verdicts on a fixed suffix set.
 
     The "state" of an attention model is its whole key/value cache, not the last latent vector, so
@@ -240,9 +258,9 @@ def extract_dfa_signature(model: TaskModel, atoms: list[str], symbols: np.ndarra
     class in Hamming distance); the DFA is minimised. For each size in ``min_class_sizes`` the
     classes of fewer prefixes are first merged into their nearest larger class
     (:func:`merge_small_classes`); the candidate that agrees best with the model on ``symbols`` is
-    kept (within ``TIE`` of the best: the one with fewer states). ``closed``: as in :func:`extract_dfa`
-    (then a prefix past a step the model rejects has the all-reject signature, whatever the raw
-    outputs after that step say).
+    kept (within ``TIE`` of the best: the one with fewer states), on ``score_symbols`` if given.
+    ``closed``: as in :func:`extract_dfa` (then a prefix past a step the model rejects has the
+    all-reject signature, whatever the raw outputs after that step say).
     """
     if not min_class_sizes or any(int(m) < 1 for m in min_class_sizes):
         raise ValueError(f"min_class_sizes {min_class_sizes!r}: give one or more sizes >= 1")
@@ -278,10 +296,8 @@ def extract_dfa_signature(model: TaskModel, atoms: list[str], symbols: np.ndarra
 
     sig = signatures(prefixes)
     all_classes, all_cls = np.unique(sig, axis=0, return_inverse=True)
-    mask = symbols >= 0
-    obs = bits[np.maximum(symbols, 0)] * mask[..., None]
-    pm = predict_proba(model, obs, mask)
-    accepted = (prefix_closed(pm, mask) if closed else pm)[mask] > threshold
+    score = symbols if score_symbols is None else score_symbols
+    mask, accepted = _model_decisions(model, bits, score, threshold, closed)
     init_sig = signatures([np.array([v]) for v in range(n_sym)])  # where the empty prefix goes under each symbol
 
     def build(classes: np.ndarray, cls: np.ndarray, min_size: int) -> ExtractionResult:
@@ -304,7 +320,7 @@ def extract_dfa_signature(model: TaskModel, atoms: list[str], symbols: np.ndarra
             votes[c, np.arange(n_sym), row] += 1
         delta[:n_cls] = votes.argmax(-1)
         dfa = DFA(list(atoms), delta, n_cls, np.append(classes[:, 0], False), name)
-        agree = float((dfa.prefix_labels(symbols, "accept")[mask] == accepted).mean())
+        agree = float((dfa.prefix_labels(score, "accept")[mask] == accepted).mean())
         return ExtractionResult(dfa.minimize(), n_cls, agree, {n_cls: agree}, min_size)
 
     results: list[ExtractionResult] = []
@@ -320,17 +336,19 @@ def extract_dfa_signature(model: TaskModel, atoms: list[str], symbols: np.ndarra
 
 
 def extract_best(model: TaskModel, atoms: list[str], symbols: np.ndarray, seed: int = 0,
-                 name: str = "extracted", threshold: float = 0.5,
-                 closed: bool = False) -> tuple[ExtractionResult, dict[str, float]]:
+                 name: str = "extracted", threshold: float = 0.5, closed: bool = False,
+                 score_symbols: np.ndarray | None = None) -> tuple[ExtractionResult, dict[str, float]]:
     """Run both extractions (latent k-means, behaviour signature) and keep the one that agrees
-    better with the model's own predictions on ``symbols`` (no ground truth involved); a prefix is
-    accepted by the model when P(accept) > ``threshold`` (``closed``: its running minimum).
+    better with the model's own predictions on ``score_symbols`` (default ``symbols``; no ground
+    truth involved); a prefix is accepted by the model when P(accept) > ``threshold`` (``closed``:
+    its running minimum).
 
     Returns:
         (the chosen result, ``{"latent": agreement, "signature": agreement}`` with the model).
     """
-    lat = extract_dfa(model, atoms, symbols, seed=seed, name=name, threshold=threshold, closed=closed)
-    sig = extract_dfa_signature(model, atoms, symbols, seed=seed, name=name, threshold=threshold, closed=closed)
+    kw = {"seed": seed, "name": name, "threshold": threshold, "closed": closed, "score_symbols": score_symbols}
+    lat = extract_dfa(model, atoms, symbols, **kw)
+    sig = extract_dfa_signature(model, atoms, symbols, **kw)
     scores = {"latent": lat.model_agreement, "signature": sig.model_agreement}
     return (sig if sig.model_agreement > lat.model_agreement else lat), scores
 
