@@ -335,6 +335,9 @@ def test_positive_extraction_probes_look_like_test_inputs():
     assert lengths.min() >= 1 and lengths.max() <= 6 and rand.max() < bd.dfa.n_symbols
     assert not np.array_equal(probes, extraction_probes(bd, seed=1, n=40))
     assert len(extraction_probes(bd, seed=0, n=10**4)) == len(train_cut) + 10**4
+    short = make_dataset(load_task("ltl1"), "base", "positive", n_train=30, n_test=20, max_len=6, seed=0,
+                         train_max_len=3)  # training walks shorter than the test sequences
+    assert extraction_probes(short, seed=0, n=10).shape[1] == 6
 
 
 def test_merge_small_signature_classes():

@@ -232,6 +232,7 @@ def extraction_probes(bd: BenchmarkData, seed: int, n: int = EXTRACT_PROBES) -> 
     max_len = int(bd.info.get("max_len", bd.test.symbols.shape[1]))
     rng = np.random.default_rng([seed, 7])
     cut = bd.train.symbols[:, :max_len]
+    cut = np.pad(cut, ((0, 0), (0, max_len - cut.shape[1])), constant_values=-1)  # training walks may be shorter
     first = np.array(sorted({k: i for i, k in reversed(list(enumerate(sequence_keys(cut))))}.values()), dtype=np.int64)
     cut = cut[np.sort(rng.choice(first, size=min(n, len(first)), replace=False))]
     return np.concatenate([cut, random_sequences(bd.dfa.n_symbols, n, max_len, rng)])
