@@ -30,7 +30,14 @@ from dataclasses import replace
 
 import numpy as np
 
-from pipeline.automata.benchmark import POSITIVE_TRAIN, _cell_data, reference_sequences, resolve_task, run_cell
+from pipeline.automata.benchmark import (
+    POSITIVE_THRESHOLD,
+    POSITIVE_TRAIN,
+    _cell_data,
+    reference_sequences,
+    resolve_task,
+    run_cell,
+)
 from pipeline.automata.data import BenchmarkData, Split
 from pipeline.automata.train import sequence_metrics
 
@@ -94,7 +101,7 @@ def main() -> None:
                                                        "n_train")}, "epochs_run": r["epochs"]}
         cap = None if math.isinf(args.max_seconds) else args.max_seconds  # JSON has no Infinity
         print(json.dumps({"task": args.task, "seed": args.seed, "backbone": args.backbone,
-                          "train_max_len": bd.info["train_max_len"],
+                          "train_max_len": bd.info["train_max_len"], "threshold": POSITIVE_THRESHOLD,
                           "hidden_factor": args.hidden_factor, **train, "max_seconds": cap, **row}), flush=True)
 
 

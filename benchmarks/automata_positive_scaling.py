@@ -18,7 +18,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from pipeline.automata.benchmark import _cached, cell_data_kw, run_cell
+from pipeline.automata.benchmark import POSITIVE_THRESHOLD, _cached, cell_data_kw, run_cell
 
 TASKS = ("random-10-2-s0", "random-10-2-s1", "random-10-2-s2")
 KEYS = ("task", "n_train_positive", "n_train", "accuracy", "step_accuracy", "epochs", "stopped", "train_seconds",
@@ -32,8 +32,9 @@ def cell(task: str, n: int, out: Path, train_max_len: int | None = None) -> dict
         r = run_cell(task, "base", "gru", 4, 0, protocol="positive", data=data, train={"max_seconds": 900})
         return {k: r[k] for k in KEYS}
 
-    # the walk length is part of the key: cells cached before it existed (12-step) are not reused
-    return _cached(out, f"{task}_n{n}_len{data['train_max_len']}", run)
+    # the walk length and the decision threshold are part of the key: cells cached before either
+    # existed (12-step walks, threshold 0.2) are not reused
+    return _cached(out, f"{task}_n{n}_len{data['train_max_len']}_t{POSITIVE_THRESHOLD}", run)
 
 
 def main() -> None:

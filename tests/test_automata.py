@@ -304,20 +304,31 @@ def test_signature_extraction_recovers_parity(trained_parity):
     assert ex_c.dfa.prefix_closed().equivalent(label_dfa(d).prefix_closed())  # "1" then only "0"s
 
 
-def test_extraction_scores_candidates_on_given_sequences(trained_parity):
-    from pipeline.automata.extract import _model_decisions, extract_best, extract_dfa, extract_dfa_signature
+def test_extraction_scores_candidates_on_given_sequences(trained_parity, monkeypatch):
+    from pipeline.automata import extract as X
 
     d, data, model, _ = trained_parity
     probes = np.random.default_rng(3).integers(0, 2, size=(50, 5))
     probes[::2, 3:] = -1  # mixed lengths
-    mask, acc = _model_decisions(model, valuation_bits(1), probes, 0.5, False)
-    for fn in (extract_dfa, extract_dfa_signature):
-        ex = fn(model, d.atoms, data.train.symbols, score_symbols=probes)
-        # the reported agreement is with the model's verdicts on the probes, not on the training data
-        assert ex.model_agreement == pytest.approx(float((ex.dfa.prefix_labels(probes)[mask] == acc).mean()))
-    _, scores = extract_best(model, d.atoms, data.train.symbols, score_symbols=probes)
-    assert scores["signature"] == pytest.approx(extract_dfa_signature(model, d.atoms, data.train.symbols,
-                                                                      score_symbols=probes).model_agreement)
+    for fn in (X.extract_dfa, X.extract_dfa_signature):
+        default = fn(model, d.atoms, data.train.symbols)
+        same = fn(model, d.atoms, data.train.symbols, score_symbols=data.train.symbols)
+        assert same.model_agreement == default.model_agreement and same.dfa.equivalent(default.dfa)
+    # a model whose verdict on the score sequences is "reject everything": the agreement a candidate
+    # reports is then the share of the probes' steps it rejects, not its (~1.0) agreement on training
+    real = X._model_decisions
+    monkeypatch.setattr(X, "_model_decisions", lambda m, b, sym, t, c: (sym >= 0, np.zeros(int((sym >= 0).sum()), bool)))
+    for fn in (X.extract_dfa, X.extract_dfa_signature):
+        ex = fn(model, d.atoms, data.train.symbols, ks=(2, 3), score_symbols=probes) if fn is X.extract_dfa else \
+            fn(model, d.atoms, data.train.symbols, score_symbols=probes)
+        rejected = float((~ex.dfa.prefix_labels(probes)[probes >= 0]).mean())
+        assert ex.model_agreement == pytest.approx(rejected) and ex.model_agreement < 0.9
+    _, scores = X.extract_best(model, d.atoms, data.train.symbols, score_symbols=probes)
+    assert max(scores.values()) < 0.9  # extract_best hands the probes to both extractors
+    monkeypatch.setattr(X, "_model_decisions", real)
+    # closed: candidates are closed before they are scored, and the result is the closed automaton
+    ex_c = X.extract_dfa(model, d.atoms, data.train.symbols, ks=(2, 3), closed=True, score_symbols=probes)
+    assert ex_c.dfa.equivalent(ex_c.dfa.prefix_closed())
 
 
 def test_positive_extraction_probes_look_like_test_inputs():
@@ -327,17 +338,25 @@ def test_positive_extraction_probes_look_like_test_inputs():
     bd = make_dataset(load_task("ltl1"), "base", "positive", n_train=60, n_test=50, max_len=6, seed=0,
                       train_max_len=18)
     probes = extraction_probes(bd, seed=0, n=40)
-    assert probes.shape == (80, 6) and np.array_equal(probes, extraction_probes(bd, seed=0, n=40))
-    cut, rand = probes[:40], probes[40:]
-    train_cut = set(sequence_keys(bd.train.symbols[:, :6]))
-    assert len(set(sequence_keys(cut))) == 40 and set(sequence_keys(cut)) <= train_cut
-    lengths = (rand >= 0).sum(1)
-    assert lengths.min() >= 1 and lengths.max() <= 6 and rand.max() < bd.dfa.n_symbols
+    assert probes.shape[1] == 6 and np.array_equal(probes, extraction_probes(bd, seed=0, n=40))
     assert not np.array_equal(probes, extraction_probes(bd, seed=1, n=40))
-    assert len(extraction_probes(bd, seed=0, n=10**4)) == len(train_cut) + 10**4
+    test_keys = set(sequence_keys(bd.test.symbols))
+    keys = sequence_keys(probes)
+    # no probe is a test sequence (the probes are unlabelled, but they are not the test inputs either)
+    assert not set(keys) & test_keys and 60 <= len(probes) <= 80
+    lengths = (probes >= 0).sum(1)
+    assert lengths.min() >= 1 and lengths.max() <= 6 and probes.max() < bd.dfa.n_symbols
+    # the first part: distinct training sequences cut to the test length, all of them when n allows
+    train_cut = set(sequence_keys(bd.train.symbols[:, :6]))
+    many = extraction_probes(bd, seed=0, n=10**4)
+    many_keys = sequence_keys(many)
+    n_cut = len(train_cut - test_keys)
+    assert len(set(many_keys[:n_cut])) == n_cut and set(many_keys[:n_cut]) == train_cut - test_keys
+    assert len(set(keys[:30])) == 30 and set(keys[:30]) <= train_cut  # n = 40 cut ones, a few dropped as test
     short = make_dataset(load_task("ltl1"), "base", "positive", n_train=30, n_test=20, max_len=6, seed=0,
                          train_max_len=3)  # training walks shorter than the test sequences
-    assert extraction_probes(short, seed=0, n=10).shape[1] == 6
+    short_probes = extraction_probes(short, seed=0, n=10)
+    assert short_probes.shape[1] == 6 and (short_probes[:5, 3:] == -1).all()  # padded, not zero-filled
 
 
 def test_merge_small_signature_classes():
@@ -470,6 +489,7 @@ def test_benchmark_writes_tables(tmp_path):
     # ... and the positive protocol's decision threshold (a cell decided by another is not reused)
     assert f"threshold={POSITIVE_THRESHOLD}" in pos_cell.name
     assert not any("threshold" in f.name for f in (tmp_path / "cells").glob("baselines_*"))
+    assert not any("threshold" in f.name for f in (tmp_path / "cells").glob("*protocol=paper*"))
     assert not any("train_max_len" in f.name for f in (tmp_path / "cells").glob("*protocol=paper*"))
     stamp = pos_cell.stat().st_mtime_ns
     other = {f: f.stat().st_mtime_ns for f in (tmp_path / "cells").iterdir() if "protocol=positive" not in f.name}

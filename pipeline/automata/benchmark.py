@@ -35,7 +35,7 @@ from pipeline.automata.train import (
 from pipeline.errors import LatmosConfigError
 from pipeline.io import atomic_write_json, atomic_write_text, read_json
 
-__all__ = ["run_cell", "run_baselines", "reference_sequences", "run_benchmark", "reextract", "PRESETS", "resolve_task",
+__all__ = ["run_cell", "extraction_probes", "run_baselines", "reference_sequences", "run_benchmark", "reextract", "PRESETS", "resolve_task",
            "DEFAULTS", "cell_data_kw"]
 
 #: data and training defaults of a cell (the paper preset uses these)
@@ -59,6 +59,8 @@ POSITIVE_TRAIN_LEN_FACTOR = 3
 #: (dead prefixes accepted); 0.02 keeps a margin from that edge. (0.2 was chosen on random-8-2 DFAs
 #: with 12-step walks.)
 POSITIVE_THRESHOLD = 0.02
+#: the positive protocol's decision as written into its cells
+POSITIVE_DECISION = f"running min of P(accept) > {POSITIVE_THRESHOLD}"
 #: novel variant: variance of the Gaussian noise added afresh to every training batch's observations,
 #: a smoothness prior over the valuation space that helps generalise an edge's guard to valuations
 #: never seen on it (tuned on three other LTLf formulas, never on the benchmark tasks: sequence
@@ -204,7 +206,7 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
         "n_train": len(bd.train), "n_test": len(bd.test), "n_states": dfa.n_states,
         "train_seconds": fit["train_seconds"], "epochs": fit["epochs"], "stopped": fit["stopped"],
         "final_loss": fit["final_loss"],
-        **({"decision": f"running min of P(accept) > {POSITIVE_THRESHOLD}"} if protocol == "positive" else {}),
+        **({"decision": POSITIVE_DECISION} if protocol == "positive" else {}),
         **{k: v for k, v in bd.info.items()},
         "train_config": tcfg.to_dict(), "data": cell_data_kw(protocol, data) if splits is None else "splits passed in",
     }
@@ -226,16 +228,17 @@ def extraction_probes(bd: BenchmarkData, seed: int, n: int = EXTRACT_PROBES) -> 
     (its verdicts, no labels). The training set itself misleads there: its walks are up to
     ``train_max_len`` long and almost every prefix is live, so an automaton that accepts nearly
     everything agrees with the model on ~98 % of its steps. The probes look like the test inputs
-    instead: up to ``n`` distinct training sequences cut to ``max_len`` and ``n`` uniformly random
-    sequences of length 1..``max_len`` (seeded; none is a test sequence's label source — no label is
-    read)."""
+    instead, without being them: up to ``n`` distinct training sequences cut to ``max_len`` and ``n`` uniformly random
+    sequences of length 1..``max_len`` (seeded), less any that is also a test sequence. No label
+    is read."""
     max_len = int(bd.info.get("max_len", bd.test.symbols.shape[1]))
     rng = np.random.default_rng([seed, 7])
     cut = bd.train.symbols[:, :max_len]
     cut = np.pad(cut, ((0, 0), (0, max_len - cut.shape[1])), constant_values=-1)  # training walks may be shorter
     first = np.array(sorted({k: i for i, k in reversed(list(enumerate(sequence_keys(cut))))}.values()), dtype=np.int64)
     cut = cut[np.sort(rng.choice(first, size=min(n, len(first)), replace=False))]
-    return np.concatenate([cut, random_sequences(bd.dfa.n_symbols, n, max_len, rng)])
+    probes = np.concatenate([cut, random_sequences(bd.dfa.n_symbols, n, max_len, rng)])
+    return probes[not_in(probes, set(sequence_keys(bd.test.symbols)))]
 
 
 def _extract(model, dfa: DFA, bd: BenchmarkData, seed: int, out_dir: str | Path | None) -> dict[str, Any]:
@@ -251,7 +254,9 @@ def _extract(model, dfa: DFA, bd: BenchmarkData, seed: int, out_dir: str | Path 
         ex.dfa = ex.dfa.prefix_closed()
     truth = label_dfa(dfa, "live" if positive else "accept")
     res = {"n_states": ex.dfa.n_states, "n_states_true": truth.n_states, "n_clusters": ex.n_clusters,
+           # agreement with the model's own verdicts, on what the candidates were scored on
            "model_agreement_train": ex.model_agreement,
+           "model_agreement_on": "probe sequences (extraction_probes)" if positive else "training sequences",
            # signature extraction: the class-size candidate kept and every candidate's agreement by class count
            **({"signature_min_class": ex.min_class_size, "signature_candidates": ex.candidates}
               if ex.min_class_size is not None else {}),
@@ -450,8 +455,16 @@ def run_benchmark(preset: str | dict[str, Any] = "quick", seeds: int | list[int]
     jobs = _plan(spec, seed_list)
     alts = ([only] if isinstance(only, str) else list(only)) if only else []
 
+    def job_id(kind: str, kw: dict[str, Any]) -> str:
+        eff = cell_data_kw(kw["protocol"], data_kw)  # what the cell runs with, so a changed default is a new id
+        extra: dict[str, Any] = {"data": eff} if eff != DEFAULTS else {}
+        if kind == "cell" and kw["protocol"] == "positive":
+            extra["threshold"] = POSITIVE_THRESHOLD  # its decision rule (cells of another are not reused)
+        cid = _cell_id(kind, **kw, **extra)
+        return cid if len(cid) < 200 else cid[:200]
+
     def chosen(kind: str, kw: dict[str, Any]) -> bool:
-        return not alts or any(all(part in _cell_id(kind, **kw) for part in alt.split(",")) for alt in alts)
+        return not alts or any(all(part in job_id(kind, kw) for part in alt.split(",")) for alt in alts)
 
     if alts and not any(chosen(kind, kw) for kind, kw in jobs):
         raise LatmosConfigError(f"--only {' / '.join(alts)}: no cell of the {name} preset matches")
@@ -462,12 +475,7 @@ def run_benchmark(preset: str | dict[str, Any] = "quick", seeds: int | list[int]
     t0 = time.perf_counter()
     with progress_bar(len(jobs), f"automata {name}", unit="cell", enable=progress) as bar:
         for kind, kw in jobs:
-            eff = cell_data_kw(kw["protocol"], data_kw)  # what the cell runs with, so a changed default is a new id
-            extra: dict[str, Any] = {"data": eff} if eff != DEFAULTS else {}
-            if kind == "cell" and kw["protocol"] == "positive":
-                extra["threshold"] = POSITIVE_THRESHOLD  # its decision rule (cells of another are not reused)
-            cid = _cell_id(kind, **kw, **extra)
-            cid = cid if len(cid) < 200 else cid[:200]
+            cid = job_id(kind, kw)
             if kind == "cell":
                 d = out / "models" / cid
                 fn = lambda kw=kw, d=d: run_cell(**kw, data=data_kw, train=train_kw,  # noqa: E731
@@ -683,12 +691,17 @@ def reextract(out: str | Path, pattern: str = "*") -> int:
 
     out = Path(out)
     n = 0
+    skipped: list[str] = []
     for path in sorted((out / "cells").glob("cell_*extract=True*.json")):
         if not fnmatch.fnmatch(path.stem, pattern):
             continue
         cell = read_json(path)
         model_dir = out / "models" / path.stem / "model"
         if "extraction" not in cell or not model_dir.is_dir():
+            continue
+        if cell["protocol"] == "positive" and cell.get("decision") != POSITIVE_DECISION:
+            # its accuracy was measured under another threshold: an extraction under this one would not match it
+            skipped.append(path.stem)
             continue
         dfa = resolve_task(cell["task"])
         data = dict(cell.get("data", DEFAULTS))
@@ -698,4 +711,10 @@ def reextract(out: str | Path, pattern: str = "*") -> int:
         cell["extraction"] = _extract(model, dfa, bd, cell["seed"], model_dir.parent)
         atomic_write_json(path, cell)
         n += 1
+    if skipped:
+        import warnings
+
+        warnings.warn(f"reextract: {len(skipped)} positive-protocol cell(s) were decided by another rule than "
+                      f"{POSITIVE_DECISION!r} and were left as they are (rerun them): {', '.join(skipped[:3])}"
+                      + (" ..." if len(skipped) > 3 else ""), stacklevel=2)
     return n

@@ -100,7 +100,9 @@ def extract_dfa(model: TaskModel, atoms: list[str], symbols: np.ndarray, ks: tup
         threshold: P(accept) above which the model accepts.
         max_points: latents used to fit k-means (subsampled, seeded).
         closed: read the model through the prefix-closed decision (running minimum of P(accept),
-            the positive protocol's): a prefix is accepted only if all its prefixes are.
+            the positive protocol's): a prefix is accepted only if all its prefixes are; each
+            candidate is then closed the same way (:meth:`DFA.prefix_closed`) before it is scored,
+            and the result is the closed automaton.
         score_symbols: the sequences on which each ``k``'s DFA is compared with the model (its
             verdicts only, no labels); ``None`` = ``symbols``.
     """
@@ -147,6 +149,8 @@ def extract_dfa(model: TaskModel, atoms: list[str], symbols: np.ndarray, ks: tup
             accepting[c] = acc_model[sel].mean() > 0.5 if sel.any() else False
         full_delta = np.vstack([delta[:k], delta[k][None]])
         dfa = DFA(list(atoms), full_delta, k, accepting, name)
+        if closed:  # the automaton that is read the model's way (and returned)
+            dfa = dfa.prefix_closed()
         agree = float((dfa.prefix_labels(score_symbols, "accept")[score_mask] == score_acc).mean())
         cand[k] = agree
         results[k] = (agree, dfa)
@@ -320,6 +324,8 @@ def extract_dfa_signature(model: TaskModel, atoms: list[str], symbols: np.ndarra
             votes[c, np.arange(n_sym), row] += 1
         delta[:n_cls] = votes.argmax(-1)
         dfa = DFA(list(atoms), delta, n_cls, np.append(classes[:, 0], False), name)
+        if closed:
+            dfa = dfa.prefix_closed()
         agree = float((dfa.prefix_labels(score, "accept")[mask] == accepted).mean())
         return ExtractionResult(dfa.minimize(), n_cls, agree, {n_cls: agree}, min_size)
 
