@@ -318,9 +318,8 @@ def test_extraction_scores_candidates_on_given_sequences(trained_parity, monkeyp
     # reports is then the share of the probes' steps it rejects, not its (~1.0) agreement on training
     real = X._model_decisions
     monkeypatch.setattr(X, "_model_decisions", lambda m, b, sym, t, c: (sym >= 0, np.zeros(int((sym >= 0).sum()), bool)))
-    for fn in (X.extract_dfa, X.extract_dfa_signature):
-        ex = fn(model, d.atoms, data.train.symbols, ks=(2, 3), score_symbols=probes) if fn is X.extract_dfa else \
-            fn(model, d.atoms, data.train.symbols, score_symbols=probes)
+    for fn, kw in ((X.extract_dfa, {"ks": (2, 3)}), (X.extract_dfa_signature, {})):
+        ex = fn(model, d.atoms, data.train.symbols, score_symbols=probes, **kw)
         rejected = float((~ex.dfa.prefix_labels(probes)[probes >= 0]).mean())
         assert ex.model_agreement == pytest.approx(rejected) and ex.model_agreement < 0.9
     _, scores = X.extract_best(model, d.atoms, data.train.symbols, score_symbols=probes)
@@ -480,6 +479,13 @@ def test_benchmark_writes_tables(tmp_path):
     assert [c["extraction"]["agreement"] for c in again["cells"] if "extraction" in c] == \
         [e["agreement"] for e in before]
     assert again["missing_cells"] == 0
+    # a positive cell decided by another threshold is left alone (its accuracy would not match), said so
+    pos_ex = next(f for f in (tmp_path / "cells").glob("cell_*extract=True*protocol=positive*.json"))
+    old_rule = {**json.loads(pos_ex.read_text()), "decision": "running min of P(accept) > 0.2"}
+    pos_ex.write_text(json.dumps(old_rule))
+    with pytest.warns(UserWarning, match="1 positive-protocol cell.*another rule"):
+        assert reextract(tmp_path) == len(before) - 1
+    assert json.loads(pos_ex.read_text()) == old_rule
     # --only runs a subset (forced: recomputed) and still tables the whole preset from the cache
     pos_cell = next(iter((tmp_path / "cells").glob("cell_*protocol=positive*.json")))
     # cell ids carry the data a cell runs with: the positive protocol's longer training walks too

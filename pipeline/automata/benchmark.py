@@ -12,6 +12,7 @@ import fnmatch
 import json
 import platform
 import time
+import warnings
 from collections import defaultdict
 from dataclasses import replace
 from pathlib import Path
@@ -235,8 +236,11 @@ def extraction_probes(bd: BenchmarkData, seed: int, n: int = EXTRACT_PROBES) -> 
     rng = np.random.default_rng([seed, 7])
     cut = bd.train.symbols[:, :max_len]
     cut = np.pad(cut, ((0, 0), (0, max_len - cut.shape[1])), constant_values=-1)  # training walks may be shorter
-    first = np.array(sorted({k: i for i, k in reversed(list(enumerate(sequence_keys(cut))))}.values()), dtype=np.int64)
-    cut = cut[np.sort(rng.choice(first, size=min(n, len(first)), replace=False))]
+    first: dict[bytes, int] = {}  # row of each distinct sequence's first copy (np.unique would strip the keys' NULs)
+    for i, key in enumerate(sequence_keys(cut)):
+        first.setdefault(key, i)
+    rows = np.fromiter(first.values(), dtype=np.int64, count=len(first))
+    cut = cut[np.sort(rng.choice(rows, size=min(n, len(rows)), replace=False))]
     probes = np.concatenate([cut, random_sequences(bd.dfa.n_symbols, n, max_len, rng)])
     return probes[not_in(probes, set(sequence_keys(bd.test.symbols)))]
 
@@ -250,8 +254,7 @@ def _extract(model, dfa: DFA, bd: BenchmarkData, seed: int, out_dir: str | Path 
     ex, scores = extract_best(model, dfa.atoms, bd.train.symbols, seed=seed, name=f"{dfa.name}-extracted",
                               threshold=POSITIVE_THRESHOLD if positive else 0.5, closed=positive,
                               score_symbols=extraction_probes(bd, seed) if positive else None)
-    if positive:  # the same prefix-closed decision as the model's
-        ex.dfa = ex.dfa.prefix_closed()
+    # positive protocol: ``closed`` makes the extracted automaton prefix-closed, the model's decision rule
     truth = label_dfa(dfa, "live" if positive else "accept")
     res = {"n_states": ex.dfa.n_states, "n_states_true": truth.n_states, "n_clusters": ex.n_clusters,
            # agreement with the model's own verdicts, on what the candidates were scored on
@@ -712,8 +715,6 @@ def reextract(out: str | Path, pattern: str = "*") -> int:
         atomic_write_json(path, cell)
         n += 1
     if skipped:
-        import warnings
-
         warnings.warn(f"reextract: {len(skipped)} positive-protocol cell(s) were decided by another rule than "
                       f"{POSITIVE_DECISION!r} and were left as they are (rerun them): {', '.join(skipped[:3])}"
                       + (" ..." if len(skipped) > 3 else ""), stacklevel=2)
