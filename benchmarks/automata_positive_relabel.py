@@ -13,7 +13,7 @@ positives and the model alone, with no ground truth:
 3. A negative ``u·a`` is relabelled live when more than ``--min-votes`` of the ``--k`` positive
    prefixes nearest to ``u`` (Hamming distance of the signatures, leaving out the suffixes that
    start with ``a``, where the model's verdict on ``u·a`` itself shows) are followed by ``a`` in
-   some positive walk. Leaving those suffixes out is what makes it work: the model memorises the
+   some positive walk (ties in distance go to the prefix met first in the walks). Leaving those suffixes out is what makes it work: the model memorises the
    exact negatives, so ``u``'s verdicts on ``a…`` are the very mistake to correct. Two prefixes
    in the same DFA state share their live transitions, and the positives take every live
    (state, valuation) step (the ceiling script's ``states`` row is 1.000).
@@ -21,9 +21,9 @@ positives and the model alone, with no ground truth:
    the prefix-closed decision at several thresholds: with mostly right labels the decision moves
    back towards 0.5.
 
-It prints one JSON object per cell: how many negatives were relabelled and how many of those are
-in truth live (read from the DFA, for the report only), and the test accuracy at each threshold
-before and after.
+It prints one JSON object per cell: how many negatives (copies, not distinct sequences) were
+considered and relabelled, how many of each are in truth live (read from the DFA, for the report
+only), and the test accuracy at each threshold before and after.
 
     python benchmarks/automata_positive_relabel.py --task random-10-2-s100 --seed 0 [--min-votes 0.1]
 """
@@ -79,7 +79,7 @@ def relabel(model, bd, k: int, max_depth: int, suffix_len: int, min_votes: float
     lengths = tr.mask.sum(1)
     live = dfa.live_states()
     votes_of: dict[bytes, float] = {}
-    n_rel = n_true = n_cand = 0
+    n_rel = n_true = n_cand = n_cand_live = 0
     for j in range(n_pos, len(tr)):
         n = int(lengths[j])
         if n > max_depth:
@@ -93,12 +93,15 @@ def relabel(model, bd, k: int, max_depth: int, suffix_len: int, min_votes: float
             d = (sig[:, cols] != sig[i, cols][None]).sum(1)
             d[i] = np.iinfo(d.dtype).max
             votes_of[kk] = float(taken[np.argsort(d, kind="stable")[:k], a].mean())
+        is_live = bool(live[dfa.run(s[None])[0, n]])  # for the report only
         n_cand += 1
+        n_cand_live += is_live
         if votes_of[kk] > min_votes:
             labels[j, n - 1] = 1.0
             n_rel += 1
-            n_true += bool(live[dfa.run(s[None])[0, n]])
-    return labels, {"negatives_considered": n_cand, "relabelled": n_rel, "relabelled_truly_live": n_true,
+            n_true += is_live
+    return labels, {"negatives_considered": n_cand, "considered_truly_live": n_cand_live,
+                    "relabelled": n_rel, "relabelled_truly_live": n_true,
                     "n_prefixes": len(keys), "n_suffixes": len(suffixes)}
 
 
