@@ -7,7 +7,7 @@ right label for each synthesized negative ``u·a`` (a real prefix ``u``, then a 
 no positive takes after ``u``), most of which are in truth live. This script gets those labels from
 positives and the model alone, with no ground truth:
 
-1. Train the cell as the protocol does (positives + synthesized negatives).
+1. Train the cell as the benchmark does (:func:`run_cell`: positives + synthesized negatives).
 2. Signature of every distinct positive prefix ``u`` up to ``--max-depth`` steps: the model's
    prefix-closed verdicts on ``u·s`` for every suffix ``s`` of 1..``--suffix-len`` valuations.
 3. A negative ``u·a`` is relabelled live when more than ``--min-votes`` of the ``--k`` positive
@@ -33,22 +33,18 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import tempfile
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 
-from pipeline.automata.benchmark import POSITIVE_THRESHOLD, POSITIVE_TRAIN, _cell_data, resolve_task
+from pipeline.automata.benchmark import POSITIVE_THRESHOLD, _cell_data, resolve_task, run_cell
+from pipeline.automata.data import Split
 from pipeline.automata.extract import _batch_accept
-from pipeline.automata.train import (
-    TrainConfig,
-    build_model,
-    model_config,
-    predict_proba,
-    prefix_closed,
-    sequence_metrics,
-    train_model,
-)
+from pipeline.automata.train import predict_proba, prefix_closed, sequence_metrics
+from pipeline.model import TaskModel
 
 THRESHOLDS = (0.02, 0.05, 0.1, 0.2, 0.5)
 
@@ -62,12 +58,16 @@ def relabel(model, bd, k: int, max_depth: int, suffix_len: int, min_votes: float
     """Step 2-3 of the module docstring: the relabelled training labels and what was done."""
     dfa, tr = bd.dfa, bd.train
     n_pos, n_sym = bd.info["n_train_positive"], dfa.n_symbols
-    walks = [r[r >= 0] for r in tr.symbols[:n_pos]]
-    seen = {_key(w[:t]) for w in walks for t in range(1, min(len(w), max_depth + 1) + 1)}
+    # the voters: distinct positive prefixes up to max_depth; ``seen`` one step deeper, so that what
+    # follows a voter of max_depth steps is known too
+    seen: set[bytes] = set()
     prefixes: dict[bytes, np.ndarray] = {b"": np.zeros(0, dtype=np.int64)}
-    for w in walks:
-        for t in range(1, min(len(w), max_depth) + 1):
-            prefixes.setdefault(_key(w[:t]), w[:t])
+    for w in tr.symbols[:n_pos]:
+        w = w[w >= 0]
+        for t in range(1, min(len(w), max_depth + 1) + 1):
+            seen.add(_key(w[:t]))
+            if t <= max_depth:
+                prefixes.setdefault(_key(w[:t]), w[:t])
     keys = list(prefixes)
     index = {kk: i for i, kk in enumerate(keys)}
     taken = np.array([[_key(np.append(prefixes[kk], a)) in seen for a in range(n_sym)] for kk in keys])
@@ -77,7 +77,7 @@ def relabel(model, bd, k: int, max_depth: int, suffix_len: int, min_votes: float
     sig = _batch_accept(model, dfa.symbol_vectors(), seqs, threshold, closed=True).reshape(len(keys), len(suffixes))
     labels = tr.labels.copy()
     lengths = tr.mask.sum(1)
-    live = dfa.live_states()
+    live = dfa.prefix_labels(tr.symbols, "live") > 0  # the truth, for the report only
     votes_of: dict[bytes, float] = {}
     n_rel = n_true = n_cand = n_cand_live = 0
     for j in range(n_pos, len(tr)):
@@ -93,7 +93,7 @@ def relabel(model, bd, k: int, max_depth: int, suffix_len: int, min_votes: float
             d = (sig[:, cols] != sig[i, cols][None]).sum(1)
             d[i] = np.iinfo(d.dtype).max
             votes_of[kk] = float(taken[np.argsort(d, kind="stable")[:k], a].mean())
-        is_live = bool(live[dfa.run(s[None])[0, n]])  # for the report only
+        is_live = bool(live[j, n - 1])
         n_cand += 1
         n_cand_live += is_live
         if votes_of[kk] > min_votes:
@@ -105,10 +105,13 @@ def relabel(model, bd, k: int, max_depth: int, suffix_len: int, min_votes: float
                     "n_prefixes": len(keys), "n_suffixes": len(suffixes)}
 
 
-def _scores(model, bd) -> dict[str, float]:
-    p = predict_proba(model, bd.test.obs, bd.test.mask)
-    pc = prefix_closed(p, bd.test.mask)
-    return {str(t): sequence_metrics(pc > t, bd.test.labels, bd.test.mask)["accuracy"] for t in THRESHOLDS}
+def _train(bd, args, out: Path) -> tuple[TaskModel, dict, dict[str, float]]:
+    """The benchmark's own cell (:func:`run_cell`) on ``bd``; its model and its test accuracy at each
+    of ``THRESHOLDS`` (the cell itself reports the protocol's one)."""
+    cell = run_cell(bd.dfa, "base", "gru", args.hidden_factor, args.seed, protocol="positive", splits=bd, out_dir=out)
+    model = TaskModel.from_pretrained(out / "model")
+    pc = prefix_closed(predict_proba(model, bd.test.obs, bd.test.mask), bd.test.mask)
+    return model, cell, {str(t): sequence_metrics(pc > t, bd.test.labels, bd.test.mask)["accuracy"] for t in THRESHOLDS}
 
 
 def main() -> None:
@@ -123,22 +126,18 @@ def main() -> None:
     args = ap.parse_args()
     dfa = resolve_task(args.task)
     bd = _cell_data(dfa, "base", "positive", args.seed, {})
-    tcfg = replace(TrainConfig(seed=args.seed), **POSITIVE_TRAIN)
-    mcfg = model_config(dfa.n_atoms, dfa.n_states, "gru", args.hidden_factor, bd.train.symbols.shape[1])
-    tr = bd.train
-    model = build_model(mcfg, args.seed)
-    fit0 = train_model(model, tr.obs, tr.mask, tr.labels, tcfg)
-    before = _scores(model, bd)
-    t0 = time.perf_counter()
-    labels, info = relabel(model, bd, args.k, args.max_depth, args.suffix_len, args.min_votes)
-    info["relabel_seconds"] = time.perf_counter() - t0
-    model = build_model(mcfg, args.seed)
-    fit1 = train_model(model, tr.obs, tr.mask, labels, tcfg)
+    with tempfile.TemporaryDirectory() as tmp:
+        model, cell0, before = _train(bd, args, Path(tmp) / "protocol")
+        t0 = time.perf_counter()
+        labels, info = relabel(model, bd, args.k, args.max_depth, args.suffix_len, args.min_votes)
+        info["relabel_seconds"] = time.perf_counter() - t0
+        relabelled = replace(bd, train=Split(bd.train.symbols, labels, bd.train.obs))
+        _, cell1, after = _train(relabelled, args, Path(tmp) / "relabelled")
     print(json.dumps({"task": args.task, "seed": args.seed, "backbone": "gru", "hidden_factor": args.hidden_factor,
                       "k": args.k, "min_votes": args.min_votes, "max_depth": args.max_depth,
                       "suffix_len": args.suffix_len, **info,
-                      "train_seconds": [fit0["train_seconds"], fit1["train_seconds"]],
-                      "accuracy_before": before, "accuracy_after": _scores(model, bd)}), flush=True)
+                      "train_seconds": [cell0["train_seconds"], cell1["train_seconds"]],
+                      "accuracy_before": before, "accuracy_after": after}), flush=True)
 
 
 if __name__ == "__main__":
