@@ -10,12 +10,19 @@ This is the seam shared by the trainer, the key-step head, the planner and the a
     state = model.init_state(B)
     out_t, state = model.step(obs[:, t], state)   # incremental; equals forward on the prefix
     model.save_pretrained(dir); TaskModel.from_pretrained(dir)   # config.json + model.safetensors
+    model.obs_likelihood(obs, mask)        # [B, T]  P(obs_t | obs_<t), models with a next-observation head
 
 Observations are either vectors (frozen pretrained embeddings, symbol valuations, explicit state
 vectors) or images. The optional *task-specific encoder* (paper eq. 3) maps each observation to a
 vector; with ``encoder_concat`` its output is concatenated to the flattened observation, otherwise
 it replaces it (images). The acceptance head is the paper's: one hidden layer of width H/2,
 LeakyReLU, dropout, 2 logits (softmax gives P(accept)).
+
+Optionally (``next_vocab``: a discrete observation vocabulary, e.g. the valuations of an automaton's
+atoms) a *next-observation head* reads each latent state as a distribution over the next
+observation, and a learned start distribution gives the first one; trained on demonstrations alone
+(self-supervised), ``obs_likelihood`` then says how plausible each step is after its prefix. The
+automata benchmark's positive-only learner ``next`` decides liveness with it.
 """
 
 from __future__ import annotations
@@ -67,6 +74,9 @@ class TaskModelConfig:
         input_norm: LayerNorm the (encoded) observation before the input projection; evens out the
             scale differences between feature sources. Turn it off for tiny observations (a
             LayerNorm over a 2-atom valuation maps ``00`` and ``11`` to the same vector).
+        next_vocab: optional discrete observation vocabulary ``[V, *obs_shape]`` (nested lists): adds
+            the next-observation head (``V`` logits per latent state plus a learned start
+            distribution); an observation is read as its nearest vocabulary entry.
         meta: free-form metadata carried with the model (feature source, label space, obs type...).
     """
 
@@ -83,6 +93,7 @@ class TaskModelConfig:
     encoder: dict[str, Any] | None = None
     encoder_concat: bool = True
     input_norm: bool = True
+    next_vocab: list[Any] | None = None
     meta: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
@@ -324,6 +335,15 @@ class TaskModel(nn.Module):
         h = c.hidden_dim
         self.accept_head = nn.Sequential(nn.Linear(h, max(1, h // 2)), nn.LeakyReLU(), nn.Dropout(c.dropout),
                                          nn.Linear(max(1, h // 2), 2))
+        self.next_head: nn.Linear | None = None
+        if c.next_vocab is not None:
+            vocab = torch.as_tensor(np.asarray(c.next_vocab, dtype=np.float32))
+            if vocab.dim() < 1 or len(vocab) < 2 or list(vocab.shape[1:]) != self.obs_shape:
+                raise LatmosModelError(f"next_vocab must hold >= 2 observations of shape {self.obs_shape}, "
+                                       f"got shape {list(vocab.shape)}")
+            self.register_buffer("next_vocab", vocab.reshape(len(vocab), -1), persistent=False)
+            self.next_head = nn.Linear(h, len(vocab))
+            self.next_start = nn.Parameter(torch.zeros(len(vocab)))
 
     # -- observation encoding -------------------------------------------------------------
     def embed_obs(self, obs: torch.Tensor) -> torch.Tensor:
@@ -377,6 +397,43 @@ class TaskModel(nn.Module):
         if mask is not None:
             latent = latent * mask[..., None].to(latent.dtype)
         return TaskOutput(latent, self.accept_head(latent))
+
+    # -- next-observation head ------------------------------------------------------------------
+    def _need_next_head(self) -> nn.Linear:
+        if self.next_head is None:
+            raise LatmosModelError("this model has no next-observation head (TaskModelConfig.next_vocab)")
+        return self.next_head
+
+    def vocab_index(self, obs: torch.Tensor) -> torch.Tensor:
+        """Index of the nearest ``next_vocab`` entry of every observation ``[..., *obs_shape]`` → ``[...]``."""
+        self._need_next_head()
+        lead = obs.shape[: obs.dim() - len(self.obs_shape)]
+        flat = obs.reshape(-1, self.next_vocab.shape[1]).float()
+        return torch.cdist(flat, self.next_vocab).argmin(1).reshape(lead)
+
+    def next_logits(self, latent: torch.Tensor) -> torch.Tensor:
+        """Logits of the observation that follows each prefix: ``latent [B, T, H]`` → ``[B, T + 1, V]``,
+        position 0 the learned start distribution (before any observation), position t the one after
+        the t-th observation."""
+        head = self._need_next_head()
+        start = self.next_start.expand(latent.shape[0], 1, -1)
+        return torch.cat([start, head(latent)], dim=1)
+
+    def next_loss(self, obs: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Mean cross-entropy of every real observation given its prefix (the self-supervised
+        objective of the next-observation head; the last latent state predicts nothing)."""
+        logits = self.next_logits(self(obs, mask).latent)[:, :-1]
+        target = self.vocab_index(obs)
+        ce = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), target.reshape(-1), reduction="none")
+        w = mask.reshape(-1).to(ce.dtype)
+        return (ce * w).sum() / w.sum().clamp_min(1.0)
+
+    def obs_likelihood(self, obs: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """P(obs_t | obs_<t) under the next-observation head, ``[B, T]`` (0 on padding)."""
+        out = self(obs, mask)
+        probs = torch.softmax(self.next_logits(out.latent)[:, :-1], dim=-1)
+        p = probs.gather(-1, self.vocab_index(obs)[..., None])[..., 0]
+        return p if mask is None else p * mask.to(p.dtype)
 
     # -- incremental evaluation -------------------------------------------------------------
     def init_state(self, batch_size: int) -> BackboneState:

@@ -617,3 +617,23 @@ def test_automata_train_config_is_checked(field, value, needle):
     TrainConfig(max_seconds=float("inf"), threads=None, weight_decay=0.0, input_noise=0.0)  # the edges that are fine
     TrainConfig(epochs=np.int64(3), lr=np.float32(1e-3))  # numpy scalars (from arrays, JSON round trips) too
     assert json.loads(json.dumps(TrainConfig(max_seconds=float("inf")).to_dict(), allow_nan=False))["max_seconds"] is None
+
+
+def test_next_learner_positive_only():
+    """The ``next`` learner: the next-valuation head on the accepted walks alone decides liveness."""
+    from pipeline.automata.benchmark import NEXT_DECISION, run_cell
+
+    kw = dict(task="ltl1", backbone="gru", hidden_factor=4, seed=0, protocol="positive", objective="next",
+              data={"n_train": 400, "n_test": 200, "max_len": 6}, train={"epochs": 150, "max_seconds": 60.0})
+    a = run_cell(**kw)
+    assert a["model"] == "latmos-gru-next" and a["objective"] == "next" and a["decision"] == NEXT_DECISION
+    assert a["n_train"] == 400  # the accepted walks only: no synthesized negatives
+    assert 1 <= a["best_epoch"] <= a["epochs"] and a["val_loss"] > 0
+    # 1.000 when written (10 s); about a third of this test set's prefixes are dead
+    assert a["accuracy"] >= 0.95, a["accuracy"]
+    b = run_cell(**kw)
+    assert (a["accuracy"], a["final_loss"], a["best_epoch"]) == (b["accuracy"], b["final_loss"], b["best_epoch"])
+    with pytest.raises(LatmosConfigError, match="objective 'next' is a positive-protocol learner"):
+        run_cell(**{**kw, "protocol": "paper"})
+    with pytest.raises(LatmosConfigError, match="objective 'nxt': choose accept or next"):
+        run_cell(**{**kw, "objective": "nxt"})

@@ -276,3 +276,44 @@ def test_patch_encoder_bad_spec(extra, match):
     with pytest.raises(LatmosModelError, match=match):
         TaskModel(TaskModelConfig(obs_shape=[3, 12, 8], hidden_dim=8, num_layers=1, num_heads=2, encoder_concat=False,
                                   encoder={"type": "cnn", "pool": "flatten", **extra}))
+
+
+def test_next_observation_head(tmp_path):
+    vocab = [[0.0, 0.0], [0.0, 1.0], [1.0, 0.0], [1.0, 1.0]]
+    cfg = TaskModelConfig(obs_shape=[2], hidden_dim=8, backbone="gru", num_layers=1, dropout=0.0, next_vocab=vocab)
+    torch.manual_seed(0)
+    m = TaskModel(cfg).eval()
+    v = torch.tensor(vocab)
+    ids = torch.tensor([[3, 0, 1, 2], [1, 1, 0, 0]])
+    obs = v[ids] + 0.1 * torch.randn(2, 4, 2)  # noisy observations are read as their nearest entry
+    mask = torch.tensor([[True] * 4, [True, True, False, False]])
+    assert m.vocab_index(obs).tolist() == ids.tolist()
+    with torch.no_grad():
+        logits = m.next_logits(m(obs, mask).latent)
+        p = m.obs_likelihood(obs, mask)
+    assert logits.shape == (2, 5, 4)  # start distribution + one after every observation
+    want = torch.softmax(logits[:, :-1], -1).gather(-1, ids[..., None])[..., 0] * mask
+    assert torch.allclose(p, want) and (p[~mask] == 0).all() and ((p > 0) == mask).all()
+    # the first step is scored by the start distribution, the same for every sequence
+    assert torch.allclose(p[0, 0], torch.softmax(m.next_start, -1)[3])
+    # training the head lowers its loss; a saved model gives the same likelihoods
+    opt = torch.optim.Adam(m.parameters(), lr=0.05)
+    with torch.no_grad():
+        first = float(m.next_loss(obs, mask))
+    m.train()
+    for _ in range(30):
+        opt.zero_grad()
+        m.next_loss(obs, mask).backward()
+        opt.step()
+    m.eval()
+    with torch.no_grad():
+        assert float(m.next_loss(obs, mask)) < first
+    m.save_pretrained(tmp_path / "n")
+    back = TaskModel.from_pretrained(tmp_path / "n")
+    with torch.no_grad():
+        assert torch.equal(back.obs_likelihood(obs, mask), m.obs_likelihood(obs, mask))
+    plain = TaskModel(TaskModelConfig(obs_shape=[2], hidden_dim=8, num_layers=1, num_heads=2))
+    with pytest.raises(LatmosModelError, match="no next-observation head"):
+        plain.obs_likelihood(obs, mask)
+    with pytest.raises(LatmosModelError, match=r"next_vocab must hold >= 2 observations of shape \[2\]"):
+        TaskModel(TaskModelConfig(obs_shape=[2], hidden_dim=8, num_layers=1, num_heads=2, next_vocab=[[0.0, 1.0, 1.0]]))

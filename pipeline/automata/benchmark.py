@@ -62,6 +62,30 @@ POSITIVE_TRAIN_LEN_FACTOR = 3
 POSITIVE_THRESHOLD = 0.02
 #: the positive protocol's decision as written into its cells
 POSITIVE_DECISION = f"running min of P(accept) > {POSITIVE_THRESHOLD}"
+#: positive protocol, learner ``next`` (objective ``next``): the next-observation head is trained on
+#: the accepted training walks alone, no synthesized negatives and no labels, and a prefix is live iff
+#: the running minimum of |Σ| × P(valuation_t | prefix before it) exceeds NEXT_RATIO (|Σ| = number of
+#: valuations, so the rule reads "no step less than NEXT_RATIO times as likely as a uniform guess").
+#: By the walk generator, the valuations that follow a state in accepted walks are exactly those
+#: that lead to a live state, so a well-fitted next-valuation distribution puts no mass on a dead
+#: step. The model memorises the random walks fast (training cross-entropy 0.50 after 150 epochs
+#: against the generator's 1.18), hence heavy dropout and a stop on the held-out walks' loss,
+#: restoring the best epoch. Tuned on random-10-2-s100 / s101 (|Σ| = 4; never on the benchmark
+#: tasks), GRU, hidden factor 4; sequence accuracy at P > 0.08 (ratio 0.32): dropout 0 0.746 (s100
+#: seed 0), 0.3 0.947 / 0.957 / 0.995 (s100 seeds 0, 1; s101 seed 0), 0.5 0.964 / 0.975 / 0.995,
+#: 0.6 0.741 / 0.982 (s100 seeds 0, 1: unstable); with dropout 0.5, P > 0.05 0.933 / 0.979 / 0.996,
+#: 0.08 (kept) 0.964 / 0.975 / 0.995, 0.1 0.970 / 0.964 / 0.995, 0.12 0.943 / 0.931 / 0.978. The
+#: threshold was first a fixed P > 0.08; on ltl0 (|Σ| = 16, where a live step can have generator
+#: probability 1/24) that rejected live steps (seed 0: 0.264; 0.936 at P > 0.02), so it is stated
+#: relative to the alphabet — a change made after seeing a benchmark cell, and said so in the notes.
+NEXT_TRAIN: dict[str, Any] = {"objective": "next", "epochs": 200, "weight_decay": 0.0, "val_frac": 0.1,
+                              "patience": 15, "max_seconds": 600.0}
+NEXT_DROPOUT = 0.5
+NEXT_RATIO = 0.32
+NEXT_DECISION = f"running min of |valuations| x P(valuation | prefix) > {NEXT_RATIO}"
+#: learners of a positive-protocol LATMOS cell: ``accept`` (acceptance head on positives + synthesized
+#: negatives, the LATMOS claim) and ``next`` (next-observation head on the positives alone)
+POSITIVE_OBJECTIVES = ("accept", "next")
 #: novel variant: variance of the Gaussian noise added afresh to every training batch's observations,
 #: a smoothness prior over the valuation space that helps generalise an edge's guard to valuations
 #: never seen on it (tuned on three other LTLf formulas, never on the benchmark tasks: sequence
@@ -93,6 +117,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         # attention's 0.79-0.84), and with the long training walks a cell trains for minutes
         "positive_backbones": ["gru"],
         "positive_hidden_factor": 4,
+        # both positive-only learners (POSITIVE_OBJECTIVES)
+        "positive_objectives": ["accept", "next"],
         # no rpni-synthesized: on the long training walks (POSITIVE_TRAIN_LEN_FACTOR) RPNI's merging
         # under the noisy synthesized labels takes far longer than the cell itself (see automata_results.md)
         "positive_baselines": ["alergia", "spectral", "rpni"],
@@ -111,6 +137,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "positive_tasks": ["ltl1"],
         "positive_backbones": ["gru"],
         "positive_hidden_factor": 4,
+        "positive_objectives": ["accept", "next"],
         "positive_baselines": ["alergia", "spectral", "rpni"],
         "extract": True,
         "data": {"n_train": 200, "n_test": 200, "max_len": 8},
@@ -147,7 +174,7 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
              hidden_factor: float = 12, seed: int = 0, protocol: str = "paper", task_file: str | Path | None = None,
              data: dict[str, Any] | None = None, train: dict[str, Any] | None = None, extract: bool = False,
              out_dir: str | Path | None = None, progress: bool = False,
-             splits: BenchmarkData | None = None) -> dict[str, Any]:
+             splits: BenchmarkData | None = None, objective: str = "accept") -> dict[str, Any]:
     """Train and test LATMOS on one cell.
 
     Args:
@@ -167,12 +194,21 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
             other training labels, as ``benchmarks/automata_positive_ceiling.py`` does); made on the
             same task, variant and protocol, and not together with ``data``. The result's ``data``
             then says ``"splits passed in"``.
+        objective: positive protocol: ``accept`` (LATMOS: the acceptance head on the positives and
+            the synthesized negatives, decided by :data:`POSITIVE_DECISION`) or ``next`` (the
+            next-observation head on the positives alone, decided by :data:`NEXT_DECISION`; model
+            ``latmos-<backbone>-next``).
 
     Returns:
         The cell's result: ``accuracy`` (sequence-level acceptance accuracy on the test set),
         ``step_accuracy``, ``protocol``, ``n_train``, ``n_test``, ``train_seconds`` and more.
     """
     dfa = resolve_task(task, task_file)
+    if objective not in POSITIVE_OBJECTIVES:
+        raise LatmosConfigError(f"objective {objective!r}: choose {' or '.join(POSITIVE_OBJECTIVES)}")
+    if objective != "accept" and protocol != "positive":
+        raise LatmosConfigError(f"objective {objective!r} is a positive-protocol learner; the paper protocol trains 'accept'")
+    nxt = objective == "next"
     t0 = time.perf_counter()
     if splits is not None:
         if splits.protocol != protocol or splits.variant != variant:
@@ -186,28 +222,32 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
     bd = splits if splits is not None else _cell_data(dfa, variant, protocol, seed, data or {})
     tcfg = TrainConfig(seed=seed)
     if protocol == "positive":
-        tcfg = replace(tcfg, **POSITIVE_TRAIN)
+        tcfg = replace(tcfg, **(NEXT_TRAIN if nxt else POSITIVE_TRAIN))
     if variant == "novel":
         tcfg = replace(tcfg, input_noise=NOVEL_INPUT_NOISE)
     tcfg = replace(tcfg, **(train or {}))
     # noisy training observations: dropout 0.1 (noise-free variants fit to zero loss without it)
-    dropout = NOISY_DROPOUT if variant.startswith("noisy") else 0.0
-    mcfg = model_config(dfa.n_atoms, dfa.n_states, backbone, hidden_factor, bd.train.symbols.shape[1], dropout)
+    dropout = NEXT_DROPOUT if nxt else (NOISY_DROPOUT if variant.startswith("noisy") else 0.0)
+    mcfg = model_config(dfa.n_atoms, dfa.n_states, backbone, hidden_factor, bd.train.symbols.shape[1], dropout,
+                        next_vocab=dfa.symbol_vectors() if nxt else None)
     model = build_model(mcfg, seed)
-    fit = train_model(model, bd.train.obs, bd.train.mask, bd.train.labels, tcfg, progress=progress)
+    # the ``next`` learner sees the accepted walks only (the rows before the synthesized negatives)
+    train_split = _positives(bd) if nxt else bd.train
+    fit = train_model(model, train_split.obs, train_split.mask, None if nxt else train_split.labels, tcfg,
+                      progress=progress)
     p = predict_proba(model, bd.test.obs, bd.test.mask)
-    if protocol == "positive":
-        metrics = sequence_metrics(prefix_closed(p, bd.test.mask) > POSITIVE_THRESHOLD, bd.test.labels, bd.test.mask)
-    else:
-        metrics = sequence_metrics(p > 0.5, bd.test.labels, bd.test.mask)
+    threshold = decision_threshold(protocol, objective, dfa.n_symbols)
+    pred = prefix_closed(p, bd.test.mask) > threshold if protocol == "positive" else p > threshold
+    metrics = sequence_metrics(pred, bd.test.labels, bd.test.mask)
     result: dict[str, Any] = {
-        "task": dfa.name, "variant": variant, "protocol": protocol, "model": f"latmos-{backbone}",
+        "task": dfa.name, "variant": variant, "protocol": protocol,
+        "model": f"latmos-{backbone}" + ("-next" if nxt else ""), **({"objective": objective} if nxt else {}),
         "backbone": backbone, "hidden_factor": hidden_factor, "hidden_dim": mcfg.hidden_dim, "dropout": dropout,
         "n_params": model.num_parameters(), "seed": seed, **metrics,
-        "n_train": len(bd.train), "n_test": len(bd.test), "n_states": dfa.n_states,
+        "n_train": len(train_split), "n_test": len(bd.test), "n_states": dfa.n_states,
         "train_seconds": fit["train_seconds"], "epochs": fit["epochs"], "stopped": fit["stopped"],
-        "final_loss": fit["final_loss"],
-        **({"decision": POSITIVE_DECISION} if protocol == "positive" else {}),
+        "final_loss": fit["final_loss"], **{k: fit[k] for k in ("best_epoch", "val_loss") if k in fit},
+        **({"decision": NEXT_DECISION if nxt else POSITIVE_DECISION} if protocol == "positive" else {}),
         **{k: v for k, v in bd.info.items()},
         "train_config": tcfg.to_dict(), "data": cell_data_kw(protocol, data) if splits is None else "splits passed in",
     }
@@ -217,6 +257,25 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
         result["extraction"] = _extract(model, dfa, bd, seed, out_dir)
     result["cell_seconds"] = time.perf_counter() - t0
     return result
+
+
+def decision_threshold(protocol: str, objective: str = "accept", n_symbols: int | None = None) -> float:
+    """The threshold of a cell's decision: 0.5 on P(accept) (paper protocol), :data:`POSITIVE_THRESHOLD`
+    on the running minimum of P(accept) (positive, ``accept``), :data:`NEXT_RATIO` / ``n_symbols`` on
+    the running minimum of P(valuation | prefix) (positive, ``next``; without ``n_symbols``: the
+    ratio itself, as cell ids carry it)."""
+    if protocol != "positive":
+        return 0.5
+    if objective == "next":
+        return NEXT_RATIO if n_symbols is None else NEXT_RATIO / n_symbols
+    return POSITIVE_THRESHOLD
+
+
+def _positives(bd: BenchmarkData) -> Split:
+    """The accepted training walks of a positive-protocol cell (``make_dataset`` puts them first)."""
+    n = int(bd.info["n_train_positive"])
+    tr = bd.train
+    return Split(tr.symbols[:n], tr.labels[:n], tr.obs[:n])
 
 
 #: positive protocol, extraction: candidate automata are compared with the model on this many of
@@ -251,8 +310,9 @@ def _extract(model, dfa: DFA, bd: BenchmarkData, seed: int, out_dir: str | Path 
     same DFA with Boolean guards for never-seen (state, valuation) pairs (``guards``;
     ``extracted_guards.json``)."""
     positive = bd.protocol == "positive"
+    threshold = decision_threshold(bd.protocol, "next" if model.next_head is not None else "accept", dfa.n_symbols)
     ex, scores = extract_best(model, dfa.atoms, bd.train.symbols, seed=seed, name=f"{dfa.name}-extracted",
-                              threshold=POSITIVE_THRESHOLD if positive else 0.5, closed=positive,
+                              threshold=threshold, closed=positive,
                               score_symbols=extraction_probes(bd, seed) if positive else None)
     # positive protocol: ``closed`` makes the extracted automaton prefix-closed, the model's decision rule
     truth = label_dfa(dfa, "live" if positive else "accept")
@@ -416,9 +476,12 @@ def _plan(preset: dict[str, Any], seeds: list[int]) -> list[tuple[str, dict[str,
             jobs.append(("baselines", dict(task=task, variant="base", seed=seed, protocol="positive",
                                            rank_factors=(preset["table2_rank_factor"],), **pos_methods)))
             for bb in preset["positive_backbones"]:
-                jobs.append(("cell", dict(task=task, variant="base", backbone=bb,
-                                          hidden_factor=preset["positive_hidden_factor"], seed=seed,
-                                          protocol="positive", extract=bool(preset["extract"]))))
+                for obj in preset.get("positive_objectives", ["accept"]):
+                    jobs.append(("cell", dict(task=task, variant="base", backbone=bb,
+                                              hidden_factor=preset["positive_hidden_factor"], seed=seed,
+                                              protocol="positive", extract=bool(preset["extract"]),
+                                              # the default objective stays out of the id (older cells are reused)
+                                              **({"objective": obj} if obj != "accept" else {}))))
     return jobs
 
 
@@ -462,7 +525,8 @@ def run_benchmark(preset: str | dict[str, Any] = "quick", seeds: int | list[int]
         eff = cell_data_kw(kw["protocol"], data_kw)  # what the cell runs with, so a changed default is a new id
         extra: dict[str, Any] = {"data": eff} if eff != DEFAULTS else {}
         if kind == "cell" and kw["protocol"] == "positive":
-            extra["threshold"] = POSITIVE_THRESHOLD  # its decision rule (cells of another are not reused)
+            # its decision rule (cells of another are not reused)
+            extra["threshold"] = decision_threshold("positive", kw.get("objective", "accept"))
         cid = _cell_id(kind, **kw, **extra)
         return cid if len(cid) < 200 else cid[:200]
 
@@ -616,6 +680,10 @@ def write_tables(cells: list[dict[str, Any]], spec: dict[str, Any], out: Path) -
         vals = [_ms([c["accuracy"] for c in _select(pos, model=f"latmos-{bb}", task=t)]) for t in ptasks]
         lines.append(f"| LATMOS ({bb}), positives + synthesized negatives, prefix-closed decision | "
                      + " | ".join(vals) + " |")
+        if "next" in spec.get("positive_objectives", ()):
+            vals = [_ms([c["accuracy"] for c in _select(pos, model=f"latmos-{bb}-next", task=t)]) for t in ptasks]
+            lines.append(f"| LATMOS ({bb}), next-valuation head on the positives alone, prefix-closed decision | "
+                         + " | ".join(vals) + " |")
     for label, sel in [("RPNI, true liveness labels, full random tails (upper reference)", dict(model="rpni")),
                        ("RPNI on LATMOS's training set (synthesized labels), prefix-closed decision",
                         dict(model="rpni-synthesized")),
@@ -702,7 +770,8 @@ def reextract(out: str | Path, pattern: str = "*") -> int:
         model_dir = out / "models" / path.stem / "model"
         if "extraction" not in cell or not model_dir.is_dir():
             continue
-        if cell["protocol"] == "positive" and cell.get("decision") != POSITIVE_DECISION:
+        rule = NEXT_DECISION if cell.get("objective") == "next" else POSITIVE_DECISION
+        if cell["protocol"] == "positive" and cell.get("decision") != rule:
             # its accuracy was measured under another threshold: an extraction under this one would not match it
             skipped.append(path.stem)
             continue
@@ -716,6 +785,6 @@ def reextract(out: str | Path, pattern: str = "*") -> int:
         n += 1
     if skipped:
         warnings.warn(f"reextract: {len(skipped)} positive-protocol cell(s) were decided by another rule than "
-                      f"{POSITIVE_DECISION!r} and were left as they are (rerun them): {', '.join(skipped[:3])}"
+                      f"today's ({POSITIVE_DECISION!r}; 'next' cells {NEXT_DECISION!r}) and were left as they are (rerun them): {', '.join(skipped[:3])}"
                       + (" ..." if len(skipped) > 3 else ""), stacklevel=2)
     return n

@@ -43,6 +43,9 @@ def add_subparser(subparsers) -> None:
     c.add_argument("--backbone", default="attention", choices=["attention", "gru", "ssm"])
     c.add_argument("--model", default="latmos", choices=["latmos", "baselines"],
                    help="latmos (default) or the baselines ALERGIA / Sp-Learn / RPNI on the same data")
+    c.add_argument("--objective", default="accept", choices=["accept", "next"],
+                   help="--protocol positive: 'accept' (LATMOS: acceptance head on positives + synthesized negatives) "
+                        "or 'next' (next-valuation head on the positives alone)")
     c.add_argument("--hidden-factor", type=float, default=12.0, help="hidden size / number of DFA states")
     c.add_argument("--rank-factor", type=float, action="append", help="Sp-Learn rank factor(s) (default 1)")
     c.add_argument("--seed", type=int, default=0)
@@ -101,6 +104,8 @@ def handle(args) -> int:
         raise LatmosConfigError("--novel-frac applies to one cell with --variant novel only")
     if args.seeds is not None and (not args.preset or args.seeds < 1):
         raise LatmosConfigError("--seeds N (N >= 1) applies to --preset only; one cell takes --seed N")
+    if args.objective != "accept" and (args.preset or args.model == "baselines" or args.protocol != "positive"):
+        raise LatmosConfigError("--objective applies to one LATMOS cell with --protocol positive")
     if args.model == "baselines" and not args.preset and (args.epochs is not None or args.max_seconds is not None):
         raise LatmosConfigError("--epochs and --max-seconds apply to LATMOS training, not to --model baselines")
     if args.preset:
@@ -139,7 +144,8 @@ def handle(args) -> int:
         return 0
     res = benchmark.run_cell(dfa, args.variant, args.backbone, args.hidden_factor, args.seed, args.protocol,
                              data=_data_kw(args), train=_train_kw(args), extract=args.extract,
-                             out_dir=args.out, progress=not args.no_progress and not args.json)
+                             out_dir=args.out, progress=not args.no_progress and not args.json,
+                             objective=args.objective)
     if args.json:
         print(json.dumps(res, default=float))
     else:

@@ -1,9 +1,14 @@
 """A small, seeded PyTorch training loop for :class:`pipeline.model.TaskModel` on symbol sequences.
 
 The benchmark's data are tiny (about 1000 sequences of ≤ a few dozen steps), so a plain loop over
-padded mini-batches beats a framework: per-step cross-entropy on the acceptance logits, masked to
-real steps, AdamW with a cosine schedule, early stop on the training loss, a wall-clock cap.
-Same seed → same result (on the same machine and thread count).
+padded mini-batches beats a framework: per-step cross-entropy masked to real steps, AdamW with a
+cosine schedule, early stop on the training loss (or on a held-out share, ``val_frac``), a
+wall-clock cap. Same seed → same result (on the same machine and thread count).
+
+Two objectives (``TrainConfig.objective``): ``accept`` — the acceptance head on per-prefix labels
+(LATMOS); ``next`` — the next-observation head on the sequences alone, no labels (self-supervised;
+the positive protocol's ``next`` learner), after which :func:`predict_proba` gives each step's
+P(observation | prefix) instead of P(accept).
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ from pipeline.optim import lr_factor
 __all__ = ["TrainConfig", "model_config", "build_model", "train_model", "predict_proba", "prefix_closed", "sequence_metrics"]
 
 BACKBONES = ("attention", "gru", "ssm")
+OBJECTIVES = ("accept", "next")
 #: layers per backbone, chosen so the three have similar parameter counts at equal hidden size
 #: (attention 2 × (8H² ...), GRU 3 × 6H², SSM 2 × ~8.5H²; see docs/automata.md).
 LAYERS = {"attention": 2, "gru": 3, "ssm": 2}
@@ -41,7 +47,13 @@ class TrainConfig:
         neg_weight: loss weight of label-0 steps (< 1 shifts the decision towards acceptance).
         input_noise: variance of Gaussian noise added afresh to the observations of every training
             batch (a smoothness prior over the valuation space; 0 = off).
-        patience: stop when the epoch loss has not improved by 1 % for this many epochs.
+        patience: stop when the epoch loss has not improved by 1 % for this many epochs (with
+            ``val_frac``: when the held-out loss has not improved at all; the best epoch's weights
+            are restored).
+        objective: ``accept`` (acceptance head, per-prefix labels) or ``next`` (next-observation
+            head, the model needs ``next_vocab``; labels are ignored).
+        val_frac: share of the sequences held out (seeded) to stop on and restore the best epoch;
+            0 = stop on the training loss.
         max_seconds: wall-clock cap on training.
         grad_clip: gradient-norm clip.
         threads: torch intra-op threads (``None`` = leave as is).
@@ -59,8 +71,14 @@ class TrainConfig:
     grad_clip: float = 1.0
     threads: int | None = 1
     seed: int = 0
+    objective: str = "accept"
+    val_frac: float = 0.0
 
     def __post_init__(self) -> None:
+        if self.objective not in OBJECTIVES:
+            raise LatmosConfigError(f"objective {self.objective!r}: choose {' or '.join(OBJECTIVES)}")
+        if not 0.0 <= self.val_frac < 1.0:
+            raise LatmosConfigError(f"val_frac {self.val_frac!r}: the held-out share must be in [0, 1)")
         for name in ("epochs", "batch_size", "patience"):
             require_int(name, getattr(self, name))
         require_int("seed", self.seed, low=0)
@@ -81,11 +99,12 @@ class TrainConfig:
 
 
 def model_config(obs_dim: int, n_states: int, backbone: str, hidden_factor: float, max_len: int,
-                 dropout: float = 0.0) -> TaskModelConfig:
+                 dropout: float = 0.0, next_vocab: np.ndarray | None = None) -> TaskModelConfig:
     """The benchmark's model: hidden size = round(hidden_factor × number of DFA states).
 
     Attention needs the hidden size to be divisible by its heads: 4 heads when possible, else 2, else 1.
     ``input_norm`` is off: a LayerNorm over a 2-atom valuation maps ``00`` and ``11`` to the same vector.
+    ``next_vocab`` (the valuation vectors, :meth:`DFA.symbol_vectors`) adds the next-observation head.
     """
     if backbone not in BACKBONES:
         raise LatmosConfigError(f"backbone {backbone!r}: choose {', '.join(BACKBONES)}")
@@ -95,8 +114,9 @@ def model_config(obs_dim: int, n_states: int, backbone: str, hidden_factor: floa
     heads = 4 if h % 4 == 0 and h >= 8 else (2 if h % 2 == 0 else 1)
     return TaskModelConfig(obs_shape=[obs_dim], hidden_dim=h, backbone=backbone, num_layers=LAYERS[backbone],
                            num_heads=heads, dropout=dropout, max_len=max(max_len, 8), ssm_state=8,
-                           input_norm=False, meta={"hidden_factor": hidden_factor, "n_states": n_states,
-                                                   "obs_type": "valuation"})
+                           input_norm=False,
+                           next_vocab=None if next_vocab is None else np.asarray(next_vocab, dtype=float).tolist(),
+                           meta={"hidden_factor": hidden_factor, "n_states": n_states, "obs_type": "valuation"})
 
 
 def build_model(cfg: TaskModelConfig, seed: int = 0) -> TaskModel:
@@ -104,26 +124,34 @@ def build_model(cfg: TaskModelConfig, seed: int = 0) -> TaskModel:
     return TaskModel(cfg)
 
 
-def _loss(model: TaskModel, obs: torch.Tensor, mask: torch.Tensor, labels: torch.Tensor, neg_weight: float) -> torch.Tensor:
+def _loss(model: TaskModel, obs: torch.Tensor, mask: torch.Tensor, labels: torch.Tensor, neg_weight: float,
+          objective: str = "accept") -> torch.Tensor:
+    if objective == "next":
+        return model.next_loss(obs, mask)
     logits = model(obs, mask).accept_logits
     ce = F.cross_entropy(logits.reshape(-1, 2), labels.reshape(-1).long(), reduction="none")
     w = torch.where(labels.reshape(-1) > 0.5, 1.0, neg_weight) * mask.reshape(-1).float()
     return (ce * w).sum() / w.sum().clamp_min(1e-8)
 
 
-def train_model(model: TaskModel, obs: np.ndarray, mask: np.ndarray, labels: np.ndarray,
+def train_model(model: TaskModel, obs: np.ndarray, mask: np.ndarray, labels: np.ndarray | None,
                 cfg: TrainConfig, progress: bool = False) -> dict[str, Any]:
-    """Train ``model`` in place on per-step labels.
+    """Train ``model`` in place.
 
     Args:
         obs: ``[N, T, D]`` float32 observations.
         mask: ``[N, T]`` bool, True on real steps (right padding).
-        labels: ``[N, T]`` 0/1 per prefix.
+        labels: ``[N, T]`` 0/1 per prefix (objective ``accept``; ignored, may be None, for ``next``).
         cfg: :class:`TrainConfig`.
 
     Returns:
-        ``{"train_seconds", "epochs", "final_loss", "stopped"}``.
+        ``{"train_seconds", "epochs", "final_loss", "stopped"}``, with ``val_frac`` also
+        ``"best_epoch"`` and ``"val_loss"`` (of the restored weights).
     """
+    if cfg.objective == "next" and model.next_head is None:
+        raise LatmosConfigError("objective 'next' needs a model with a next-observation head (TaskModelConfig.next_vocab)")
+    if cfg.objective == "accept" and labels is None:
+        raise LatmosConfigError("objective 'accept' needs per-prefix labels")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
@@ -131,33 +159,45 @@ def train_model(model: TaskModel, obs: np.ndarray, mask: np.ndarray, labels: np.
     gen = torch.Generator().manual_seed(cfg.seed)
     o = torch.as_tensor(obs, dtype=torch.float32)
     m = torch.as_tensor(mask, dtype=torch.bool)
-    y = torch.as_tensor(labels, dtype=torch.float32)
+    y = torch.as_tensor(labels if labels is not None else np.zeros(mask.shape), dtype=torch.float32)
     lengths = m.sum(1).numpy()
-    n = len(o)
+    rows = np.arange(len(o))
+    val_rows = np.zeros(0, dtype=np.int64)
+    if cfg.val_frac > 0:
+        held = np.random.default_rng([cfg.seed, 1]).random(len(o)) < cfg.val_frac
+        if held.all() or not held.any():
+            raise LatmosConfigError(f"val_frac {cfg.val_frac:g} leaves no training or no held-out sequence of {len(o)}")
+        rows, val_rows = np.flatnonzero(~held), np.flatnonzero(held)
+    n = len(rows)
     steps_per_epoch = max(1, math.ceil(n / cfg.batch_size))
     total = cfg.epochs * steps_per_epoch
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, total))
     best, stale, stopped = math.inf, 0, "epochs"
+    best_state: dict[str, torch.Tensor] | None = None
+    best_epoch = 0
     t0 = time.perf_counter()
     model.train()
     epoch_loss = math.nan
     done = 0
     from pipeline.progress import progress_bar
 
+    def batch_loss(idx: np.ndarray, noise: bool) -> torch.Tensor:
+        t_max = int(lengths[idx].max())
+        it = torch.as_tensor(idx)
+        ob, mb = o[it, :t_max], m[it, :t_max]
+        if noise and cfg.input_noise > 0:
+            ob = ob + torch.randn(ob.shape, generator=gen) * math.sqrt(cfg.input_noise) * mb[..., None]
+        return _loss(model, ob, mb, y[it, :t_max], cfg.neg_weight, cfg.objective)
+
     with progress_bar(cfg.epochs, "train", unit="epoch", enable=progress) as bar:
         for epoch in range(1, cfg.epochs + 1):
             done = epoch
-            perm = rng.permutation(n)
+            perm = rows[rng.permutation(n)]
             tot, cnt = 0.0, 0
             for b in range(steps_per_epoch):
                 idx = perm[b * cfg.batch_size:(b + 1) * cfg.batch_size]
-                t_max = int(lengths[idx].max())
-                it = torch.as_tensor(idx)
-                ob, mb = o[it, :t_max], m[it, :t_max]
-                if cfg.input_noise > 0:
-                    ob = ob + torch.randn(ob.shape, generator=gen) * math.sqrt(cfg.input_noise) * mb[..., None]
-                loss = _loss(model, ob, mb, y[it, :t_max], cfg.neg_weight)
+                loss = batch_loss(idx, noise=True)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
@@ -167,9 +207,23 @@ def train_model(model: TaskModel, obs: np.ndarray, mask: np.ndarray, labels: np.
                 cnt += len(idx)
             epoch_loss = tot / cnt
             bar.update(1)
-            bar.set_postfix(loss=f"{epoch_loss:.4f}")
-            if epoch_loss < best * 0.99:
-                best, stale = epoch_loss, 0
+            if len(val_rows):
+                model.eval()
+                with torch.no_grad():  # sequence-weighted mean over held-out batches
+                    parts = [(float(batch_loss(val_rows[i:i + 1024], noise=False)), len(val_rows[i:i + 1024]))
+                             for i in range(0, len(val_rows), 1024)]
+                model.train()
+                monitored = sum(v * k for v, k in parts) / len(val_rows)
+                bar.set_postfix(loss=f"{epoch_loss:.4f}", val=f"{monitored:.4f}")
+                improved = monitored < best
+            else:
+                monitored = epoch_loss
+                bar.set_postfix(loss=f"{epoch_loss:.4f}")
+                improved = monitored < best * 0.99
+            if improved:
+                best, stale, best_epoch = monitored, 0, epoch
+                if len(val_rows):
+                    best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
             else:
                 stale += 1
             if epoch_loss < 1e-4:
@@ -181,22 +235,33 @@ def train_model(model: TaskModel, obs: np.ndarray, mask: np.ndarray, labels: np.
             if time.perf_counter() - t0 > cfg.max_seconds:
                 stopped = "time"
                 break
+    if best_state is not None:
+        model.load_state_dict(best_state)
     model.eval()
-    return {"train_seconds": time.perf_counter() - t0, "epochs": done, "final_loss": epoch_loss,
-            "stopped": stopped}
+    fit: dict[str, Any] = {"train_seconds": time.perf_counter() - t0, "epochs": done, "final_loss": epoch_loss,
+                           "stopped": stopped}
+    if len(val_rows):
+        fit.update(best_epoch=best_epoch, val_loss=best)
+    return fit
 
 
 @torch.no_grad()
 def predict_proba(model: TaskModel, obs: np.ndarray, mask: np.ndarray, batch_size: int = 1024,
                   return_latent: bool = False):
-    """P(accept) per prefix ``[N, T]`` (0 on padding); with ``return_latent`` also ``latent [N, T, H]``."""
+    """P(accept) per prefix ``[N, T]`` (0 on padding); with ``return_latent`` also ``latent [N, T, H]``.
+
+    A model with a next-observation head (``next`` objective) gives P(obs_t | obs_<t) instead: how
+    plausible each step is after its prefix; its running minimum (:func:`prefix_closed`) above a
+    threshold is that learner's liveness decision.
+    """
     model.eval()
     ps, zs = [], []
+    nxt = model.next_head is not None
     for i in range(0, len(obs), batch_size):
         o = torch.as_tensor(obs[i:i + batch_size], dtype=torch.float32)
         m = torch.as_tensor(mask[i:i + batch_size], dtype=torch.bool)
         out = model(o, m)
-        ps.append((out.p_accept * m).numpy())
+        ps.append((model.obs_likelihood(o, m) if nxt else out.p_accept * m).numpy())
         if return_latent:
             zs.append(out.latent.numpy())
     p = np.concatenate(ps) if ps else np.zeros(mask.shape, dtype=np.float32)
