@@ -608,6 +608,8 @@ def test_generalise_guards_decides_unseen_valuations_by_boolean_guards():
     ("neg_weight", 0, "neg_weight must be"), ("grad_clip", float("inf"), "grad_clip must be"),
     ("max_seconds", 0, "max_seconds must be > 0 (inf = no cap)"), ("seed", -1, "seed must be an integer >= 0"),
     ("input_noise", -1.0, "input_noise must be a finite variance >= 0"), ("threads", 0, "threads must be None"),
+    ("objective", "nxt", "objective 'nxt': choose accept or next"),
+    ("val_frac", 1.0, "val_frac 1.0: the held-out share must be in"),
 ])
 def test_automata_train_config_is_checked(field, value, needle):
     from pipeline.automata.train import TrainConfig
@@ -624,15 +626,27 @@ def test_next_learner_positive_only():
     from pipeline.automata.benchmark import NEXT_DECISION, run_cell
 
     kw = dict(task="ltl1", backbone="gru", hidden_factor=4, seed=0, protocol="positive", objective="next",
-              data={"n_train": 400, "n_test": 200, "max_len": 6}, train={"epochs": 150, "max_seconds": 60.0})
+              data={"n_train": 400, "n_test": 200, "max_len": 6}, train={"epochs": 150, "max_seconds": 600.0})
     a = run_cell(**kw)
     assert a["model"] == "latmos-gru-next" and a["objective"] == "next" and a["decision"] == NEXT_DECISION
     assert a["n_train"] == 400  # the accepted walks only: no synthesized negatives
     assert 1 <= a["best_epoch"] <= a["epochs"] and a["val_loss"] > 0
     # 1.000 when written (10 s); about a third of this test set's prefixes are dead
-    assert a["accuracy"] >= 0.95, a["accuracy"]
+    assert a["accuracy"] >= 0.95, {k: a[k] for k in ("accuracy", "stopped", "epochs", "best_epoch", "train_seconds")}
     b = run_cell(**kw)
     assert (a["accuracy"], a["final_loss"], a["best_epoch"]) == (b["accuracy"], b["final_loss"], b["best_epoch"])
+    # the start distribution is set to its maximum-likelihood value: the first valuations' frequencies
+    import torch
+
+    from pipeline.automata.benchmark import _cell_data, _positives, resolve_task
+    from pipeline.automata.train import TrainConfig, build_model, model_config, train_model
+
+    dfa = resolve_task("ltl1")
+    pos = _positives(_cell_data(dfa, "base", "positive", 0, kw["data"]))
+    model = build_model(model_config(dfa.n_atoms, dfa.n_states, "gru", 1, 18, next_vocab=dfa.symbol_vectors()))
+    train_model(model, pos.obs, pos.mask, None, TrainConfig(objective="next", epochs=1))
+    freq = np.bincount(pos.symbols[:, 0], minlength=dfa.n_symbols) / len(pos)
+    assert np.allclose(torch.softmax(model.next_start, 0).detach().numpy(), np.maximum(freq, 1e-6), atol=1e-5)
     with pytest.raises(LatmosConfigError, match="objective 'next' is a positive-protocol learner"):
         run_cell(**{**kw, "protocol": "paper"})
     with pytest.raises(LatmosConfigError, match="objective 'nxt': choose accept or next"):

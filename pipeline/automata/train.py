@@ -7,7 +7,8 @@ wall-clock cap. Same seed → same result (on the same machine and thread count)
 
 Two objectives (``TrainConfig.objective``): ``accept`` — the acceptance head on per-prefix labels
 (LATMOS); ``next`` — the next-observation head on the sequences alone, no labels (self-supervised;
-the positive protocol's ``next`` learner), after which :func:`predict_proba` gives each step's
+the positive protocol's ``next`` learner; the start distribution is then set to the empirical
+first-observation frequencies, its maximum-likelihood value), after which :func:`predict_proba` gives each step's
 P(observation | prefix) instead of P(accept).
 """
 
@@ -237,12 +238,25 @@ def train_model(model: TaskModel, obs: np.ndarray, mask: np.ndarray, labels: np.
                 break
     if best_state is not None:
         model.load_state_dict(best_state)
+    if cfg.objective == "next":
+        _fit_start_distribution(model, o[torch.as_tensor(rows)], m[torch.as_tensor(rows)])
     model.eval()
     fit: dict[str, Any] = {"train_seconds": time.perf_counter() - t0, "epochs": done, "final_loss": epoch_loss,
                            "stopped": stopped}
     if len(val_rows):
         fit.update(best_epoch=best_epoch, val_loss=best)
     return fit
+
+
+@torch.no_grad()
+def _fit_start_distribution(model: TaskModel, obs: torch.Tensor, mask: torch.Tensor) -> None:
+    """Set the next-observation head's start distribution to its maximum-likelihood value, the
+    empirical distribution of the first observations (floored at 1e-6). It has no input, so gradient
+    steps only approach that value: after 138 epochs a ltl0 model still gave first valuations that
+    no training walk starts with P ≈ 0.03, above the decision threshold there."""
+    first = model.vocab_index(obs[mask[:, 0], 0])
+    freq = torch.bincount(first, minlength=model.next_start.numel()).float() / max(1, len(first))
+    model.next_start.copy_(freq.clamp_min(1e-6).log())
 
 
 @torch.no_grad()
