@@ -23,15 +23,7 @@ from dataclasses import replace
 import numpy as np
 
 from pipeline.automata import benchmark as B
-from pipeline.automata.train import (
-    TrainConfig,
-    build_model,
-    model_config,
-    predict_proba,
-    prefix_closed,
-    sequence_metrics,
-    train_model,
-)
+from pipeline.automata import train as T
 
 RATIOS = (0.16, 0.24, 0.32, 0.4)
 
@@ -45,16 +37,16 @@ def run(task: str, seed: int, k: int) -> dict:
     t0 = time.perf_counter()
     for j in range(k):
         s = seed + 1000 * j
-        mcfg = model_config(dfa.n_atoms, dfa.n_states, "gru", 4, pos.symbols.shape[1], B.NEXT_DROPOUT,
+        mcfg = T.model_config(dfa.n_atoms, dfa.n_states, "gru", 4, pos.symbols.shape[1], B.NEXT_DROPOUT,
                             next_vocab=dfa.symbol_vectors())
-        model = build_model(mcfg, s)
-        train_model(model, pos.obs, pos.mask, None, replace(TrainConfig(seed=s), **B.NEXT_TRAIN))
-        ps.append(predict_proba(model, bd.test.obs, bd.test.mask))
+        model = T.build_model(mcfg, s)
+        T.train_model(model, pos.obs, pos.mask, None, replace(T.TrainConfig(seed=s), **B.NEXT_TRAIN))
+        ps.append(T.predict_proba(model, bd.test.obs, bd.test.mask))
         geo = np.exp(np.mean(np.log(np.maximum(ps, 1e-9)), 0))
         for r in RATIOS:
             for name, p in (("single", ps[-1]), ("mean", np.mean(ps, 0)), ("geo", geo)):
-                pred = prefix_closed(p, bd.test.mask) > r / dfa.n_symbols
-                out[f"k{j + 1}_{name}_{r}"] = round(sequence_metrics(pred, bd.test.labels, bd.test.mask)["accuracy"], 3)
+                pred = T.prefix_closed(p, bd.test.mask) > r / dfa.n_symbols
+                out[f"k{j + 1}_{name}_{r}"] = round(T.sequence_metrics(pred, bd.test.labels, bd.test.mask)["accuracy"], 3)
     out["seconds"] = round(time.perf_counter() - t0)
     return out
 
