@@ -419,11 +419,13 @@ class TaskModel(nn.Module):
         start = self.next_start.expand(latent.shape[0], 1, -1)
         return torch.cat([start, head(latent)], dim=1)
 
-    def next_loss(self, obs: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    def next_loss(self, obs: torch.Tensor, mask: torch.Tensor, target_obs: torch.Tensor | None = None) -> torch.Tensor:
         """Mean cross-entropy of every real observation given its prefix (the self-supervised
-        objective of the next-observation head; the last latent state predicts nothing)."""
+        objective of the next-observation head; the last latent state predicts nothing).
+        ``target_obs``: the observations to predict, if not ``obs`` (e.g. ``obs`` before input
+        noise was added)."""
         logits = self.next_logits(self(obs, mask).latent)[:, :-1]
-        target = self.vocab_index(obs)
+        target = self.vocab_index(obs if target_obs is None else target_obs)
         ce = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), target.reshape(-1), reduction="none")
         w = mask.reshape(-1).to(ce.dtype)
         return (ce * w).sum() / w.sum().clamp_min(1.0)

@@ -609,7 +609,7 @@ def test_generalise_guards_decides_unseen_valuations_by_boolean_guards():
     ("max_seconds", 0, "max_seconds must be > 0 (inf = no cap)"), ("seed", -1, "seed must be an integer >= 0"),
     ("input_noise", -1.0, "input_noise must be a finite variance >= 0"), ("threads", 0, "threads must be None"),
     ("objective", "nxt", "objective 'nxt': choose accept or next"),
-    ("val_frac", 1.0, "val_frac 1.0: the held-out share must be in"),
+    ("val_frac", 1.0, "val_frac 1.0: the held-out share must be in"), ("val_frac", "0.1", "val_frac must be"),
 ])
 def test_automata_train_config_is_checked(field, value, needle):
     from pipeline.automata.train import TrainConfig
@@ -630,7 +630,7 @@ def test_next_learner_positive_only():
     a = run_cell(**kw)
     assert a["model"] == "latmos-gru-next" and a["objective"] == "next" and a["decision"] == NEXT_DECISION
     assert a["n_train"] == 400  # the accepted walks only: no synthesized negatives
-    assert 1 <= a["best_epoch"] <= a["epochs"] and a["val_loss"] > 0
+    assert 1 <= a["best_epoch"] <= a["epochs"] and a["val_loss"] > 0 and 0 < a["n_val"] < 400
     # 1.000 when written (10 s); about a third of this test set's prefixes are dead
     assert a["accuracy"] >= 0.95, {k: a[k] for k in ("accuracy", "stopped", "epochs", "best_epoch", "train_seconds")}
     b = run_cell(**kw)

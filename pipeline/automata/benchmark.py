@@ -246,7 +246,7 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
         "n_params": model.num_parameters(), "seed": seed, **metrics,
         "n_train": len(train_split), "n_test": len(bd.test), "n_states": dfa.n_states,
         "train_seconds": fit["train_seconds"], "epochs": fit["epochs"], "stopped": fit["stopped"],
-        "final_loss": fit["final_loss"], **{k: fit[k] for k in ("best_epoch", "val_loss") if k in fit},
+        "final_loss": fit["final_loss"], **{k: fit[k] for k in ("best_epoch", "val_loss", "n_val") if k in fit},
         **({"decision": NEXT_DECISION if nxt else POSITIVE_DECISION} if protocol == "positive" else {}),
         **{k: v for k, v in bd.info.items()},
         "train_config": tcfg.to_dict(), "data": cell_data_kw(protocol, data) if splits is None else "splits passed in",

@@ -78,6 +78,7 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.objective not in OBJECTIVES:
             raise LatmosConfigError(f"objective {self.objective!r}: choose {' or '.join(OBJECTIVES)}")
+        require_real("val_frac", self.val_frac, strict=False)
         if not 0.0 <= self.val_frac < 1.0:
             raise LatmosConfigError(f"val_frac {self.val_frac!r}: the held-out share must be in [0, 1)")
         for name in ("epochs", "batch_size", "patience"):
@@ -126,9 +127,9 @@ def build_model(cfg: TaskModelConfig, seed: int = 0) -> TaskModel:
 
 
 def _loss(model: TaskModel, obs: torch.Tensor, mask: torch.Tensor, labels: torch.Tensor, neg_weight: float,
-          objective: str = "accept") -> torch.Tensor:
-    if objective == "next":
-        return model.next_loss(obs, mask)
+          objective: str = "accept", clean_obs: torch.Tensor | None = None) -> torch.Tensor:
+    if objective == "next":  # the targets are the observations before any input noise
+        return model.next_loss(obs, mask, target_obs=clean_obs)
     logits = model(obs, mask).accept_logits
     ce = F.cross_entropy(logits.reshape(-1, 2), labels.reshape(-1).long(), reduction="none")
     w = torch.where(labels.reshape(-1) > 0.5, 1.0, neg_weight) * mask.reshape(-1).float()
@@ -146,8 +147,9 @@ def train_model(model: TaskModel, obs: np.ndarray, mask: np.ndarray, labels: np.
         cfg: :class:`TrainConfig`.
 
     Returns:
-        ``{"train_seconds", "epochs", "final_loss", "stopped"}``, with ``val_frac`` also
-        ``"best_epoch"`` and ``"val_loss"`` (of the restored weights).
+        ``{"train_seconds", "epochs", "final_loss", "stopped"}`` (``final_loss``: the last epoch's
+        training loss), with ``val_frac`` also ``"best_epoch"``, ``"val_loss"`` (of the restored
+        weights) and ``"n_val"`` (held-out sequences, not trained on).
     """
     if cfg.objective == "next" and model.next_head is None:
         raise LatmosConfigError("objective 'next' needs a model with a next-observation head (TaskModelConfig.next_vocab)")
@@ -186,10 +188,11 @@ def train_model(model: TaskModel, obs: np.ndarray, mask: np.ndarray, labels: np.
     def batch_loss(idx: np.ndarray, noise: bool) -> torch.Tensor:
         t_max = int(lengths[idx].max())
         it = torch.as_tensor(idx)
-        ob, mb = o[it, :t_max], m[it, :t_max]
+        clean, mb = o[it, :t_max], m[it, :t_max]
+        ob = clean
         if noise and cfg.input_noise > 0:
-            ob = ob + torch.randn(ob.shape, generator=gen) * math.sqrt(cfg.input_noise) * mb[..., None]
-        return _loss(model, ob, mb, y[it, :t_max], cfg.neg_weight, cfg.objective)
+            ob = clean + torch.randn(clean.shape, generator=gen) * math.sqrt(cfg.input_noise) * mb[..., None]
+        return _loss(model, ob, mb, y[it, :t_max], cfg.neg_weight, cfg.objective, clean)
 
     with progress_bar(cfg.epochs, "train", unit="epoch", enable=progress) as bar:
         for epoch in range(1, cfg.epochs + 1):
@@ -244,7 +247,7 @@ def train_model(model: TaskModel, obs: np.ndarray, mask: np.ndarray, labels: np.
     fit: dict[str, Any] = {"train_seconds": time.perf_counter() - t0, "epochs": done, "final_loss": epoch_loss,
                            "stopped": stopped}
     if len(val_rows):
-        fit.update(best_epoch=best_epoch, val_loss=best)
+        fit.update(best_epoch=best_epoch, val_loss=best, n_val=len(val_rows))
     return fit
 
 
