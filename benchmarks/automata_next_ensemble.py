@@ -2,9 +2,9 @@
 
 An experiment (issue 4, positive-only on random DFAs), not part of the benchmark. One ``next`` model
 varies a lot with its held-out split and initialisation (random-10-2-s100 seed 0: 0.905 in the library
-against 0.964 in the tuning script). This script trains K of them on the cell's accepted walks with
-the benchmark's own settings (``NEXT_TRAIN``, ``NEXT_DROPOUT``; model k has seed ``seed + 1000 k``, so
-model 0 is the benchmark cell's own model) and scores, after each added model, the single model, the
+against 0.964 in the tuning script). This script trains K of them on the cell's accepted walks as the
+benchmark's own cell does (:func:`run_cell` with ``objective="next"`` on the cell's data; model k has
+seed ``seed + 1000 k``, so model 0 is the benchmark cell's own model) and scores, after each added model, the single model, the
 arithmetic and the geometric mean of their P(valuation | prefix), at several ratios (the benchmark's
 decision is ratio 0.32: the running minimum of |Σ| × P > 0.32).
 
@@ -17,13 +17,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import tempfile
 import time
-from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 
 from pipeline.automata import benchmark as B
-from pipeline.automata import train as T
+from pipeline.automata.train import predict_proba, prefix_closed, sequence_metrics
+from pipeline.model import TaskModel
 
 RATIOS = (0.16, 0.24, 0.32, 0.4)
 
@@ -31,22 +33,20 @@ RATIOS = (0.16, 0.24, 0.32, 0.4)
 def run(task: str, seed: int, k: int) -> dict:
     dfa = B.resolve_task(task)
     bd = B._cell_data(dfa, "base", "positive", seed, {})
-    pos = B._positives(bd)
     ps: list[np.ndarray] = []
     out: dict = {"task": task, "seed": seed, "K": k}
     t0 = time.perf_counter()
     for j in range(k):
-        s = seed + 1000 * j
-        mcfg = T.model_config(dfa.n_atoms, dfa.n_states, "gru", 4, pos.symbols.shape[1], B.NEXT_DROPOUT,
-                            next_vocab=dfa.symbol_vectors())
-        model = T.build_model(mcfg, s)
-        T.train_model(model, pos.obs, pos.mask, None, replace(T.TrainConfig(seed=s), **B.NEXT_TRAIN))
-        ps.append(T.predict_proba(model, bd.test.obs, bd.test.mask))
+        with tempfile.TemporaryDirectory() as tmp:  # the cell writes its model; read it back
+            B.run_cell(dfa, "base", "gru", 4, seed + 1000 * j, protocol="positive", splits=bd, out_dir=tmp,
+                       objective="next")
+            model = TaskModel.from_pretrained(Path(tmp) / "model")
+        ps.append(predict_proba(model, bd.test.obs, bd.test.mask))
         geo = np.exp(np.mean(np.log(np.maximum(ps, 1e-9)), 0))
         for r in RATIOS:
             for name, p in (("single", ps[-1]), ("mean", np.mean(ps, 0)), ("geo", geo)):
-                pred = T.prefix_closed(p, bd.test.mask) > r / dfa.n_symbols
-                out[f"k{j + 1}_{name}_{r}"] = round(T.sequence_metrics(pred, bd.test.labels, bd.test.mask)["accuracy"], 3)
+                pred = prefix_closed(p, bd.test.mask) > r / dfa.n_symbols
+                out[f"k{j + 1}_{name}_{r}"] = round(sequence_metrics(pred, bd.test.labels, bd.test.mask)["accuracy"], 3)
     out["seconds"] = round(time.perf_counter() - t0)
     return out
 

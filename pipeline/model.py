@@ -11,6 +11,7 @@ This is the seam shared by the trainer, the key-step head, the planner and the a
     out_t, state = model.step(obs[:, t], state)   # incremental; equals forward on the prefix
     model.save_pretrained(dir); TaskModel.from_pretrained(dir)   # config.json + model.safetensors
     model.obs_likelihood(obs, mask)        # [B, T]  P(obs_t | obs_<t), models with a next-observation head
+    model.fit_next_start(obs, mask)        # its start distribution = first observations' frequencies
 
 Observations are either vectors (frozen pretrained embeddings, symbol valuations, explicit state
 vectors) or images. The optional *task-specific encoder* (paper eq. 3) maps each observation to a
@@ -419,23 +420,41 @@ class TaskModel(nn.Module):
         start = self.next_start.expand(latent.shape[0], 1, -1)
         return torch.cat([start, head(latent)], dim=1)
 
+    def obs_log_likelihood(self, obs: torch.Tensor, mask: torch.Tensor | None = None,
+                           latent: torch.Tensor | None = None, target_obs: torch.Tensor | None = None) -> torch.Tensor:
+        """log P(obs_t | obs_<t) under the next-observation head, ``[B, T]`` (0 on padding).
+
+        ``latent``: ``self(obs, mask).latent`` if the caller has it already (not recomputed);
+        ``target_obs``: the observations to score, if not ``obs`` (e.g. ``obs`` before input noise).
+        """
+        if latent is None:
+            latent = self(obs, mask).latent
+        logp = torch.log_softmax(self.next_logits(latent)[:, :-1], dim=-1)
+        ll = logp.gather(-1, self.vocab_index(obs if target_obs is None else target_obs)[..., None])[..., 0]
+        return ll if mask is None else ll * mask.to(ll.dtype)
+
     def next_loss(self, obs: torch.Tensor, mask: torch.Tensor, target_obs: torch.Tensor | None = None) -> torch.Tensor:
         """Mean cross-entropy of every real observation given its prefix (the self-supervised
-        objective of the next-observation head; the last latent state predicts nothing).
-        ``target_obs``: the observations to predict, if not ``obs`` (e.g. ``obs`` before input
-        noise was added)."""
-        logits = self.next_logits(self(obs, mask).latent)[:, :-1]
-        target = self.vocab_index(obs if target_obs is None else target_obs)
-        ce = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), target.reshape(-1), reduction="none")
-        w = mask.reshape(-1).to(ce.dtype)
-        return (ce * w).sum() / w.sum().clamp_min(1.0)
+        objective of the next-observation head; the last latent state predicts nothing)."""
+        ll = self.obs_log_likelihood(obs, mask, target_obs=target_obs)
+        return -ll.sum() / mask.sum().clamp_min(1).to(ll.dtype)
 
-    def obs_likelihood(self, obs: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    def obs_likelihood(self, obs: torch.Tensor, mask: torch.Tensor | None = None,
+                       latent: torch.Tensor | None = None) -> torch.Tensor:
         """P(obs_t | obs_<t) under the next-observation head, ``[B, T]`` (0 on padding)."""
-        out = self(obs, mask)
-        probs = torch.softmax(self.next_logits(out.latent)[:, :-1], dim=-1)
-        p = probs.gather(-1, self.vocab_index(obs)[..., None])[..., 0]
+        p = self.obs_log_likelihood(obs, mask, latent).exp()
         return p if mask is None else p * mask.to(p.dtype)
+
+    @torch.no_grad()
+    def fit_next_start(self, obs: torch.Tensor, mask: torch.Tensor) -> None:
+        """Set the start distribution to its maximum-likelihood value, the empirical distribution of
+        the sequences' first observations (floored at 1e-6). It has no input, so gradient steps only
+        approach that value: after 138 epochs an automata model (ltl0) still gave first valuations
+        that no training walk starts with P ≈ 0.03, above its decision threshold."""
+        self._need_next_head()
+        first = self.vocab_index(obs[mask[:, 0], 0])
+        freq = torch.bincount(first, minlength=self.next_start.numel()).float() / max(1, len(first))
+        self.next_start.copy_(freq.clamp_min(1e-6).log())
 
     # -- incremental evaluation -------------------------------------------------------------
     def init_state(self, batch_size: int) -> BackboneState:

@@ -545,6 +545,7 @@ def test_cli_cell_json_and_errors(tmp_path, capsys):
                           (["--seeds", "3"], "--seeds N (N >= 1) applies to --preset only"),
                           (["--preset", "quick", "--out", str(tmp_path / "q"), "--seeds", "0"], "--seeds N (N >= 1)"),
                           (["--model", "baselines", "--epochs", "3"], "--epochs and --max-seconds apply to LATMOS"),
+                          (["--objective", "next"], "--objective applies to one LATMOS cell with --protocol positive"),
                           (["--preset", "quick", "--out", str(tmp_path / "q"), "--train-max-len", "20"],
                            "--train-max-len applies to one cell")):
         rc = main(["automata", "--task", "ltl0", *bad_args, "--json"])

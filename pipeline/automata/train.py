@@ -242,24 +242,13 @@ def train_model(model: TaskModel, obs: np.ndarray, mask: np.ndarray, labels: np.
     if best_state is not None:
         model.load_state_dict(best_state)
     if cfg.objective == "next":
-        _fit_start_distribution(model, o[torch.as_tensor(rows)], m[torch.as_tensor(rows)])
+        model.fit_next_start(o[torch.as_tensor(rows)], m[torch.as_tensor(rows)])
     model.eval()
     fit: dict[str, Any] = {"train_seconds": time.perf_counter() - t0, "epochs": done, "final_loss": epoch_loss,
                            "stopped": stopped}
     if len(val_rows):
         fit.update(best_epoch=best_epoch, val_loss=best, n_val=len(val_rows))
     return fit
-
-
-@torch.no_grad()
-def _fit_start_distribution(model: TaskModel, obs: torch.Tensor, mask: torch.Tensor) -> None:
-    """Set the next-observation head's start distribution to its maximum-likelihood value, the
-    empirical distribution of the first observations (floored at 1e-6). It has no input, so gradient
-    steps only approach that value: after 138 epochs a ltl0 model still gave first valuations that
-    no training walk starts with P ≈ 0.03, above the decision threshold there."""
-    first = model.vocab_index(obs[mask[:, 0], 0])
-    freq = torch.bincount(first, minlength=model.next_start.numel()).float() / max(1, len(first))
-    model.next_start.copy_(freq.clamp_min(1e-6).log())
 
 
 @torch.no_grad()
@@ -278,7 +267,7 @@ def predict_proba(model: TaskModel, obs: np.ndarray, mask: np.ndarray, batch_siz
         o = torch.as_tensor(obs[i:i + batch_size], dtype=torch.float32)
         m = torch.as_tensor(mask[i:i + batch_size], dtype=torch.bool)
         out = model(o, m)
-        ps.append((model.obs_likelihood(o, m) if nxt else out.p_accept * m).numpy())
+        ps.append((model.obs_likelihood(o, m, out.latent) if nxt else out.p_accept * m).numpy())
         if return_latent:
             zs.append(out.latent.numpy())
     p = np.concatenate(ps) if ps else np.zeros(mask.shape, dtype=np.float32)
