@@ -451,6 +451,7 @@ def test_benchmark_writes_tables(tmp_path):
             "table2_variants": ["noisy-0.1", "novel"], "table2_hidden_factor": 1, "table2_rank_factor": 1,
             "table2_extract": {"novel": ["attention"]},
             "positive_tasks": ["ltl1"], "positive_backbones": ["gru"], "positive_hidden_factor": 1,
+            "positive_objectives": ["accept", "next"],
             "extract": True, "data": {"n_train": 40, "n_test": 30, "max_len": 5}, "train": {"epochs": 1}}
     res = run_benchmark(spec, 1, tmp_path, progress=False)
     for f in ("results.json", "table1.md", "table2.md", "table_positive.md", "table_extraction.md",
@@ -480,14 +481,23 @@ def test_benchmark_writes_tables(tmp_path):
         [e["agreement"] for e in before]
     assert again["missing_cells"] == 0
     # a positive cell decided by another threshold is left alone (its accuracy would not match), said so
-    pos_ex = next(f for f in (tmp_path / "cells").glob("cell_*extract=True*protocol=positive*.json"))
+    # both positive learners are cells of their own (the 'next' one under its own decision rule), with rows
+    from pipeline.automata.benchmark import NEXT_DECISION, NEXT_RATIO
+
+    nxt = [c for c in res["cells"] if c.get("objective") == "next"]
+    assert len(nxt) == 1 and nxt[0]["decision"] == NEXT_DECISION and "extraction" in nxt[0]
+    assert "next-valuation head on the positives alone" in res["tables"]["table_positive"]
+    next_file = next((tmp_path / "cells").glob("cell_*objective=next*.json"))
+    assert f"threshold={NEXT_RATIO}" in next_file.name
+    pos_ex = next(f for f in (tmp_path / "cells").glob("cell_*extract=True*protocol=positive*.json")
+                  if "objective" not in f.name)
     old_rule = {**json.loads(pos_ex.read_text()), "decision": "running min of P(accept) > 0.2"}
     pos_ex.write_text(json.dumps(old_rule))
     with pytest.warns(UserWarning, match="1 positive-protocol cell.*another rule"):
         assert reextract(tmp_path) == len(before) - 1
     assert json.loads(pos_ex.read_text()) == old_rule
     # --only runs a subset (forced: recomputed) and still tables the whole preset from the cache
-    pos_cell = next(iter((tmp_path / "cells").glob("cell_*protocol=positive*.json")))
+    pos_cell = next(f for f in (tmp_path / "cells").glob("cell_*protocol=positive*.json") if "objective" not in f.name)
     # cell ids carry the data a cell runs with: the positive protocol's longer training walks too
     assert "train_max_len15" in pos_cell.name
     from pipeline.automata.benchmark import POSITIVE_THRESHOLD
