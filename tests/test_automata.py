@@ -272,6 +272,30 @@ def test_extraction_exports_aalpy_dot(trained_parity, tmp_path):
     assert label_dfa(d).n_states == 2  # the fresh rejecting initial merges with parity state 0
 
 
+def test_sample_prefixes_keeps_the_rare_short_ones():
+    """A state that only two short prefixes reach is in the sample (a uniform one missed it on ltl1)."""
+    from pipeline.automata.extract import sample_prefixes
+
+    rng = np.random.default_rng(0)
+    walks = np.full((400, 30), -1)
+    walks[:, :] = rng.integers(0, 4, size=(400, 30))
+    walks[:200, 0] = 0  # most walks start with 0; the rare first steps 3 then 1 or 2 occur once each
+    walks[200:, 0] = 1
+    walks[0, :2] = [3, 1]
+    walks[1, :2] = [3, 2]
+    walks[2, 10:] = -1  # padding is not a step
+    got = sample_prefixes(walks, 25, 100, np.random.default_rng(1))
+    keys = {tuple(u.tolist()) for u in got}
+    assert len(got) == len(keys) == 100
+    assert {(0,), (1,), (3,), (3, 1), (3, 2)} <= keys
+    assert [len(u) for u in got] == sorted(len(u) for u in got) and max(map(len, got)) <= 25
+    assert all((u >= 0).all() for u in got)
+    again = sample_prefixes(walks, 25, 100, np.random.default_rng(1))
+    assert [u.tolist() for u in again] == [u.tolist() for u in got]  # seeded
+    few = sample_prefixes(walks[:2, :3], 25, 100, np.random.default_rng(1))
+    assert [u.tolist() for u in few] == [[3], [3, 1], [3, 2], [3, 1, walks[0, 2]], [3, 2, walks[1, 2]]]
+
+
 def test_signature_extraction_recovers_parity(trained_parity):
     from pipeline.automata.extract import agreement, extract_best, extract_dfa_signature, label_dfa
 

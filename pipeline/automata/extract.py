@@ -28,7 +28,7 @@ from pipeline.automata.train import predict_proba, prefix_closed, sequence_metri
 from pipeline.model import TaskModel
 
 __all__ = ["ExtractionResult", "extract_dfa", "extract_dfa_signature", "extract_best", "label_dfa", "agreement",
-           "generalise_guards", "merge_small_classes"]
+           "generalise_guards", "merge_small_classes", "sample_prefixes"]
 
 #: cluster counts tried (48 and 64 were added when an SSM cell chose 32, the top of the range, at
 #: 0.990 agreement with its model; with 64 it chose 48 at 1.000)
@@ -246,6 +246,29 @@ def merge_small_classes(classes: np.ndarray, cls: np.ndarray, min_size: int) -> 
 
 
 @torch.no_grad()
+def sample_prefixes(symbols: np.ndarray, max_len: int, max_prefixes: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """The distinct non-empty prefixes (up to ``max_len`` steps) of the sequences ``symbols`` (``-1``
+    padded), at most ``max_prefixes`` of them: the ``max_prefixes // 2`` shortest (in order of first
+    occurrence within a length), then a uniform sample of the rest, shortest first.
+
+    A uniform sample alone misses states that only a few short prefixes reach: on ltl1 the walks
+    leave two of the six liveness states for good after one or two steps, so 2 of 28 181 distinct
+    prefixes reach each, and a uniform 800 held none of them (3 classes extracted, agreement with
+    the truth 0.436 on seed 0 of the ``next`` cell; with the shortest half, the true 6 states).
+    """
+    seen: dict[bytes, np.ndarray] = {}
+    for r in symbols:
+        r = r[r >= 0]
+        for t in range(1, min(len(r), max_len) + 1):
+            seen.setdefault(r[:t].astype(np.int16).tobytes(), r[:t])
+    prefixes = sorted(seen.values(), key=len)  # stable sort: first occurrence within a length
+    if len(prefixes) <= max_prefixes:
+        return prefixes
+    n_short = max_prefixes // 2
+    rest = np.sort(rng.choice(len(prefixes) - n_short, size=max_prefixes - n_short, replace=False)) + n_short
+    return prefixes[:n_short] + [prefixes[i] for i in rest]
+
+
 def extract_dfa_signature(model: TaskModel, atoms: list[str], symbols: np.ndarray, seed: int = 0,
                           threshold: float = 0.5, max_prefixes: int = 800, reps: int = 3,
                           name: str = "extracted",
@@ -276,14 +299,7 @@ def extract_dfa_signature(model: TaskModel, atoms: list[str], symbols: np.ndarra
     s_max = max(len(s) for s in suffixes)
     max_len = int(getattr(model.config, "max_len", 1 << 30))
     # unique training prefixes short enough for prefix + symbol + suffix to fit the model
-    seen: dict[bytes, np.ndarray] = {}
-    for r in symbols:
-        r = r[r >= 0]
-        for t in range(1, min(len(r), max_len - s_max - 1) + 1):
-            seen.setdefault(r[:t].astype(np.int16).tobytes(), r[:t])
-    prefixes = list(seen.values())
-    if len(prefixes) > max_prefixes:
-        prefixes = [prefixes[i] for i in rng.choice(len(prefixes), size=max_prefixes, replace=False)]
+    prefixes = sample_prefixes(symbols, max_len - s_max - 1, max_prefixes, rng)
 
     known: dict[bytes, np.ndarray] = {}  # signature per prefix: the class-size candidates share representatives
 
