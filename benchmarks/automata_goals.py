@@ -55,21 +55,25 @@ def main(path: str) -> int:
         out.append(f"- Table II {variant}, LATMOS attention ≥ {goal}: mean {a:.3f} "
                    f"({', '.join(f'{t} {_mean(v):.3f}' for t, v in sorted(by.items()))}){extra} — "
                    f"**{'met' if a >= goal else 'missed'}**")
-    rp = {(c["task"], c["seed"]): c["accuracy"] for c in cells
-          if c.get("model") == "rpni" and c.get("protocol") == "positive" and c.get("symbolize") == "exact"}
+    # RPNI on the same data as each learner: the ``next`` cells have their own walks and test draw
+    rp = defaultdict(list)
+    for c in cells:
+        if c.get("model") == "rpni" and c.get("protocol") == "positive" and c.get("symbolize") == "exact":
+            rp[(c.get("objective", "accept"), c["task"])].append(c["accuracy"])
     pos = [c for c in lat if c["protocol"] == "positive"]
-    lines, ok = [], True
-    for task in sorted({c["task"] for c in pos}):
-        best = {}
-        for c in pos:
-            if c["task"] == task:
-                best.setdefault(c["model"], []).append(c["accuracy"])
-        r = _mean([v for (t, _), v in rp.items() if t == task])
-        m, a = max(((k, _mean(v)) for k, v in best.items()), key=lambda kv: kv[1])
-        ok &= a >= r - 0.02
-        lines.append(f"{task}: {m} {a:.3f} vs RPNI {r:.3f}")
-    out.append(f"- Positive-only LATMOS within 0.02 of RPNI (true liveness labels): {'; '.join(lines)} — "
-               f"**{'met' if ok and lines else 'missed'}**")
+    verdicts, any_ok = [], False
+    for model in sorted({c["model"] for c in pos}):  # one learner must hold on every task, not the best per task
+        obj = "next" if model.endswith("-next") else "accept"
+        lines, ok = [], True
+        for task in sorted({c["task"] for c in pos}):
+            a = _mean([c["accuracy"] for c in pos if c["model"] == model and c["task"] == task])
+            r = _mean(rp.get((obj, task)) or rp.get(("accept", task), []))
+            ok &= a >= r - 0.02
+            lines.append(f"{task} {a:.3f} vs {r:.3f}")
+        any_ok |= ok
+        verdicts.append(f"{model} ({'within' if ok else 'not within'} on every task): {'; '.join(lines)}")
+    out.append("- Positive-only LATMOS within 0.02 of RPNI (true liveness labels, on the learner's own data): "
+               + " | ".join(verdicts) + f" — **{'met' if any_ok and verdicts else 'missed'}**")
     same = defaultdict(list)  # context, not a goal: RPNI given exactly LATMOS's training set and labels
     for c in cells:
         if c.get("model") == "rpni-synthesized" and c.get("protocol") == "positive" and c.get("symbolize") == "exact":

@@ -10,7 +10,11 @@ decision is ratio 0.32: the running minimum of |Σ| × P > 0.32).
 
 It prints one JSON object per cell: ``k<j>_<single|mean|geo>_<ratio>`` = sequence accuracy.
 
-    python benchmarks/automata_next_ensemble.py --task random-10-2-s100 --seed 0 [--k 3]
+    python benchmarks/automata_next_ensemble.py --task random-10-2-s100 --seed 0 [--k 3] [--train-max-len 36]
+
+``automata_next_ensemble.jsonl`` was written with the 36-step walks the ``next`` cells had then
+(``--train-max-len 36``); by default the script now uses the cells' walks of today
+(``NEXT_TRAIN_LEN_FACTOR``).
 """
 
 from __future__ import annotations
@@ -30,11 +34,11 @@ from pipeline.model import TaskModel
 RATIOS = (0.16, 0.24, 0.32, 0.4)
 
 
-def run(task: str, seed: int, k: int) -> dict:
+def run(task: str, seed: int, k: int, train_max_len: int | None = None) -> dict:
     dfa = B.resolve_task(task)
-    bd = B._cell_data(dfa, "base", "positive", seed, {})
+    bd = B._cell_data(dfa, "base", "positive", seed, {"train_max_len": train_max_len}, "next")
     ps: list[np.ndarray] = []
-    out: dict = {"task": task, "seed": seed, "K": k}
+    out: dict = {"task": task, "seed": seed, "K": k, "train_max_len": bd.info["train_max_len"]}
     t0 = time.perf_counter()
     for j in range(k):
         with tempfile.TemporaryDirectory() as tmp:  # the cell writes its model; read it back
@@ -56,8 +60,10 @@ def main() -> None:
     ap.add_argument("--task", required=True)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--k", type=int, default=3, help="models in the ensemble")
+    ap.add_argument("--train-max-len", type=int, default=None,
+                    help="longest training walk (default: the next cells' own, NEXT_TRAIN_LEN_FACTOR x max_len)")
     args = ap.parse_args()
-    print(json.dumps(run(args.task, args.seed, args.k)))
+    print(json.dumps(run(args.task, args.seed, args.k, args.train_max_len)))
 
 
 if __name__ == "__main__":

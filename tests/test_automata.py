@@ -219,6 +219,8 @@ def test_dataset_variants_and_no_overlap():
     assert cell_data_kw("positive")["train_max_len"] == 36  # 3 x max_len by default ...
     assert cell_data_kw("positive", {"max_len": 5})["train_max_len"] == 15
     assert cell_data_kw("positive", {"train_max_len": 7})["train_max_len"] == 7  # ... unless given
+    assert cell_data_kw("positive", objective="next")["train_max_len"] == 72  # the 'next' learner: 6 x max_len
+    assert cell_data_kw("positive", {"train_max_len": 7}, "next")["train_max_len"] == 7
     assert "train_max_len" not in cell_data_kw("paper")
     with pytest.raises(LatmosConfigError, match="train_max_len must be positive"):
         make_dataset(d, "base", "positive", train_max_len=0)
@@ -508,11 +510,20 @@ def test_benchmark_writes_tables(tmp_path):
     # both positive learners are cells of their own (the 'next' one under its own decision rule), with rows
     from pipeline.automata.benchmark import NEXT_DECISION, NEXT_RATIO
 
-    nxt = [c for c in res["cells"] if c.get("objective") == "next"]
+    nxt = [c for c in res["cells"] if c.get("objective") == "next" and c["model"].startswith("latmos")]
     assert len(nxt) == 1 and nxt[0]["decision"] == NEXT_DECISION and "extraction" in nxt[0]
     assert "next-valuation head on the positives alone" in res["tables"]["table_positive"]
     next_file = next((tmp_path / "cells").glob("cell_*objective=next*.json"))
     assert f"threshold={NEXT_RATIO}" in next_file.name
+    # its longer walks (NEXT_TRAIN_LEN_FACTOR x max_len), and the RPNI reference on the same data
+    from pipeline.automata.benchmark import NEXT_TRAIN_LEN_FACTOR
+
+    assert nxt[0]["train_max_len"] == NEXT_TRAIN_LEN_FACTOR * 5 and f"train_max_len{NEXT_TRAIN_LEN_FACTOR * 5}" in next_file.name
+    ref = [c for c in res["cells"] if c["model"] == "rpni" and c.get("objective") == "next"]
+    assert len(ref) == 1 and ref[0]["train_max_len"] == nxt[0]["train_max_len"] and ref[0]["n_test"] == nxt[0]["n_test"]
+    assert "RPNI, true liveness labels, on the `next` cells' data" in res["tables"]["table_positive"]
+    rpni_rows = [line for line in res["tables"]["table_positive"].splitlines() if line.startswith("| RPNI, true")]
+    assert len(rpni_rows) == 2  # one on each learner's data, not the two mixed
     pos_ex = next(f for f in (tmp_path / "cells").glob("cell_*extract=True*protocol=positive*.json")
                   if "objective" not in f.name)
     old_rule = {**json.loads(pos_ex.read_text()), "decision": "running min of P(accept) > 0.2"}

@@ -53,6 +53,17 @@ POSITIVE_TRAIN: dict[str, Any] = {"epochs": 20, "weight_decay": 0.1, "max_second
 #: tasks: factor 1 (max_len 12) 0.789 / 0.932, factor 2 0.812 / 0.969, factor 3 0.923 / 0.964.
 #: About three times the training steps of factor 1, hence the larger wall-clock cap above.
 POSITIVE_TRAIN_LEN_FACTOR = 3
+#: positive protocol, learner ``next``: its accepted training walks are up to this many times
+#: ``max_len`` long (still 1000 walks; the ``accept`` learner keeps POSITIVE_TRAIN_LEN_FACTOR, where
+#: a cell already trains for 221-603 s). Every step of a walk is a next-valuation target, so longer
+#: walks are more data on the same states, and the GRU memorises them less. Tuned on
+#: random-10-2-s100 / s101 (never on the benchmark tasks) with the preset's other ``next``
+#: settings, sequence accuracy at NEXT_RATIO: factor 3 (36 steps) 0.905 / 0.962 (s100 seeds 0 / 1,
+#: the library's cells) and 0.995 (s101 seed 0), factor 6 (72 steps) 0.996 / 0.997 and 0.998
+#: (dropout and ratio as tuned at factor 3, not retuned). The test sets differ between factors
+#: (the test draw follows the training draw in the seeded stream), so the preset also runs the RPNI
+#: reference on these cells' own data.
+NEXT_TRAIN_LEN_FACTOR = 6
 #: positive protocol: a prefix is live iff the running minimum of P(accept) over its prefixes exceeds
 #: this. Retuned for the 36-step training walks on random-10-2-s100 / s101, seeds 0-1 (never on the
 #: benchmark tasks), where the errors at 0.2 were mostly live prefixes rejected: mean sequence
@@ -157,17 +168,20 @@ def resolve_task(task: str | DFA | None = None, task_file: str | Path | None = N
     return load_task(task)
 
 
-def cell_data_kw(protocol: str, data: dict[str, Any] | None = None) -> dict[str, Any]:
+def cell_data_kw(protocol: str, data: dict[str, Any] | None = None, objective: str = "accept") -> dict[str, Any]:
     """The data settings a cell runs with: :data:`DEFAULTS`, then the overrides ``data``; on the
-    positive protocol ``train_max_len`` defaults to :data:`POSITIVE_TRAIN_LEN_FACTOR` × ``max_len``."""
+    positive protocol ``train_max_len`` defaults to :data:`POSITIVE_TRAIN_LEN_FACTOR` × ``max_len``
+    (learner ``objective="next"``: :data:`NEXT_TRAIN_LEN_FACTOR` × ``max_len``)."""
     kw = {**DEFAULTS, **(data or {})}
     if protocol == "positive" and kw.get("train_max_len") is None:
-        kw["train_max_len"] = POSITIVE_TRAIN_LEN_FACTOR * int(kw["max_len"])
+        factor = NEXT_TRAIN_LEN_FACTOR if objective == "next" else POSITIVE_TRAIN_LEN_FACTOR
+        kw["train_max_len"] = factor * int(kw["max_len"])
     return kw
 
 
-def _cell_data(dfa: DFA, variant: str, protocol: str, seed: int, data_kw: dict[str, Any]) -> BenchmarkData:
-    return make_dataset(dfa, variant, protocol, seed=seed, **cell_data_kw(protocol, data_kw))
+def _cell_data(dfa: DFA, variant: str, protocol: str, seed: int, data_kw: dict[str, Any],
+               objective: str = "accept") -> BenchmarkData:
+    return make_dataset(dfa, variant, protocol, seed=seed, **cell_data_kw(protocol, data_kw, objective))
 
 
 def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str = "attention",
@@ -219,7 +233,7 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
             raise LatmosConfigError(f"splits were made on task {sd.name!r}, the cell's task is {dfa.name!r}")
         if data:
             raise LatmosConfigError("give data overrides or prepared splits, not both")
-    bd = splits if splits is not None else _cell_data(dfa, variant, protocol, seed, data or {})
+    bd = splits if splits is not None else _cell_data(dfa, variant, protocol, seed, data or {}, objective)
     tcfg = TrainConfig(seed=seed)
     if protocol == "positive":
         tcfg = replace(tcfg, **(NEXT_TRAIN if nxt else POSITIVE_TRAIN))
@@ -249,7 +263,7 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
         "final_loss": fit["final_loss"], **{k: fit[k] for k in ("best_epoch", "val_loss", "n_val") if k in fit},
         **({"decision": NEXT_DECISION if nxt else POSITIVE_DECISION} if protocol == "positive" else {}),
         **{k: v for k, v in bd.info.items()},
-        "train_config": tcfg.to_dict(), "data": cell_data_kw(protocol, data) if splits is None else "splits passed in",
+        "train_config": tcfg.to_dict(), "data": cell_data_kw(protocol, data, objective) if splits is None else "splits passed in",
     }
     if out_dir is not None:
         model.save_pretrained(Path(out_dir) / "model")
@@ -362,7 +376,7 @@ def reference_sequences(bd: BenchmarkData, seed: int, data: dict[str, Any] | Non
 def run_baselines(task: str | DFA | None = None, variant: str = "base", seed: int = 0, protocol: str = "paper",
                   rank_factors: list[float] | tuple[float, ...] = (1,), task_file: str | Path | None = None,
                   data: dict[str, Any] | None = None, symbolize_modes: tuple[str, ...] = ("exact", "threshold"),
-                  methods: tuple[str, ...] = BASELINE_METHODS) -> list[dict[str, Any]]:
+                  methods: tuple[str, ...] = BASELINE_METHODS, objective: str = "accept") -> list[dict[str, Any]]:
     """ALERGIA, spectral learning (one row per rank factor) and RPNI on the same data as :func:`run_cell`.
 
     ``symbolize_modes``: ``exact`` (symbols = exact observation vectors, the paper's setting) and/or
@@ -370,12 +384,16 @@ def run_baselines(task: str | DFA | None = None, variant: str = "base", seed: in
     ``positive`` protocol ``rpni`` is the upper reference (true liveness labels, full random tails)
     and ``rpni-synthesized`` RPNI on LATMOS's own training set and labels (slow there: RPNI has to
     stay consistent with every noisy 0-label); the paper protocol has no ``rpni-synthesized`` row.
+    ``objective``: on the data of which LATMOS learner (``next``: its longer walks,
+    :data:`NEXT_TRAIN_LEN_FACTOR`; such rows carry ``"objective": "next"``).
     """
     unknown = set(methods) - set(BASELINE_METHODS)
     if unknown:
         raise LatmosConfigError(f"baseline methods {sorted(unknown)}: choose from {', '.join(BASELINE_METHODS)}")
+    if objective not in POSITIVE_OBJECTIVES:
+        raise LatmosConfigError(f"objective {objective!r}: choose {' or '.join(POSITIVE_OBJECTIVES)}")
     dfa = resolve_task(task, task_file)
-    bd = _cell_data(dfa, variant, protocol, seed, data or {})
+    bd = _cell_data(dfa, variant, protocol, seed, data or {}, objective)
     label_kind = "accept" if protocol == "paper" else "live"
     if protocol == "positive" and "rpni" in methods:
         full, n_dropped = reference_sequences(bd, seed, data)
@@ -387,7 +405,8 @@ def run_baselines(task: str | DFA | None = None, variant: str = "base", seed: in
         base = {"task": dfa.name, "variant": variant, "protocol": protocol, "seed": seed, "symbolize": mode,
                 "n_train": len(bd.train), "n_test": len(bd.test), "vocab": vocab,
                 "test_overlap_raw": bd.info.get("test_overlap_raw"),
-                **{k: bd.info[k] for k in ("novel_frac", "heldout_transitions") if k in bd.info}}
+                **{k: bd.info[k] for k in ("novel_frac", "heldout_transitions", "train_max_len") if k in bd.info},
+                **({"objective": objective} if objective != "accept" else {})}
         runs: list[tuple[str, dict[str, Any], dict[str, Any]]] = []
         if "alergia" in methods:
             runs.append(("alergia", {}, run_alergia(tr, bd.train.labels, te, vocab, protocol)))
@@ -475,6 +494,11 @@ def _plan(preset: dict[str, Any], seeds: list[int]) -> list[tuple[str, dict[str,
         for task in preset["positive_tasks"]:
             jobs.append(("baselines", dict(task=task, variant="base", seed=seed, protocol="positive",
                                            rank_factors=(preset["table2_rank_factor"],), **pos_methods)))
+            if "next" in preset.get("positive_objectives", ()):
+                # the upper reference on the ``next`` cells' own data (longer walks, another test draw)
+                jobs.append(("baselines", dict(task=task, variant="base", seed=seed, protocol="positive",
+                                               rank_factors=(preset["table2_rank_factor"],), methods=("rpni",),
+                                               objective="next")))
             for bb in preset["positive_backbones"]:
                 for obj in preset.get("positive_objectives", ["accept"]):
                     jobs.append(("cell", dict(task=task, variant="base", backbone=bb,
@@ -522,7 +546,8 @@ def run_benchmark(preset: str | dict[str, Any] = "quick", seeds: int | list[int]
     alts = ([only] if isinstance(only, str) else list(only)) if only else []
 
     def job_id(kind: str, kw: dict[str, Any]) -> str:
-        eff = cell_data_kw(kw["protocol"], data_kw)  # what the cell runs with, so a changed default is a new id
+        # what the cell runs with, so a changed default is a new id
+        eff = cell_data_kw(kw["protocol"], data_kw, kw.get("objective", "accept"))
         extra: dict[str, Any] = {"data": eff} if eff != DEFAULTS else {}
         if kind == "cell" and kw["protocol"] == "positive":
             # its decision rule (cells of another are not reused)
@@ -673,7 +698,9 @@ def write_tables(cells: list[dict[str, Any]], spec: dict[str, Any], out: Path) -
     tables["table2"] = "\n".join(lines) + "\n"
     # ---- positive-only
     ptasks = spec["positive_tasks"]
-    pos = _select(cells, protocol="positive")
+    pos_all = _select(cells, protocol="positive")
+    # rows on the data of the ``accept`` learner; the ``next`` learner's data (longer walks) apart
+    pos = [c for c in pos_all if c.get("objective", "accept") == "accept" or c["model"].startswith("latmos")]
     lines = ["Positive-only protocol — test labels = liveness; sequence-level accuracy (mean ± std over seeds).", "",
              "| model | " + " | ".join(ptasks) + " |", "|---" * (len(ptasks) + 1) + "|"]
     for bb in spec["positive_backbones"]:
@@ -681,8 +708,11 @@ def write_tables(cells: list[dict[str, Any]], spec: dict[str, Any], out: Path) -
         lines.append(f"| LATMOS ({bb}), positives + synthesized negatives, prefix-closed decision | "
                      + " | ".join(vals) + " |")
         if "next" in spec.get("positive_objectives", ()):
-            vals = [_ms([c["accuracy"] for c in _select(pos, model=f"latmos-{bb}-next", task=t)]) for t in ptasks]
-            lines.append(f"| LATMOS ({bb}), next-valuation head on the positives alone, prefix-closed decision | "
+            nxt = _select(pos, model=f"latmos-{bb}-next")
+            steps = sorted({c["train_max_len"] for c in nxt if "train_max_len" in c})
+            vals = [_ms([c["accuracy"] for c in _select(nxt, task=t)]) for t in ptasks]
+            lines.append(f"| LATMOS ({bb}), next-valuation head on the positives alone, prefix-closed decision"
+                         + (f" (walks ≤ {'/'.join(map(str, steps))} steps)" if steps else "") + " | "
                          + " | ".join(vals) + " |")
     for label, sel in [("RPNI, true liveness labels, full random tails (upper reference)", dict(model="rpni")),
                        ("RPNI on LATMOS's training set (synthesized labels), prefix-closed decision",
@@ -693,7 +723,12 @@ def write_tables(cells: list[dict[str, Any]], spec: dict[str, Any], out: Path) -
         if not any(got):
             continue  # a baseline the preset does not run (the paper preset has no rpni-synthesized)
         lines.append(f"| {label} | " + " | ".join(_ms([c["accuracy"] for c in g]) for g in got) + " |")
-    noise = [c.get("train_label_noise") for c in pos if c.get("train_label_noise") is not None]
+    ref_next = [_select(pos_all, task=t, symbolize="exact", model="rpni", objective="next") for t in ptasks]
+    if any(ref_next):
+        lines.append("| RPNI, true liveness labels, on the `next` cells' data (their walks and test draw) | "
+                     + " | ".join(_ms([c["accuracy"] for c in g]) for g in ref_next) + " |")
+    noise = [c.get("train_label_noise") for c in pos
+             if c.get("train_label_noise") is not None and c.get("objective", "accept") == "accept"]
     if noise:
         lines += ["", f"Share of synthesized 0-labels that are in fact live prefixes: {100 * np.mean(noise):.0f} % "
                   "on average (the label noise positive-only training has to live with)."]

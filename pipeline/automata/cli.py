@@ -55,7 +55,7 @@ def add_subparser(subparsers) -> None:
     c.add_argument("--max-len", type=int, help="longest walk (default 12)")
     c.add_argument("--train-max-len", type=int,
                    help="longest training walk, if not --max-len (test sequences stay <= --max-len; "
-                        "default: --max-len, and 3 x --max-len with --protocol positive)")
+                        "default: --max-len; with --protocol positive 3 x --max-len, 6 x with --objective next)")
     c.add_argument("--novel-frac", type=float,
                    help="--variant novel: share of the reachable (state, valuation) transitions held out of training (default 0.25)")
     c.add_argument("--epochs", type=int, help="maximum training epochs")
