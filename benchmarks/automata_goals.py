@@ -67,7 +67,7 @@ def main(path: str) -> int:
         lines, ok = [], True
         for task in sorted({c["task"] for c in pos}):
             a = _mean([c["accuracy"] for c in pos if c["model"] == model and c["task"] == task])
-            r = _mean(rp.get((obj, task)) or rp.get(("accept", task), []))
+            r = _mean(rp.get((obj, task), []))  # nan (not within) if that reference is missing
             ok &= a >= r - 0.02
             lines.append(f"{task} {a:.3f} vs {r:.3f}")
         any_ok |= ok

@@ -523,7 +523,9 @@ def test_benchmark_writes_tables(tmp_path):
     assert len(ref) == 1 and ref[0]["train_max_len"] == nxt[0]["train_max_len"] and ref[0]["n_test"] == nxt[0]["n_test"]
     assert "RPNI, true liveness labels, on the `next` cells' data" in res["tables"]["table_positive"]
     rpni_rows = [line for line in res["tables"]["table_positive"].splitlines() if line.startswith("| RPNI, true")]
-    assert len(rpni_rows) == 2  # one on each learner's data, not the two mixed
+    assert len(rpni_rows) == 2 and not any("±" in line for line in rpni_rows)  # 1 seed: one cell each, not the two mixed
+    ref_accept = [c for c in res["cells"] if c["model"] == "rpni" and c["protocol"] == "positive" and "objective" not in c]
+    assert [c["train_max_len"] for c in ref_accept] == [15] and ref[0]["train_max_len"] == 30
     pos_ex = next(f for f in (tmp_path / "cells").glob("cell_*extract=True*protocol=positive*.json")
                   if "objective" not in f.name)
     old_rule = {**json.loads(pos_ex.read_text()), "decision": "running min of P(accept) > 0.2"}
@@ -590,7 +592,7 @@ def test_cli_cell_json_and_errors(tmp_path, capsys):
                           (["--seeds", "3"], "--seeds N (N >= 1) applies to --preset only"),
                           (["--preset", "quick", "--out", str(tmp_path / "q"), "--seeds", "0"], "--seeds N (N >= 1)"),
                           (["--model", "baselines", "--epochs", "3"], "--epochs and --max-seconds apply to LATMOS"),
-                          (["--objective", "next"], "--objective applies to one LATMOS cell with --protocol positive"),
+                          (["--objective", "next"], "--objective applies to one cell with --protocol positive"),
                           (["--preset", "quick", "--out", str(tmp_path / "q"), "--train-max-len", "20"],
                            "--train-max-len applies to one cell")):
         rc = main(["automata", "--task", "ltl0", *bad_args, "--json"])
@@ -605,6 +607,11 @@ def test_cli_cell_json_and_errors(tmp_path, capsys):
                    "--n-train", "30", "--n-test", "20", "--max-len", "4", *extra, "--epochs", "1", "--json"])
         cell = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
         assert rc == 0 and cell["train_max_len"] == want == cell["data"]["train_max_len"] and cell["max_len"] == 4
+    # the baselines on the 'next' learner's data (its longer walks: 6 x --max-len), tagged so
+    rc = main(["automata", "--task", "ltl1", "--protocol", "positive", "--model", "baselines", "--objective", "next",
+               "--n-train", "30", "--n-test", "20", "--max-len", "4", "--json"])
+    rows = json.loads(capsys.readouterr().out)
+    assert rc == 0 and {(r["objective"], r["train_max_len"]) for r in rows} == {("next", 24)}
     # a task whose every possible test sequence is a training one: an error, not accuracy 0 on 0 sequences
     rc = main(["automata", "--task-file", str(write(tmp_path, GOOD, "good.json")), "--n-train", "40",
                "--max-len", "1", "--epochs", "1", "--json"])
@@ -697,3 +704,7 @@ def test_next_learner_positive_only():
         run_cell(**{**kw, "protocol": "paper"})
     with pytest.raises(LatmosConfigError, match="objective 'nxt': choose accept or next"):
         run_cell(**{**kw, "objective": "nxt"})
+    from pipeline.automata.benchmark import run_baselines
+
+    with pytest.raises(LatmosConfigError, match="objective 'next' names a positive-protocol learner's data"):
+        run_baselines("ltl1", protocol="paper", objective="next", data=kw["data"])

@@ -368,7 +368,7 @@ def reference_sequences(bd: BenchmarkData, seed: int, data: dict[str, Any] | Non
         (the split, how many test copies were dropped).
     """
     lengths = {k: bd.info[k] for k in ("max_len", "train_max_len") if k in bd.info}  # the cell's walks
-    full = _cell_data(bd.dfa, bd.variant, bd.protocol, seed, {**lengths, **(data or {}), "neg_tail": "full"}).train
+    full = _cell_data(bd.dfa, bd.variant, bd.protocol, seed, {**(data or {}), **lengths, "neg_tail": "full"}).train
     keep = not_in(full.symbols, set(sequence_keys(bd.test.symbols)))
     return Split(full.symbols[keep], full.labels[keep], full.obs[keep]), int((~keep).sum())
 
@@ -392,6 +392,8 @@ def run_baselines(task: str | DFA | None = None, variant: str = "base", seed: in
         raise LatmosConfigError(f"baseline methods {sorted(unknown)}: choose from {', '.join(BASELINE_METHODS)}")
     if objective not in POSITIVE_OBJECTIVES:
         raise LatmosConfigError(f"objective {objective!r}: choose {' or '.join(POSITIVE_OBJECTIVES)}")
+    if objective != "accept" and protocol != "positive":
+        raise LatmosConfigError(f"objective {objective!r} names a positive-protocol learner's data; the paper protocol has one")
     dfa = resolve_task(task, task_file)
     bd = _cell_data(dfa, variant, protocol, seed, data or {}, objective)
     label_kind = "accept" if protocol == "paper" else "live"

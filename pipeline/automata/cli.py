@@ -104,8 +104,9 @@ def handle(args) -> int:
         raise LatmosConfigError("--novel-frac applies to one cell with --variant novel only")
     if args.seeds is not None and (not args.preset or args.seeds < 1):
         raise LatmosConfigError("--seeds N (N >= 1) applies to --preset only; one cell takes --seed N")
-    if args.objective != "accept" and (args.preset or args.model == "baselines" or args.protocol != "positive"):
-        raise LatmosConfigError("--objective applies to one LATMOS cell with --protocol positive")
+    if args.objective != "accept" and (args.preset or args.protocol != "positive"):
+        raise LatmosConfigError("--objective applies to one cell with --protocol positive (with --model baselines: "
+                                "the baselines on that learner's data)")
     if args.model == "baselines" and not args.preset and (args.epochs is not None or args.max_seconds is not None):
         raise LatmosConfigError("--epochs and --max-seconds apply to LATMOS training, not to --model baselines")
     if args.preset:
@@ -133,7 +134,7 @@ def handle(args) -> int:
             return 0
     if args.model == "baselines":
         rows = benchmark.run_baselines(dfa, args.variant, args.seed, args.protocol,
-                                       tuple(args.rank_factor or [1.0]), data=_data_kw(args))
+                                       tuple(args.rank_factor or [1.0]), data=_data_kw(args), objective=args.objective)
         if args.json:
             print(json.dumps(rows))
         else:

@@ -245,7 +245,6 @@ def merge_small_classes(classes: np.ndarray, cls: np.ndarray, min_size: int) -> 
     return classes[kept], new_cls.ravel()
 
 
-@torch.no_grad()
 def sample_prefixes(symbols: np.ndarray, max_len: int, max_prefixes: int, rng: np.random.Generator) -> list[np.ndarray]:
     """The distinct non-empty prefixes (up to ``max_len`` steps) of the sequences ``symbols`` (``-1``
     padded), at most ``max_prefixes`` of them: the ``max_prefixes // 2`` shortest (in order of first
@@ -269,6 +268,7 @@ def sample_prefixes(symbols: np.ndarray, max_len: int, max_prefixes: int, rng: n
     return prefixes[:n_short] + [prefixes[i] for i in rest]
 
 
+@torch.no_grad()
 def extract_dfa_signature(model: TaskModel, atoms: list[str], symbols: np.ndarray, seed: int = 0,
                           threshold: float = 0.5, max_prefixes: int = 800, reps: int = 3,
                           name: str = "extracted",
