@@ -725,10 +725,10 @@ def write_tables(cells: list[dict[str, Any]], spec: dict[str, Any], out: Path) -
         if not any(got):
             continue  # a baseline the preset does not run (the paper preset has no rpni-synthesized)
         lines.append(f"| {label} | " + " | ".join(_ms([c["accuracy"] for c in g]) for g in got) + " |")
-    ref_next = [_select(pos_all, task=t, symbolize="exact", model="rpni", objective="next") for t in ptasks]
-    if any(ref_next):
-        lines.append("| RPNI, true liveness labels, on the `next` cells' data (their walks and test draw) | "
-                     + " | ".join(_ms([c["accuracy"] for c in g]) for g in ref_next) + " |")
+        ref_next = [_select(pos_all, task=t, symbolize="exact", model="rpni", objective="next") for t in ptasks]
+        if sel["model"] == "rpni" and any(ref_next):  # the same reference on the ``next`` cells' data, next to it
+            lines.append("| RPNI, true liveness labels, on the `next` cells' data (their walks and test draw) | "
+                         + " | ".join(_ms([c["accuracy"] for c in g]) for g in ref_next) + " |")
     noise = [c.get("train_label_noise") for c in pos
              if c.get("train_label_noise") is not None and c.get("objective", "accept") == "accept"]
     if noise:
