@@ -700,11 +700,19 @@ def test_next_learner_positive_only():
     train_model(model, pos.obs, pos.mask, None, TrainConfig(objective="next", epochs=1))
     freq = np.bincount(pos.symbols[:, 0], minlength=dfa.n_symbols) / len(pos)
     assert np.allclose(torch.softmax(model.next_start, 0).detach().numpy(), np.maximum(freq, 1e-6), atol=1e-5)
+    # misuse of train_model: one-line errors, nothing trained
+    plain = build_model(model_config(dfa.n_atoms, dfa.n_states, "gru", 1, 18))
+    with pytest.raises(LatmosConfigError, match=r"objective 'next' needs a model with a next-observation head"):
+        train_model(plain, pos.obs, pos.mask, None, TrainConfig(objective="next", epochs=1))
+    with pytest.raises(LatmosConfigError, match="objective 'accept' needs per-prefix labels"):
+        train_model(plain, pos.obs, pos.mask, None, TrainConfig(epochs=1))
+    with pytest.raises(LatmosConfigError, match="val_frac 0.5 leaves no training or no held-out sequence of 1"):
+        train_model(model, pos.obs[:1], pos.mask[:1], None, TrainConfig(objective="next", epochs=1, val_frac=0.5))
     with pytest.raises(LatmosConfigError, match="objective 'next' is a positive-protocol learner"):
         run_cell(**{**kw, "protocol": "paper"})
     with pytest.raises(LatmosConfigError, match="objective 'nxt': choose accept or next"):
         run_cell(**{**kw, "objective": "nxt"})
     from pipeline.automata.benchmark import run_baselines
 
-    with pytest.raises(LatmosConfigError, match="objective 'next' names a positive-protocol learner's data"):
+    with pytest.raises(LatmosConfigError, match="objective 'next' is a positive-protocol learner; the paper protocol trains 'accept' on its own data"):
         run_baselines("ltl1", protocol="paper", objective="next", data=kw["data"])

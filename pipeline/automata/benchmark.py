@@ -25,6 +25,7 @@ from pipeline.automata.data import BenchmarkData, Split, make_dataset, not_in, r
 from pipeline.automata.dfa import DFA, load_dfa, load_task
 from pipeline.automata.extract import agreement, extract_best, generalise_guards, label_dfa
 from pipeline.automata.train import (
+    OBJECTIVES,
     TrainConfig,
     build_model,
     model_config,
@@ -96,7 +97,17 @@ NEXT_RATIO = 0.32
 NEXT_DECISION = f"running min of |valuations| x P(valuation | prefix) > {NEXT_RATIO}"
 #: learners of a positive-protocol LATMOS cell: ``accept`` (acceptance head on positives + synthesized
 #: negatives, the LATMOS claim) and ``next`` (next-observation head on the positives alone)
-POSITIVE_OBJECTIVES = ("accept", "next")
+POSITIVE_OBJECTIVES = OBJECTIVES
+
+
+def _check_objective(objective: str, protocol: str) -> None:
+    """A cell's or a baseline run's learner: one of :data:`POSITIVE_OBJECTIVES`, ``next`` only on the
+    positive protocol (the paper protocol has one learner and one data set)."""
+    if objective not in POSITIVE_OBJECTIVES:
+        raise LatmosConfigError(f"objective {objective!r}: choose {' or '.join(POSITIVE_OBJECTIVES)}")
+    if objective != "accept" and protocol != "positive":
+        raise LatmosConfigError(f"objective {objective!r} is a positive-protocol learner; the paper protocol "
+                                "trains 'accept' on its own data")
 #: novel variant: variance of the Gaussian noise added afresh to every training batch's observations,
 #: a smoothness prior over the valuation space that helps generalise an edge's guard to valuations
 #: never seen on it (tuned on three other LTLf formulas, never on the benchmark tasks: sequence
@@ -218,10 +229,7 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
         ``step_accuracy``, ``protocol``, ``n_train``, ``n_test``, ``train_seconds`` and more.
     """
     dfa = resolve_task(task, task_file)
-    if objective not in POSITIVE_OBJECTIVES:
-        raise LatmosConfigError(f"objective {objective!r}: choose {' or '.join(POSITIVE_OBJECTIVES)}")
-    if objective != "accept" and protocol != "positive":
-        raise LatmosConfigError(f"objective {objective!r} is a positive-protocol learner; the paper protocol trains 'accept'")
+    _check_objective(objective, protocol)
     nxt = objective == "next"
     t0 = time.perf_counter()
     if splits is not None:
@@ -390,10 +398,7 @@ def run_baselines(task: str | DFA | None = None, variant: str = "base", seed: in
     unknown = set(methods) - set(BASELINE_METHODS)
     if unknown:
         raise LatmosConfigError(f"baseline methods {sorted(unknown)}: choose from {', '.join(BASELINE_METHODS)}")
-    if objective not in POSITIVE_OBJECTIVES:
-        raise LatmosConfigError(f"objective {objective!r}: choose {' or '.join(POSITIVE_OBJECTIVES)}")
-    if objective != "accept" and protocol != "positive":
-        raise LatmosConfigError(f"objective {objective!r} names a positive-protocol learner's data; the paper protocol has one")
+    _check_objective(objective, protocol)
     dfa = resolve_task(task, task_file)
     bd = _cell_data(dfa, variant, protocol, seed, data or {}, objective)
     label_kind = "accept" if protocol == "paper" else "live"
@@ -703,6 +708,8 @@ def write_tables(cells: list[dict[str, Any]], spec: dict[str, Any], out: Path) -
     pos_all = _select(cells, protocol="positive")
     # rows on the data of the ``accept`` learner; the ``next`` learner's data (longer walks) apart
     pos = [c for c in pos_all if c.get("objective", "accept") == "accept" or c["model"].startswith("latmos")]
+    # the upper reference again on the ``next`` cells' data, tabled next to the other RPNI row
+    ref_next = [_select(pos_all, task=t, symbolize="exact", model="rpni", objective="next") for t in ptasks]
     lines = ["Positive-only protocol — test labels = liveness; sequence-level accuracy (mean ± std over seeds).", "",
              "| model | " + " | ".join(ptasks) + " |", "|---" * (len(ptasks) + 1) + "|"]
     for bb in spec["positive_backbones"]:
@@ -725,8 +732,7 @@ def write_tables(cells: list[dict[str, Any]], spec: dict[str, Any], out: Path) -
         if not any(got):
             continue  # a baseline the preset does not run (the paper preset has no rpni-synthesized)
         lines.append(f"| {label} | " + " | ".join(_ms([c["accuracy"] for c in g]) for g in got) + " |")
-        ref_next = [_select(pos_all, task=t, symbolize="exact", model="rpni", objective="next") for t in ptasks]
-        if sel["model"] == "rpni" and any(ref_next):  # the same reference on the ``next`` cells' data, next to it
+        if sel["model"] == "rpni" and any(ref_next):
             lines.append("| RPNI, true liveness labels, on the `next` cells' data (their walks and test draw) | "
                          + " | ".join(_ms([c["accuracy"] for c in g]) for g in ref_next) + " |")
     noise = [c.get("train_label_noise") for c in pos

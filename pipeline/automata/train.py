@@ -27,7 +27,7 @@ from pipeline.errors import LatmosConfigError, require_int, require_real
 from pipeline.model import TaskModel, TaskModelConfig
 from pipeline.optim import lr_factor
 
-__all__ = ["TrainConfig", "model_config", "build_model", "train_model", "predict_proba", "prefix_closed", "sequence_metrics"]
+__all__ = ["OBJECTIVES", "TrainConfig", "model_config", "build_model", "train_model", "predict_proba", "prefix_closed", "sequence_metrics"]
 
 BACKBONES = ("attention", "gru", "ssm")
 OBJECTIVES = ("accept", "next")
