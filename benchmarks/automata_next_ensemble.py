@@ -6,7 +6,9 @@ against 0.964 in the tuning script). This script trains K of them on the cell's 
 benchmark's own cell does (:func:`run_cell` with ``objective="next"`` on the cell's data; model k has
 seed ``seed + 1000 k``, so model 0 is the benchmark cell's own model) and scores, after each added model, the single model, the
 arithmetic and the geometric mean of their P(valuation | prefix), at several ratios (the benchmark's
-decision is ratio 0.32: the running minimum of |Σ| × P > 0.32).
+decision is ratio 0.32: the running minimum of |Σ| × P > 0.32). It scores the models' P alone: the
+cells' decision has since (2026-12-17) updated P with the training walks through the prefix
+(``NEXT_PRIOR_STRENGTH``), so model 0's ``single`` numbers are a cell's ``model_only`` accuracy.
 
 It prints one JSON object per cell: ``k<j>_<single|mean|geo>_<ratio>`` = sequence accuracy.
 

@@ -35,7 +35,8 @@ import pyarrow.parquet as pq
 from pipeline.errors import LatmosConfigError, LatmosDataError
 from pipeline.io import atomic_path
 
-__all__ = ["SequenceSet", "take_sequences", "synthesize", "plan_negatives", "NegativePlan", "write_sequences", "read_sequences", "step_labels"]
+__all__ = ["SequenceSet", "take_sequences", "synthesize", "plan_negatives", "NegativePlan", "write_sequences", "read_sequences", "step_labels",
+           "prefix_hashes", "extend_hash"]
 
 _P = np.uint64(1_000_003)  # rolling-hash multiplier for step-id prefixes
 
@@ -122,9 +123,10 @@ def take_sequences(meta: pd.DataFrame, split: str) -> SequenceSet:
                        np.asarray(take_uids, dtype=object), split)
 
 
-def _prefix_hashes(steps: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+def prefix_hashes(steps: np.ndarray, offsets: np.ndarray, padded: bool = False) -> np.ndarray:
     """Rolling hashes of all step-id prefixes: ``out[offsets[t] + t + j]`` hashes ``steps[t][:j]``,
-    j = 0..L_t (so each take has L_t + 1 entries)."""
+    j = 0..L_t (so each take has L_t + 1 entries). With ``padded`` the ``[n, max L + 1]`` array
+    instead, ``out[t, j]`` for j ≤ L_t (entries past a take's end hash no prefix of it)."""
     lengths = np.diff(offsets)
     n, max_len = len(lengths), int(lengths.max(initial=0))
     dense = np.zeros((n, max_len), dtype=np.uint64)
@@ -135,11 +137,14 @@ def _prefix_hashes(steps: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     with np.errstate(over="ignore"):
         for j in range(max_len):  # loop over positions (≤ the longest take), vectorised over takes
             h[:, j + 1] = h[:, j] * _P + dense[:, j]
+    if padded:
+        return h
     keep = np.arange(max_len + 1)[None, :] <= lengths[:, None]
     return h[keep]
 
 
-def _extend_hash(h: np.ndarray, step: np.ndarray) -> np.ndarray:
+def extend_hash(h: np.ndarray, step: np.ndarray) -> np.ndarray:
+    """The :func:`prefix_hashes` hash of each prefix ``h`` extended by one ``step``."""
     with np.errstate(over="ignore"):
         return h * _P + step.astype(np.uint64) + np.uint64(1)
 
@@ -196,7 +201,7 @@ def plan_negatives(steps: np.ndarray, offsets: np.ndarray, pool_steps: np.ndarra
     choice = draw(neg_take[neg_of_pos])
 
     # Reject first replacements that continue a real prefix.
-    hashes = _prefix_hashes(steps, offsets)
+    hashes = prefix_hashes(steps, offsets)
     valid = np.unique(hashes)  # sorted
 
     def is_valid(h: np.ndarray) -> np.ndarray:
@@ -206,12 +211,12 @@ def plan_negatives(steps: np.ndarray, offsets: np.ndarray, pool_steps: np.ndarra
     base = offsets[:-1] + np.arange(n_take)  # index of the empty-prefix hash of each positive
     first_idx = neg_offsets[:-1] + neg_dev  # flat position of each negative's first replaced step
     prefix_h = hashes[base[neg_take] + neg_dev]  # hash of s_0..s_{i-1} per negative
-    bad = is_valid(_extend_hash(prefix_h, pool_steps[choice[first_idx]]))
+    bad = is_valid(extend_hash(prefix_h, pool_steps[choice[first_idx]]))
     rounds = 0
     while bad.any() and rounds < max_redraws:
         redo = first_idx[bad]
         choice[redo] = draw(neg_take[bad])
-        bad[bad] = is_valid(_extend_hash(prefix_h[bad], pool_steps[choice[redo]]))
+        bad[bad] = is_valid(extend_hash(prefix_h[bad], pool_steps[choice[redo]]))
         rounds += 1
     keep = None
     if bad.any():  # no deviating draw found (usually: every choice continues a real prefix): drop those

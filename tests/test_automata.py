@@ -150,6 +150,43 @@ def test_prefix_closed_dfa_and_decision():
     assert np.allclose(prefix_closed(p, m), [[0.9, 0.1, 0.1, 0.0], [0.7, 0.6, 0.0, 0.0]])
 
 
+def test_long_cell_ids_stay_distinct():
+    """A cell id too long for a file name is cut with a digest: the fields at its end still count."""
+    from pipeline.automata.benchmark import MAX_CELL_ID, _cell_id, _short_id
+
+    kw = dict(backbone="gru", protocol="positive", seed=0, task="t" * 200)
+    a, b = (_short_id(_cell_id("cell", variant=v, **kw)) for v in ("noisy-0.1", "noisy-0.2"))  # at the end
+    assert a != b and len(a) == len(b) == MAX_CELL_ID and a.startswith("cell_backbone=gru")
+    short = _cell_id("cell", seed=0, task="ltl0")
+    assert _short_id(short) == short
+
+
+def test_next_posterior_counts_by_hand():
+    """The ``next`` learner's P updated with the training walks through the same prefix."""
+    from pipeline.automata.train import next_posterior
+
+    train = np.array([[0, 1, -1], [0, 1, 2], [0, 2, -1], [1, -1, -1]])
+    seqs = np.array([[0, 1, 2], [0, 3, -1], [3, 0, -1], [1, 0, -1]])
+    p = np.array([[0.5, 0.4, 0.2], [0.5, 0.1, 0.0], [0.2, 0.3, 0.0], [0.5, 0.6, 0.0]])
+    q = next_posterior(p, seqs, train, 2.0)
+    # empty prefix: 4 walks continue it, 3 with 0 and 1 with 1; prefix (0): 3 walks, 2 with 1, none with 3;
+    # prefix (0, 1): 1 walk continues it, with 2; prefix (1): no walk continues it; prefix (3): none has it
+    want = [[(3 + 2 * .5) / 6, (2 + 2 * .4) / 5, (1 + 2 * .2) / 3],
+            [(3 + 2 * .5) / 6, (0 + 2 * .1) / 5, 0.0],
+            [(0 + 2 * .2) / 6, 0.3, 0.0],
+            [(1 + 2 * .5) / 6, 0.6, 0.0]]
+    assert q.dtype == np.float32 and np.allclose(q, want)
+    assert np.allclose(next_posterior(p, seqs, train, 0.0)[0], [3 / 4, 2 / 3, 1.0])  # the counts alone where seen
+    assert np.allclose(next_posterior(p, seqs, train[:0], 5.0), p)  # no training walk: the model unchanged
+    for bad in (-1.0, float("nan"), "2"):
+        with pytest.raises(LatmosConfigError, match="strength"):
+            next_posterior(p, seqs, train, bad)
+    with pytest.raises(LatmosConfigError, match="same"):
+        next_posterior(p[:, :2], seqs, train, 1.0)
+    with pytest.raises(LatmosConfigError, match="train_symbols has -1 padding before"):
+        next_posterior(p, seqs, np.array([[0, -1, 1]]), 1.0)
+
+
 # -- data -----------------------------------------------------------------------------------------
 
 def test_negative_synthesis_vectorised_and_seeded():
@@ -508,13 +545,15 @@ def test_benchmark_writes_tables(tmp_path):
     assert again["missing_cells"] == 0
     # a positive cell decided by another threshold is left alone (its accuracy would not match), said so
     # both positive learners are cells of their own (the 'next' one under its own decision rule), with rows
-    from pipeline.automata.benchmark import NEXT_DECISION, NEXT_RATIO
+    from pipeline.automata.benchmark import NEXT_DECISION, NEXT_PRIOR_STRENGTH, NEXT_RATIO
 
     nxt = [c for c in res["cells"] if c.get("objective") == "next" and c["model"].startswith("latmos")]
     assert len(nxt) == 1 and nxt[0]["decision"] == NEXT_DECISION and "extraction" in nxt[0]
     assert "next-valuation head on the positives alone" in res["tables"]["table_positive"]
     next_file = next((tmp_path / "cells").glob("cell_*objective=next*.json"))
-    assert f"threshold={NEXT_RATIO}" in next_file.name
+    assert f"threshold={NEXT_RATIO}" in next_file.name and f"prior={NEXT_PRIOR_STRENGTH}" in next_file.name
+    assert "P updated with the training walks" in res["tables"]["table_positive"]
+    assert "the same model's P alone" in res["tables"]["table_positive"]
     # its longer walks (NEXT_TRAIN_LEN_FACTOR x max_len), and the RPNI reference on the same data
     from pipeline.automata.benchmark import NEXT_TRAIN_LEN_FACTOR
 
@@ -686,6 +725,7 @@ def test_next_learner_positive_only():
     assert 1 <= a["best_epoch"] <= a["epochs"] and a["val_loss"] > 0 and 0 < a["n_val"] < 400
     # 1.000 when written (10 s); about a third of this test set's prefixes are dead
     assert a["accuracy"] >= 0.95, {k: a[k] for k in ("accuracy", "stopped", "epochs", "best_epoch", "train_seconds")}
+    assert set(a["model_only"]) == {"accuracy", "step_accuracy"}  # the model's P without the walks' evidence
     b = run_cell(**kw)
     assert (a["accuracy"], a["final_loss"], a["best_epoch"]) == (b["accuracy"], b["final_loss"], b["best_epoch"])
     # the start distribution is set to its maximum-likelihood value: the first valuations' frequencies

@@ -29,6 +29,7 @@ from pipeline.automata.train import (
     TrainConfig,
     build_model,
     model_config,
+    next_posterior,
     predict_proba,
     prefix_closed,
     sequence_metrics,
@@ -94,7 +95,22 @@ NEXT_TRAIN: dict[str, Any] = {"objective": "next", "epochs": 200, "weight_decay"
                               "patience": 15, "max_seconds": 600.0}
 NEXT_DROPOUT = 0.5
 NEXT_RATIO = 0.32
-NEXT_DECISION = f"running min of |valuations| x P(valuation | prefix) > {NEXT_RATIO}"
+#: positive protocol, learner ``next``: the P of the decision is the model's prediction updated with
+#: the training walks through the same prefix (:func:`pipeline.automata.train.next_posterior`), the
+#: model a Dirichlet prior of this many walks. Without it the learner failed where a state is rare:
+#: tuning tasks with a transient start state (LTLf "(p0 U p1) & G F p2", "(p0 U (p1 | p2)) & G F p3",
+#: "(p1 U p0) & F p2 & F p3"; written after ltl0 showed that failure, and never a reported task),
+#: where learning the start state is worth 0.003 nats of the 2.1-2.8 a step (measured with the
+#: generator's own table), below the held-out loss's noise, so the GRU stays a unigram model and
+#: dropout 0, learning rate 0.01, 1 or 2 layers, hidden factor 12, per-walk loss or patience 40
+#: did not change that. Sequence accuracy at NEXT_RATIO, mean of 11 tuning cells (those three,
+#: the first two with seeds 0 and 1; random-10-2-s100 seeds 0-1, random-10-2-s101, random-6-4-s100,
+#: "(p0 U (p1 & X p2)) | G !p1" seeds 0-1): model alone 0.942, strength 10 0.965, 20 0.972, 30 0.976,
+#: 40 (kept) 0.977, 50 0.976, 70 0.976; the transient-start tasks 0.922-0.954 → 0.981-0.995, the
+#: random DFAs unchanged (0.996-0.998), random-6-4-s100 0.870 → 0.873.
+NEXT_PRIOR_STRENGTH = 40.0
+NEXT_DECISION = (f"running min of |valuations| x P(valuation | prefix) > {NEXT_RATIO}, P = (training walks continuing the "
+                 f"prefix with it + {NEXT_PRIOR_STRENGTH:g} x model P) / (training walks continuing the prefix + {NEXT_PRIOR_STRENGTH:g})")
 #: learners of a positive-protocol LATMOS cell: ``accept`` (acceptance head on positives + synthesized
 #: negatives, the LATMOS claim) and ``next`` (next-observation head on the positives alone)
 POSITIVE_OBJECTIVES = OBJECTIVES
@@ -259,6 +275,10 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
                       progress=progress)
     p = predict_proba(model, bd.test.obs, bd.test.mask)
     threshold = decision_threshold(protocol, objective, dfa.n_symbols)
+    model_only: dict[str, float] = {}
+    if nxt:  # the model's prediction alone, then with the training walks' evidence (the decision)
+        model_only = sequence_metrics(prefix_closed(p, bd.test.mask) > threshold, bd.test.labels, bd.test.mask)
+        p = next_posterior(p, bd.test.symbols, train_split.symbols, NEXT_PRIOR_STRENGTH)
     pred = prefix_closed(p, bd.test.mask) > threshold if protocol == "positive" else p > threshold
     metrics = sequence_metrics(pred, bd.test.labels, bd.test.mask)
     result: dict[str, Any] = {
@@ -270,6 +290,7 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
         "train_seconds": fit["train_seconds"], "epochs": fit["epochs"], "stopped": fit["stopped"],
         "final_loss": fit["final_loss"], **{k: fit[k] for k in ("best_epoch", "val_loss", "n_val") if k in fit},
         **({"decision": NEXT_DECISION if nxt else POSITIVE_DECISION} if protocol == "positive" else {}),
+        **({"model_only": model_only} if nxt else {}),
         **{k: v for k, v in bd.info.items()},
         "train_config": tcfg.to_dict(), "data": cell_data_kw(protocol, data, objective) if splits is None else "splits passed in",
     }
@@ -460,6 +481,21 @@ def _cell_id(kind: str, **kw: Any) -> str:
     return re.sub(r"[^A-Za-z0-9=._+-]+", "", raw.replace(", ", "+").replace("/", "-"))
 
 
+#: cell ids (file names) up to this long are used as they are
+MAX_CELL_ID = 200
+
+
+def _short_id(cid: str) -> str:
+    """``cid``, or when it is longer than :data:`MAX_CELL_ID` its head and a digest of the whole (200 characters): the
+    keys are sorted, so a plain cut drops ``seed``, ``task``, ``threshold`` and ``variant`` from the
+    end, and two cells that differ only there would share one cached file."""
+    if len(cid) <= MAX_CELL_ID:
+        return cid
+    import hashlib
+
+    return cid[:MAX_CELL_ID - 20] + "_sha" + hashlib.sha256(cid.encode()).hexdigest()[:16]
+
+
 def _cached(out: Path, cid: str, fn, force: bool = False, compute: bool = True):
     """The cell ``cid`` cached as ``out/cells/<cid>.json``, computed by ``fn`` (and written) when it
     is missing or unreadable, or when ``force``. With ``compute=False`` nothing is computed (``force``
@@ -552,18 +588,20 @@ def run_benchmark(preset: str | dict[str, Any] = "quick", seeds: int | list[int]
     jobs = _plan(spec, seed_list)
     alts = ([only] if isinstance(only, str) else list(only)) if only else []
 
-    def job_id(kind: str, kw: dict[str, Any]) -> str:
-        # what the cell runs with, so a changed default is a new id
+    def job_id(kind: str, kw: dict[str, Any], full: bool = False) -> str:
+        # what the cell runs with, so a changed default is a new id (``full``: never shortened)
         eff = cell_data_kw(kw["protocol"], data_kw, kw.get("objective", "accept"))
         extra: dict[str, Any] = {"data": eff} if eff != DEFAULTS else {}
         if kind == "cell" and kw["protocol"] == "positive":
             # its decision rule (cells of another are not reused)
             extra["threshold"] = decision_threshold("positive", kw.get("objective", "accept"))
+            if kw.get("objective") == "next":
+                extra["prior"] = NEXT_PRIOR_STRENGTH
         cid = _cell_id(kind, **kw, **extra)
-        return cid if len(cid) < 200 else cid[:200]
+        return cid if full else _short_id(cid)
 
     def chosen(kind: str, kw: dict[str, Any]) -> bool:
-        return not alts or any(all(part in job_id(kind, kw) for part in alt.split(",")) for alt in alts)
+        return not alts or any(all(part in job_id(kind, kw, full=True) for part in alt.split(",")) for alt in alts)
 
     if alts and not any(chosen(kind, kw) for kind, kw in jobs):
         raise LatmosConfigError(f"--only {' / '.join(alts)}: no cell of the {name} preset matches")
@@ -719,10 +757,13 @@ def write_tables(cells: list[dict[str, Any]], spec: dict[str, Any], out: Path) -
         if "next" in spec.get("positive_objectives", ()):
             nxt = _select(pos, model=f"latmos-{bb}-next")
             steps = sorted({c["train_max_len"] for c in nxt if "train_max_len" in c})
+            walks = f" (walks ≤ {'/'.join(map(str, steps))} steps)" if steps else ""
             vals = [_ms([c["accuracy"] for c in _select(nxt, task=t)]) for t in ptasks]
-            lines.append(f"| LATMOS ({bb}), next-valuation head on the positives alone, prefix-closed decision"
-                         + (f" (walks ≤ {'/'.join(map(str, steps))} steps)" if steps else "") + " | "
-                         + " | ".join(vals) + " |")
+            lines.append(f"| LATMOS ({bb}), next-valuation head on the positives alone, prefix-closed decision, "
+                         f"P updated with the training walks through the prefix{walks} | " + " | ".join(vals) + " |")
+            alone = [_ms([c["model_only"]["accuracy"] for c in _select(nxt, task=t) if "model_only" in c]) for t in ptasks]
+            if any(v != "–" for v in alone):
+                lines.append(f"| LATMOS ({bb}), the same model's P alone{walks} | " + " | ".join(alone) + " |")
     for label, sel in [("RPNI, true liveness labels, full random tails (upper reference)", dict(model="rpni")),
                        ("RPNI on LATMOS's training set (synthesized labels), prefix-closed decision",
                         dict(model="rpni-synthesized")),
@@ -799,7 +840,7 @@ def reextract(out: str | Path, pattern: str = "*") -> int:
     """Redo the automaton extraction of every cached extraction cell from its saved model.
 
     Data are regenerated from the cell's seed (deterministic), so only the extraction changes.
-    ``pattern`` narrows the cells (a glob on the cell id). Returns the number of cells updated.
+    ``pattern`` narrows the cells (a glob on the cell id; an id longer than :data:`MAX_CELL_ID` is matched on its shortened file name). Returns the number of cells updated.
     """
     from pipeline.model import TaskModel
 

@@ -27,7 +27,8 @@ from pipeline.errors import LatmosConfigError, require_int, require_real
 from pipeline.model import TaskModel, TaskModelConfig
 from pipeline.optim import lr_factor
 
-__all__ = ["OBJECTIVES", "TrainConfig", "model_config", "build_model", "train_model", "predict_proba", "prefix_closed", "sequence_metrics"]
+__all__ = ["OBJECTIVES", "TrainConfig", "model_config", "build_model", "train_model", "predict_proba", "next_posterior", "prefix_closed",
+           "sequence_metrics"]
 
 BACKBONES = ("attention", "gru", "ssm")
 OBJECTIVES = ("accept", "next")
@@ -274,6 +275,63 @@ def predict_proba(model: TaskModel, obs: np.ndarray, mask: np.ndarray, batch_siz
     if return_latent:
         return p, (np.concatenate(zs) if zs else np.zeros((*mask.shape, model.config.hidden_dim), np.float32))
     return p
+
+
+def next_posterior(p: np.ndarray, symbols: np.ndarray, train_symbols: np.ndarray, strength: float) -> np.ndarray:
+    """A ``next`` model's P(valuation_t | prefix) updated with the training walks through that prefix.
+
+    The model's prediction is the prior, a Dirichlet of ``strength`` pseudo-walks; the evidence are
+    the training walks (all of ``train_symbols``: the benchmark passes its training split, the walks
+    held out for early stopping included) that pass through the same prefix u (the exact symbols):
+    ``(c(u·v) + strength × p) / (n(u) + strength)``, with n(u) the walks that continue u and c(u·v)
+    those that continue it with v. A prefix that no training walk continues keeps the model's ``p``;
+    ``strength`` 0 reads the counts alone where there are any. The empty prefix is a prefix like any other. This
+    is what a likelihood-trained model cannot do for itself when a state is rare: on a task where
+    the walks leave their start state after one or two steps, that state's steps carry about 0.1 %
+    of the next-valuation loss, and the model predicts the valuations that kill it about as likely
+    as anywhere else — while the training walks through the short prefixes, each continued dozens
+    of times, never show them.
+
+    Args:
+        p: ``[N, T]`` model probabilities of the sequences' own valuations (:func:`predict_proba`).
+        symbols: ``[N, T]`` the sequences' valuation ids, ``-1`` padded on the right.
+        train_symbols: ``[M, T']`` the training walks' valuation ids, ``-1`` padded on the right.
+        strength: the prior's weight in walks (≥ 0).
+
+    Returns:
+        ``[N, T]`` float32, 0 on padding.
+    """
+    from pipeline.augment import prefix_hashes
+
+    require_real("strength", strength, low=0.0, strict=False)
+    p, symbols, train_symbols = np.asarray(p), np.asarray(symbols), np.asarray(train_symbols)
+    if symbols.ndim != 2 or train_symbols.ndim != 2 or p.shape != symbols.shape:
+        raise LatmosConfigError(f"next_posterior: p {p.shape} and symbols {symbols.shape} must be the same [N, T], "
+                                f"train_symbols 2-D (got {train_symbols.shape})")
+
+    def hashes(sym: np.ndarray, width: int, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """``[n, width + 1]`` prefix hashes (column j: the first j symbols) and the length mask ``[n, width]``."""
+        mask = sym >= 0
+        if (mask[:, 1:] & ~mask[:, :-1]).any():
+            raise LatmosConfigError(f"next_posterior: {name} has -1 padding before a valuation (pad on the right only)")
+        lengths = mask.sum(1)
+        h = prefix_hashes(sym[mask], np.concatenate([[0], np.cumsum(lengths)]), padded=True)
+        return np.pad(h, ((0, 0), (0, width + 1 - h.shape[1]))), mask
+
+    def lookup(keys: np.ndarray, counted: np.ndarray) -> np.ndarray:
+        uniq, n = np.unique(counted, return_counts=True)
+        at = np.minimum(np.searchsorted(uniq, keys), max(0, len(uniq) - 1))
+        return np.where(uniq[at] == keys, n[at], 0) if len(uniq) else np.zeros(keys.shape, np.int64)
+
+    th, tmask = hashes(train_symbols, train_symbols.shape[1], "train_symbols")
+    h, mask = hashes(symbols, symbols.shape[1], "symbols")
+    n_u = lookup(h[:, :-1][mask], th[:, :-1][tmask])  # training walks that continue prefix u
+    c_uv = lookup(h[:, 1:][mask], th[:, 1:][tmask])  # ... and continue it with this valuation
+    pm = p[mask].astype(np.float64)
+    out = np.zeros(p.shape, dtype=np.float32)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out[mask] = np.where(n_u > 0, (c_uv + strength * pm) / (n_u + strength), pm)
+    return out
 
 
 def prefix_closed(p: np.ndarray, mask: np.ndarray) -> np.ndarray:
