@@ -36,7 +36,7 @@ from pipeline.errors import LatmosConfigError, LatmosDataError
 from pipeline.io import atomic_path
 
 __all__ = ["SequenceSet", "take_sequences", "synthesize", "plan_negatives", "NegativePlan", "write_sequences", "read_sequences", "step_labels",
-           "prefix_hashes", "extend_hash"]
+           "padded_prefix_hashes", "hash_counter"]
 
 _P = np.uint64(1_000_003)  # rolling-hash multiplier for step-id prefixes
 
@@ -123,28 +123,52 @@ def take_sequences(meta: pd.DataFrame, split: str) -> SequenceSet:
                        np.asarray(take_uids, dtype=object), split)
 
 
-def prefix_hashes(steps: np.ndarray, offsets: np.ndarray, padded: bool = False) -> np.ndarray:
+def _hash_columns(dense: np.ndarray) -> np.ndarray:
+    """``[n, L + 1]`` rolling hashes of the rows of ``dense`` (``[n, L]`` uint64 of step id + 1, 0 past
+    a row's end): column j hashes the row's first j steps (past its end: no prefix of any row)."""
+    h = np.zeros((dense.shape[0], dense.shape[1] + 1), dtype=np.uint64)
+    with np.errstate(over="ignore"):
+        for j in range(dense.shape[1]):  # loop over positions (≤ the longest row), vectorised over rows
+            h[:, j + 1] = h[:, j] * _P + dense[:, j]
+    return h
+
+
+def _prefix_hashes(steps: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     """Rolling hashes of all step-id prefixes: ``out[offsets[t] + t + j]`` hashes ``steps[t][:j]``,
-    j = 0..L_t (so each take has L_t + 1 entries). With ``padded`` the ``[n, max L + 1]`` array
-    instead, ``out[t, j]`` for j ≤ L_t (entries past a take's end hash no prefix of it)."""
+    j = 0..L_t (so each take has L_t + 1 entries)."""
     lengths = np.diff(offsets)
     n, max_len = len(lengths), int(lengths.max(initial=0))
     dense = np.zeros((n, max_len), dtype=np.uint64)
     mask = _ragged_arange(lengths)
     take_of = np.repeat(np.arange(n), lengths)
     dense[take_of, mask] = steps.astype(np.uint64) + np.uint64(1)
-    h = np.zeros((n, max_len + 1), dtype=np.uint64)
-    with np.errstate(over="ignore"):
-        for j in range(max_len):  # loop over positions (≤ the longest take), vectorised over takes
-            h[:, j + 1] = h[:, j] * _P + dense[:, j]
-    if padded:
-        return h
     keep = np.arange(max_len + 1)[None, :] <= lengths[:, None]
-    return h[keep]
+    return _hash_columns(dense)[keep]
 
 
-def extend_hash(h: np.ndarray, step: np.ndarray) -> np.ndarray:
-    """The :func:`prefix_hashes` hash of each prefix ``h`` extended by one ``step``."""
+def padded_prefix_hashes(symbols: np.ndarray) -> np.ndarray:
+    """The same hashes for ``[n, T]`` ids padded with ``-1`` on the right: ``[n, T + 1]``, column j
+    hashing a row's first j ids (j ≤ its length; columns past its end hash no prefix of any row)."""
+    symbols = np.asarray(symbols)
+    return _hash_columns(np.where(symbols >= 0, symbols.astype(np.int64) + 1, 0).astype(np.uint64))
+
+
+def hash_counter(hashes: np.ndarray):
+    """``count(keys)``: how many times each of ``keys`` occurs in ``hashes`` (sorted once, looked up by
+    binary search; any shapes)."""
+    uniq, n = np.unique(hashes, return_counts=True)
+
+    def count(keys: np.ndarray) -> np.ndarray:
+        if not len(uniq):
+            return np.zeros(np.shape(keys), dtype=np.int64)
+        at = np.minimum(np.searchsorted(uniq, keys), len(uniq) - 1)
+        return np.where(uniq[at] == keys, n[at], 0)
+
+    return count
+
+
+def _extend_hash(h: np.ndarray, step: np.ndarray) -> np.ndarray:
+    """The hash of each prefix ``h`` extended by one ``step``."""
     with np.errstate(over="ignore"):
         return h * _P + step.astype(np.uint64) + np.uint64(1)
 
@@ -201,22 +225,21 @@ def plan_negatives(steps: np.ndarray, offsets: np.ndarray, pool_steps: np.ndarra
     choice = draw(neg_take[neg_of_pos])
 
     # Reject first replacements that continue a real prefix.
-    hashes = prefix_hashes(steps, offsets)
-    valid = np.unique(hashes)  # sorted
+    hashes = _prefix_hashes(steps, offsets)
+    count = hash_counter(hashes)
 
     def is_valid(h: np.ndarray) -> np.ndarray:
-        at = np.minimum(np.searchsorted(valid, h), len(valid) - 1)
-        return valid[at] == h
+        return count(h) > 0
 
     base = offsets[:-1] + np.arange(n_take)  # index of the empty-prefix hash of each positive
     first_idx = neg_offsets[:-1] + neg_dev  # flat position of each negative's first replaced step
     prefix_h = hashes[base[neg_take] + neg_dev]  # hash of s_0..s_{i-1} per negative
-    bad = is_valid(extend_hash(prefix_h, pool_steps[choice[first_idx]]))
+    bad = is_valid(_extend_hash(prefix_h, pool_steps[choice[first_idx]]))
     rounds = 0
     while bad.any() and rounds < max_redraws:
         redo = first_idx[bad]
         choice[redo] = draw(neg_take[bad])
-        bad[bad] = is_valid(extend_hash(prefix_h[bad], pool_steps[choice[redo]]))
+        bad[bad] = is_valid(_extend_hash(prefix_h[bad], pool_steps[choice[redo]]))
         rounds += 1
     keep = None
     if bad.any():  # no deviating draw found (usually: every choice continues a real prefix): drop those

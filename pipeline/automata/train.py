@@ -301,32 +301,20 @@ def next_posterior(p: np.ndarray, symbols: np.ndarray, train_symbols: np.ndarray
     Returns:
         ``[N, T]`` float32, 0 on padding.
     """
-    from pipeline.augment import prefix_hashes
+    from pipeline.augment import hash_counter, padded_prefix_hashes
 
     require_real("strength", strength, low=0.0, strict=False)
     p, symbols, train_symbols = np.asarray(p), np.asarray(symbols), np.asarray(train_symbols)
     if symbols.ndim != 2 or train_symbols.ndim != 2 or p.shape != symbols.shape:
         raise LatmosConfigError(f"next_posterior: p {p.shape} and symbols {symbols.shape} must be the same [N, T], "
                                 f"train_symbols 2-D (got {train_symbols.shape})")
-
-    def hashes(sym: np.ndarray, width: int, name: str) -> tuple[np.ndarray, np.ndarray]:
-        """``[n, width + 1]`` prefix hashes (column j: the first j symbols) and the length mask ``[n, width]``."""
-        mask = sym >= 0
-        if (mask[:, 1:] & ~mask[:, :-1]).any():
+    for name, sym in (("symbols", symbols), ("train_symbols", train_symbols)):
+        if ((sym[:, 1:] >= 0) & (sym[:, :-1] < 0)).any():
             raise LatmosConfigError(f"next_posterior: {name} has -1 padding before a valuation (pad on the right only)")
-        lengths = mask.sum(1)
-        h = prefix_hashes(sym[mask], np.concatenate([[0], np.cumsum(lengths)]), padded=True)
-        return np.pad(h, ((0, 0), (0, width + 1 - h.shape[1]))), mask
-
-    def lookup(keys: np.ndarray, counted: np.ndarray) -> np.ndarray:
-        uniq, n = np.unique(counted, return_counts=True)
-        at = np.minimum(np.searchsorted(uniq, keys), max(0, len(uniq) - 1))
-        return np.where(uniq[at] == keys, n[at], 0) if len(uniq) else np.zeros(keys.shape, np.int64)
-
-    th, tmask = hashes(train_symbols, train_symbols.shape[1], "train_symbols")
-    h, mask = hashes(symbols, symbols.shape[1], "symbols")
-    n_u = lookup(h[:, :-1][mask], th[:, :-1][tmask])  # training walks that continue prefix u
-    c_uv = lookup(h[:, 1:][mask], th[:, 1:][tmask])  # ... and continue it with this valuation
+    mask, tmask = symbols >= 0, train_symbols >= 0
+    h, th = padded_prefix_hashes(symbols), padded_prefix_hashes(train_symbols)  # column j: the first j valuations
+    n_u = hash_counter(th[:, :-1][tmask])(h[:, :-1][mask])  # training walks that continue prefix u
+    c_uv = hash_counter(th[:, 1:][tmask])(h[:, 1:][mask])  # ... and continue it with this valuation
     pm = p[mask].astype(np.float64)
     out = np.zeros(p.shape, dtype=np.float32)
     with np.errstate(invalid="ignore", divide="ignore"):
