@@ -36,7 +36,7 @@ from pipeline.errors import LatmosConfigError, LatmosDataError
 from pipeline.io import atomic_path
 
 __all__ = ["SequenceSet", "take_sequences", "synthesize", "plan_negatives", "NegativePlan", "write_sequences", "read_sequences", "step_labels",
-           "padded_prefix_hashes", "hash_counter"]
+           "padded_prefix_hashes", "hash_counter", "continuation_counts"]
 
 _P = np.uint64(1_000_003)  # rolling-hash multiplier for step-id prefixes
 
@@ -171,6 +171,26 @@ def _extend_hash(h: np.ndarray, step: np.ndarray) -> np.ndarray:
     """The hash of each prefix ``h`` extended by one ``step``."""
     with np.errstate(over="ignore"):
         return h * _P + step.astype(np.uint64) + np.uint64(1)
+
+
+def continuation_counts(symbols: np.ndarray, n_values: int,
+                        within: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """How the rows of ``within`` continue each prefix of the rows of ``symbols``.
+
+    Both are ``-1`` right-padded id arrays (``within`` defaults to ``symbols``). For row i and
+    position j < its length, u = ``symbols[i, :j]``: ``n[i, j]`` counts the rows of ``within`` that
+    continue u (are longer than j and start with u), ``c[i, j, v]`` those that continue it with id
+    ``v`` (0 ≤ v < ``n_values``). Both are 0 past a row's end. Returns ``n [N, T]`` and ``c [N, T, V]``
+    int64 (exact prefixes, by the same rolling hash as negative synthesis).
+    """
+    symbols = np.asarray(symbols)
+    within = symbols if within is None else np.asarray(within)
+    mask, wmask = symbols >= 0, within >= 0
+    h, wh = padded_prefix_hashes(symbols)[:, :-1], padded_prefix_hashes(within)
+    n = np.where(mask, hash_counter(wh[:, :-1][wmask])(h), 0)
+    ext = _extend_hash(h[..., None], np.arange(n_values, dtype=np.int64))
+    c = np.where(mask[..., None], hash_counter(wh[:, 1:][wmask])(ext), 0)
+    return n, c
 
 
 @dataclass

@@ -433,10 +433,12 @@ class TaskModel(nn.Module):
         ll = logp.gather(-1, self.vocab_index(obs if target_obs is None else target_obs)[..., None])[..., 0]
         return ll if mask is None else ll * mask.to(ll.dtype)
 
-    def next_loss(self, obs: torch.Tensor, mask: torch.Tensor, target_obs: torch.Tensor | None = None) -> torch.Tensor:
+    def next_loss(self, obs: torch.Tensor, mask: torch.Tensor, target_obs: torch.Tensor | None = None,
+                  latent: torch.Tensor | None = None) -> torch.Tensor:
         """Mean cross-entropy of every real observation given its prefix (the self-supervised
-        objective of the next-observation head; the last latent state predicts nothing)."""
-        ll = self.obs_log_likelihood(obs, mask, target_obs=target_obs)
+        objective of the next-observation head; the last latent state predicts nothing).
+        ``latent``, ``target_obs``: as for :meth:`obs_log_likelihood`."""
+        ll = self.obs_log_likelihood(obs, mask, latent, target_obs=target_obs)
         return -ll.sum() / mask.sum().clamp_min(1).to(ll.dtype)
 
     def obs_likelihood(self, obs: torch.Tensor, mask: torch.Tensor | None = None,

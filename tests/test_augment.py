@@ -126,3 +126,18 @@ def test_prefix_hashes_agree_across_layouts_and_count():
     assert count(h[0, 2]) == 2 and count(h[0, 3]) == 1 and count(h[3, 2]) == 1
     assert count(_extend_hash(h[:1, 1], np.array([0]))).tolist() == [0]  # (0, 0) starts no row
     assert hash_counter(flat[:0])(h[:, 0]).tolist() == [0, 0, 0, 0]
+
+
+def test_continuation_counts_by_hand():
+    """For each prefix a row continues: how many rows of ``within`` continue it, and with which id."""
+    from pipeline.augment import continuation_counts
+
+    walks = np.array([[0, 1, -1], [0, 1, 2], [0, 2, -1], [1, -1, -1]])
+    n, c = continuation_counts(walks, 3)
+    assert n.tolist() == [[4, 3, 0], [4, 3, 1], [4, 3, 0], [4, 0, 0]]  # 0 past a row's end
+    assert c[0, 0].tolist() == [3, 1, 0] and c[0, 1].tolist() == [0, 2, 1] and c[1, 2].tolist() == [0, 0, 1]
+    assert c[3, 1].tolist() == [0, 0, 0] and c.shape == (4, 3, 3)
+    seqs = np.array([[3, 0, -1], [0, 0, -1]])  # against other rows: prefix (3) and (0, 0) start no walk
+    n2, c2 = continuation_counts(seqs, 4, within=walks)
+    assert n2.tolist() == [[4, 0, 0], [4, 3, 0]] and c2[1, 1].tolist() == [0, 2, 1, 0]
+    assert c2[0, 0].tolist() == [3, 1, 0, 0]

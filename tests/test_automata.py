@@ -187,6 +187,60 @@ def test_next_posterior_counts_by_hand():
         next_posterior(p, seqs, np.array([[0, -1, 1]]), 1.0)
 
 
+def test_support_targets_and_loss():
+    """The ``next`` objective's support term: unseen continuations of a prefix, as sure as its count."""
+    import torch
+
+    from pipeline.automata.train import TrainConfig, support_loss, support_targets
+
+    walks = np.array([[0, 1, -1], [0, 1, 2], [0, 2, -1], [1, -1, -1]])
+    absent, conf = support_targets(walks, 3, 0.5)
+    assert absent.shape == (4, 3, 3) and conf.dtype == np.float32
+    assert conf[:, 0].tolist() == [0, 0, 0, 0]  # the empty prefix: fitted to the first valuations
+    assert np.allclose(conf[0], [0, 1 - 0.5 ** 3, 0]) and np.allclose(conf[1, 2], 1 - 0.5)
+    assert absent[0, 1].tolist() == [True, False, False]  # after (0): 1 and 2 seen, 0 never
+    assert not absent[0, 2].any() and not absent[3, 1].any()  # past the end: nothing
+    # loss: -log(1 - conf x mass on the absent valuations), mean over real steps
+    logits = torch.log(torch.tensor([[[0.5, 0.25, 0.25], [0.6, 0.2, 0.2]]]))
+    mask = torch.tensor([[True, True]])
+    ab = torch.tensor([[[False, False, False], [True, False, False]]])
+    cf = torch.tensor([[0.0, 0.5]])
+    want = (0.0 - np.log(1 - 0.5 * 0.6)) / 2
+    assert np.isclose(float(support_loss(logits, mask, ab, cf)), want)
+    assert float(support_loss(logits, mask, ab, cf * 0)) == 0.0
+    with pytest.raises(LatmosConfigError, match="support_weight"):
+        TrainConfig(support_weight=1.0)  # a term of the next objective only
+    for bad in (0.0, 1.0, float("nan")):
+        with pytest.raises(LatmosConfigError, match="support_min_p"):
+            TrainConfig(objective="next", support_min_p=bad)
+
+
+def test_support_term_moves_mass_off_unseen_continuations():
+    """Trained with the support term, a ``next`` model puts less of its mass on the valuations that
+    the walks never took after a well-visited prefix (here the dead steps out of ltl0's start)."""
+    import torch
+
+    from pipeline.automata.benchmark import _cell_data, _positives, resolve_task
+    from pipeline.automata.train import TrainConfig, build_model, model_config, support_targets, train_model
+
+    dfa = resolve_task("ltl0")
+    pos = _positives(_cell_data(dfa, "base", "positive", 0, {"n_train": 300, "n_test": 50, "max_len": 6}, "next"))
+    absent, conf = support_targets(pos.symbols, dfa.n_symbols, 0.02)
+    sure = conf > 0.2
+    assert sure.sum() > 100
+    mass = {}
+    for weight in (0.0, 1000.0):
+        model = build_model(model_config(dfa.n_atoms, dfa.n_states, "gru", 2, pos.symbols.shape[1],
+                                         next_vocab=dfa.symbol_vectors()))
+        train_model(model, pos.obs, pos.mask, None, TrainConfig(objective="next", epochs=30, patience=30,
+                                                                support_weight=weight, support_min_p=0.02))
+        with torch.no_grad():
+            o, m = torch.as_tensor(pos.obs), torch.as_tensor(pos.mask)
+            pr = torch.softmax(model.next_logits(model(o, m).latent)[:, :-1], -1).numpy()
+        mass[weight] = float((pr * absent).sum(-1)[sure].mean())
+    assert mass[1000.0] < 0.5 * mass[0.0], mass  # 0.21 -> 0.03 when written
+
+
 # -- data -----------------------------------------------------------------------------------------
 
 def test_negative_synthesis_vectorised_and_seeded():
@@ -632,6 +686,8 @@ def test_cli_cell_json_and_errors(tmp_path, capsys):
                           (["--preset", "quick", "--out", str(tmp_path / "q"), "--seeds", "0"], "--seeds N (N >= 1)"),
                           (["--model", "baselines", "--epochs", "3"], "--epochs and --max-seconds apply to LATMOS"),
                           (["--objective", "next"], "--objective applies to one cell with --protocol positive"),
+                          (["--protocol", "positive", "--support-weight", "2"],
+                           "--support-weight applies to one LATMOS cell with --objective next"),
                           (["--preset", "quick", "--out", str(tmp_path / "q"), "--train-max-len", "20"],
                            "--train-max-len applies to one cell")):
         rc = main(["automata", "--task", "ltl0", *bad_args, "--json"])
@@ -646,6 +702,12 @@ def test_cli_cell_json_and_errors(tmp_path, capsys):
                    "--n-train", "30", "--n-test", "20", "--max-len", "4", *extra, "--epochs", "1", "--json"])
         cell = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
         assert rc == 0 and cell["train_max_len"] == want == cell["data"]["train_max_len"] and cell["max_len"] == 4
+    # --support-weight reaches a 'next' cell's training (0: plain cross-entropy)
+    rc = main(["automata", "--task", "ltl1", "--protocol", "positive", "--objective", "next", "--backbone", "gru",
+               "--hidden-factor", "1", "--n-train", "30", "--n-test", "20", "--max-len", "4", "--epochs", "1",
+               "--support-weight", "0", "--json"])
+    cell = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rc == 0 and cell["train_config"]["support_weight"] == 0.0
     # the baselines on the 'next' learner's data (its longer walks: 6 x --max-len), tagged so
     rc = main(["automata", "--task", "ltl1", "--protocol", "positive", "--model", "baselines", "--objective", "next",
                "--n-train", "30", "--n-test", "20", "--max-len", "4", "--json"])
@@ -721,6 +783,8 @@ def test_next_learner_positive_only():
               data={"n_train": 400, "n_test": 200, "max_len": 6}, train={"epochs": 150, "max_seconds": 600.0})
     a = run_cell(**kw)
     assert a["model"] == "latmos-gru-next" and a["objective"] == "next" and a["decision"] == NEXT_DECISION
+    # the support term is on, its line the decision's (NEXT_RATIO / 4 valuations)
+    assert a["train_config"]["support_weight"] == 1.0 and a["train_config"]["support_min_p"] == pytest.approx(0.08)
     assert a["n_train"] == 400  # the accepted walks only: no synthesized negatives
     assert 1 <= a["best_epoch"] <= a["epochs"] and a["val_loss"] > 0 and 0 < a["n_val"] < 400
     # 1.000 when written (10 s); about a third of this test set's prefixes are dead

@@ -91,8 +91,17 @@ POSITIVE_DECISION = f"running min of P(accept) > {POSITIVE_THRESHOLD}"
 #: threshold was first a fixed P > 0.08; on ltl0 (|Σ| = 16, where a live step can have generator
 #: probability 1/24) that rejected live steps (seed 0: 0.264; 0.936 at P > 0.02), so it is stated
 #: relative to the alphabet — a change made after seeing a benchmark cell, and said so in the notes.
+#: The support term (``support_weight``, :func:`pipeline.automata.train.support_loss`; since the second
+#: session of 2026-12-17) adds -log(1 - conf × the mass on valuations no training walk took after
+#: the prefix) to the loss, conf = 1 - (1 - P_line)^n(u) with P_line the decision's line
+#: (NEXT_RATIO / |Σ|): learning a rare state is then rewarded where the counts show its dead
+#: valuations, not by its share of all steps. Mean sequence accuracy of the 11 tuning cells of
+#: NEXT_PRIOR_STRENGTH (below; decision with the posterior / model's P alone): weight 0 0.977 / 0.942,
+#: 1 (kept) 0.982 / 0.975, 3 0.981 / 0.974, 10 0.969 / 0.963 (at 10 random-10-2-s100 seeds 0 / 1 fell
+#: from 0.996 / 0.997 to 0.963 / 0.926; not diagnosed). Weight 1 took (p0 U p1) & G F p2 seed 0 from
+#: 0.981 / 0.935 to 0.999 / 0.999.
 NEXT_TRAIN: dict[str, Any] = {"objective": "next", "epochs": 200, "weight_decay": 0.0, "val_frac": 0.1,
-                              "patience": 15, "max_seconds": 600.0}
+                              "patience": 15, "max_seconds": 600.0, "support_weight": 1.0}
 NEXT_DROPOUT = 0.5
 NEXT_RATIO = 0.32
 #: positive protocol, learner ``next``: the P of the decision is the model's prediction updated with
@@ -261,6 +270,8 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
     tcfg = TrainConfig(seed=seed)
     if protocol == "positive":
         tcfg = replace(tcfg, **(NEXT_TRAIN if nxt else POSITIVE_TRAIN))
+    if nxt:  # the support term calls a valuation dead below the decision's line
+        tcfg = replace(tcfg, support_min_p=decision_threshold(protocol, objective, dfa.n_symbols))
     if variant == "novel":
         tcfg = replace(tcfg, input_noise=NOVEL_INPUT_NOISE)
     tcfg = replace(tcfg, **(train or {}))
@@ -597,6 +608,7 @@ def run_benchmark(preset: str | dict[str, Any] = "quick", seeds: int | list[int]
             extra["threshold"] = decision_threshold("positive", kw.get("objective", "accept"))
             if kw.get("objective") == "next":
                 extra["prior"] = NEXT_PRIOR_STRENGTH
+                extra["support"] = NEXT_TRAIN["support_weight"]
         cid = _cell_id(kind, **kw, **extra)
         return cid if full else _short_id(cid)
 
@@ -758,6 +770,8 @@ def write_tables(cells: list[dict[str, Any]], spec: dict[str, Any], out: Path) -
             nxt = _select(pos, model=f"latmos-{bb}-next")
             steps = sorted({c["train_max_len"] for c in nxt if "train_max_len" in c})
             walks = f" (walks ≤ {'/'.join(map(str, steps))} steps)" if steps else ""
+            sup = sorted({c["train_config"].get("support_weight", 0.0) for c in nxt if "train_config" in c})
+            walks += f", support term weight {'/'.join(f'{w:g}' for w in sup)}" if any(sup) else ""
             vals = [_ms([c["accuracy"] for c in _select(nxt, task=t)]) for t in ptasks]
             lines.append(f"| LATMOS ({bb}), next-valuation head on the positives alone, prefix-closed decision, "
                          f"P updated with the training walks through the prefix{walks} | " + " | ".join(vals) + " |")

@@ -60,6 +60,9 @@ def add_subparser(subparsers) -> None:
                    help="--variant novel: share of the reachable (state, valuation) transitions held out of training (default 0.25)")
     c.add_argument("--epochs", type=int, help="maximum training epochs")
     c.add_argument("--max-seconds", type=float, help="training wall-clock cap")
+    c.add_argument("--support-weight", type=float,
+                   help="--objective next: weight of the support term in its training loss (default 1; 0 = plain "
+                        "cross-entropy)")
     c.add_argument("--extract", action="store_true", help="extract a DFA from the trained model (DOT/JSON into --out)")
     c.add_argument("--json", action="store_true", help="print the result as one JSON object")
     o = p.add_argument_group("tasks")
@@ -85,6 +88,8 @@ def _train_kw(args) -> dict:
         kw["epochs"] = args.epochs
     if args.max_seconds is not None:
         kw["max_seconds"] = args.max_seconds
+    if args.support_weight is not None:
+        kw["support_weight"] = args.support_weight
     return kw
 
 
@@ -104,6 +109,8 @@ def handle(args) -> int:
         raise LatmosConfigError("--novel-frac applies to one cell with --variant novel only")
     if args.seeds is not None and (not args.preset or args.seeds < 1):
         raise LatmosConfigError("--seeds N (N >= 1) applies to --preset only; one cell takes --seed N")
+    if args.support_weight is not None and (args.preset or args.objective != "next" or args.model != "latmos"):
+        raise LatmosConfigError("--support-weight applies to one LATMOS cell with --objective next")
     if args.objective != "accept" and (args.preset or args.protocol != "positive"):
         raise LatmosConfigError("--objective applies to one cell with --protocol positive (with --model baselines: "
                                 "the baselines on that learner's data)")

@@ -8,8 +8,9 @@ wall-clock cap. Same seed → same result (on the same machine and thread count)
 Two objectives (``TrainConfig.objective``): ``accept`` — the acceptance head on per-prefix labels
 (LATMOS); ``next`` — the next-observation head on the sequences alone, no labels (self-supervised;
 the positive protocol's ``next`` learner; the start distribution is then set to the empirical
-first-observation frequencies, its maximum-likelihood value), after which :func:`predict_proba` gives each step's
-P(observation | prefix) instead of P(accept).
+first-observation frequencies, its maximum-likelihood value; ``support_weight`` adds the support term,
+:func:`support_loss`), after which :func:`predict_proba` gives each step's P(observation | prefix)
+instead of P(accept).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from pipeline.model import TaskModel, TaskModelConfig
 from pipeline.optim import lr_factor
 
 __all__ = ["OBJECTIVES", "TrainConfig", "model_config", "build_model", "train_model", "predict_proba", "next_posterior", "prefix_closed",
+           "support_targets", "support_loss",
            "sequence_metrics"]
 
 BACKBONES = ("attention", "gru", "ssm")
@@ -54,6 +56,13 @@ class TrainConfig:
             are restored).
         objective: ``accept`` (acceptance head, per-prefix labels) or ``next`` (next-observation
             head, the model needs ``next_vocab``; labels are ignored).
+        support_weight: objective ``next``: weight of the *support* term added to the training loss
+            (0 = off; see :func:`support_loss`): where the training walks continue a prefix u n(u)
+            times and never with some valuations, the model is asked to put no mass on those, as
+            confidently as n(u) allows. The held-out loss stays the plain cross-entropy.
+        support_min_p: objective ``next``: the smallest P(valuation | prefix) still called live (the
+            decision's line); a valuation no walk of n(u) took is dead with confidence
+            1 - (1 - support_min_p)^n(u).
         val_frac: share of the sequences held out (seeded) to stop on and restore the best epoch;
             0 = stop on the training loss.
         max_seconds: wall-clock cap on training.
@@ -75,6 +84,8 @@ class TrainConfig:
     seed: int = 0
     objective: str = "accept"
     val_frac: float = 0.0
+    support_weight: float = 0.0
+    support_min_p: float = 0.02
 
     def __post_init__(self) -> None:
         if self.objective not in OBJECTIVES:
@@ -91,6 +102,12 @@ class TrainConfig:
         require_real("max_seconds", self.max_seconds, allow_inf=True)
         require_real("weight_decay", self.weight_decay, strict=False)
         require_real("input_noise", self.input_noise, strict=False, kind="a finite variance")
+        require_real("support_weight", self.support_weight, strict=False)
+        require_real("support_min_p", self.support_min_p)
+        if not self.support_min_p < 1.0:
+            raise LatmosConfigError(f"support_min_p {self.support_min_p!r}: a probability in (0, 1)")
+        if self.support_weight > 0 and self.objective != "next":
+            raise LatmosConfigError("support_weight is a term of the 'next' objective")
 
     def to_dict(self) -> dict[str, Any]:
         """Plain data for results files; an unlimited ``max_seconds`` is written as ``None`` (JSON has
@@ -127,10 +144,54 @@ def build_model(cfg: TaskModelConfig, seed: int = 0) -> TaskModel:
     return TaskModel(cfg)
 
 
+def support_targets(symbols: np.ndarray, n_values: int, min_p: float,
+                    within: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The support term's targets for the prefixes of ``symbols`` (``-1`` right-padded ids).
+
+    For row i, position j (the prefix u of its first j ids, j ≥ 1): ``absent[i, j, v]`` is True where
+    the walks of ``within`` (default ``symbols``) continue u but never with ``v``, and ``conf[i, j]``
+    = 1 - (1 - ``min_p``)^n(u) is how sure that makes a valuation's death: the chance that n(u)
+    walks would have shown a continuation of probability ≥ ``min_p``. The empty prefix (j = 0) gets
+    confidence 0: its distribution has no input and is fitted to the first valuations' frequencies.
+    Returns ``absent [N, T, V]`` bool and ``conf [N, T]`` float32.
+    """
+    from pipeline.augment import continuation_counts
+
+    n, c = continuation_counts(symbols, n_values, within=within)
+    absent = (c == 0) & (n > 0)[..., None]
+    conf = np.where(n > 0, 1.0 - (1.0 - min_p) ** n, 0.0).astype(np.float32)
+    conf[:, 0] = 0.0
+    return absent, conf
+
+
+def support_loss(logits: torch.Tensor, mask: torch.Tensor, absent: torch.Tensor, conf: torch.Tensor) -> torch.Tensor:
+    """Mean over real steps of -log(1 - conf × A), A the probability mass the next-observation head
+    puts on the valuations the training walks never took after that prefix (``logits [B, T, V]``
+    predicting step t; ``absent``, ``conf`` from :func:`support_targets`).
+
+    It is the log-likelihood of "the next valuation is one the walks were seen to take", each
+    unseen valuation counted dead only as far as the counts make it so. Plain cross-entropy rewards
+    learning a rare state by its share of all steps (on a task whose walks leave their start state
+    after a step or two, 0.004 nats a step); this term rewards it wherever the walks' counts show
+    a dead valuation, so the model learns the state where the counts are many and carries it to
+    longer prefixes where they are few.
+    """
+    mass = (torch.softmax(logits, -1) * absent.to(logits.dtype)).sum(-1) * conf
+    nll = -torch.log1p(-mass.clamp(max=1.0 - 1e-6))
+    m = mask.to(nll.dtype)
+    return (nll * m).sum() / m.sum().clamp_min(1)
+
+
 def _loss(model: TaskModel, obs: torch.Tensor, mask: torch.Tensor, labels: torch.Tensor, neg_weight: float,
-          objective: str = "accept", clean_obs: torch.Tensor | None = None) -> torch.Tensor:
+          objective: str = "accept", clean_obs: torch.Tensor | None = None,
+          support: tuple[torch.Tensor, torch.Tensor, float] | None = None) -> torch.Tensor:
     if objective == "next":  # the targets are the observations before any input noise
-        return model.next_loss(obs, mask, target_obs=clean_obs)
+        if support is None:
+            return model.next_loss(obs, mask, target_obs=clean_obs)
+        absent, conf, weight = support
+        latent = model(obs, mask).latent
+        return (model.next_loss(obs, mask, target_obs=clean_obs, latent=latent)
+                + weight * support_loss(model.next_logits(latent)[:, :-1], mask, absent, conf))
     logits = model(obs, mask).accept_logits
     ce = F.cross_entropy(logits.reshape(-1, 2), labels.reshape(-1).long(), reduction="none")
     w = torch.where(labels.reshape(-1) > 0.5, 1.0, neg_weight) * mask.reshape(-1).float()
@@ -186,14 +247,24 @@ def train_model(model: TaskModel, obs: np.ndarray, mask: np.ndarray, labels: np.
     done = 0
     from pipeline.progress import progress_bar
 
-    def batch_loss(idx: np.ndarray, noise: bool) -> torch.Tensor:
+    sup_absent = sup_conf = None
+    if cfg.objective == "next" and cfg.support_weight > 0:  # targets from the training rows' walks only
+        with torch.no_grad():
+            sym = torch.where(m, model.vocab_index(o), -1).numpy()
+        absent, conf = support_targets(sym, int(model.next_vocab.shape[0]), cfg.support_min_p, within=sym[rows])
+        sup_absent, sup_conf = torch.as_tensor(absent), torch.as_tensor(conf)
+
+    def batch_loss(idx: np.ndarray, train: bool) -> torch.Tensor:
         t_max = int(lengths[idx].max())
         it = torch.as_tensor(idx)
         clean, mb = o[it, :t_max], m[it, :t_max]
         ob = clean
-        if noise and cfg.input_noise > 0:
+        if train and cfg.input_noise > 0:
             ob = clean + torch.randn(clean.shape, generator=gen) * math.sqrt(cfg.input_noise) * mb[..., None]
-        return _loss(model, ob, mb, y[it, :t_max], cfg.neg_weight, cfg.objective, clean)
+        support = None
+        if train and sup_absent is not None:
+            support = (sup_absent[it, :t_max], sup_conf[it, :t_max], cfg.support_weight)
+        return _loss(model, ob, mb, y[it, :t_max], cfg.neg_weight, cfg.objective, clean, support)
 
     with progress_bar(cfg.epochs, "train", unit="epoch", enable=progress) as bar:
         for epoch in range(1, cfg.epochs + 1):
@@ -202,7 +273,7 @@ def train_model(model: TaskModel, obs: np.ndarray, mask: np.ndarray, labels: np.
             tot, cnt = 0.0, 0
             for b in range(steps_per_epoch):
                 idx = perm[b * cfg.batch_size:(b + 1) * cfg.batch_size]
-                loss = batch_loss(idx, noise=True)
+                loss = batch_loss(idx, train=True)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
@@ -215,7 +286,7 @@ def train_model(model: TaskModel, obs: np.ndarray, mask: np.ndarray, labels: np.
             if len(val_rows):
                 model.eval()
                 with torch.no_grad():  # sequence-weighted mean over held-out batches
-                    parts = [(float(batch_loss(val_rows[i:i + 1024], noise=False)), len(val_rows[i:i + 1024]))
+                    parts = [(float(batch_loss(val_rows[i:i + 1024], train=False)), len(val_rows[i:i + 1024]))
                              for i in range(0, len(val_rows), 1024)]
                 model.train()
                 monitored = sum(v * k for v, k in parts) / len(val_rows)
@@ -301,7 +372,7 @@ def next_posterior(p: np.ndarray, symbols: np.ndarray, train_symbols: np.ndarray
     Returns:
         ``[N, T]`` float32, 0 on padding.
     """
-    from pipeline.augment import hash_counter, padded_prefix_hashes
+    from pipeline.augment import continuation_counts
 
     require_real("strength", strength, low=0.0, strict=False)
     p, symbols, train_symbols = np.asarray(p), np.asarray(symbols), np.asarray(train_symbols)
@@ -311,10 +382,11 @@ def next_posterior(p: np.ndarray, symbols: np.ndarray, train_symbols: np.ndarray
     for name, sym in (("symbols", symbols), ("train_symbols", train_symbols)):
         if ((sym[:, 1:] >= 0) & (sym[:, :-1] < 0)).any():
             raise LatmosConfigError(f"next_posterior: {name} has -1 padding before a valuation (pad on the right only)")
-    mask, tmask = symbols >= 0, train_symbols >= 0
-    h, th = padded_prefix_hashes(symbols), padded_prefix_hashes(train_symbols)  # column j: the first j valuations
-    n_u = hash_counter(th[:, :-1][tmask])(h[:, :-1][mask])  # training walks that continue prefix u
-    c_uv = hash_counter(th[:, 1:][tmask])(h[:, 1:][mask])  # ... and continue it with this valuation
+    mask = symbols >= 0
+    n_values = int(max(symbols.max(initial=-1), train_symbols.max(initial=-1))) + 1
+    n, c = continuation_counts(symbols, n_values, within=train_symbols)
+    n_u = n[mask]  # training walks that continue prefix u
+    c_uv = np.take_along_axis(c, np.maximum(symbols, 0)[..., None], -1)[..., 0][mask]  # ... and continue it with this valuation
     pm = p[mask].astype(np.float64)
     out = np.zeros(p.shape, dtype=np.float32)
     with np.errstate(invalid="ignore", divide="ignore"):
