@@ -173,23 +173,41 @@ def _extend_hash(h: np.ndarray, step: np.ndarray) -> np.ndarray:
         return h * _P + step.astype(np.uint64) + np.uint64(1)
 
 
-def continuation_counts(symbols: np.ndarray, n_values: int,
-                        within: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def continuation_counts(symbols: np.ndarray, n_values: int, within: np.ndarray | None = None,
+                        values: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """How the rows of ``within`` continue each prefix of the rows of ``symbols``.
 
-    Both are ``-1`` right-padded id arrays (``within`` defaults to ``symbols``). For row i and
-    position j < its length, u = ``symbols[i, :j]``: ``n[i, j]`` counts the rows of ``within`` that
-    continue u (are longer than j and start with u), ``c[i, j, v]`` those that continue it with id
-    ``v`` (0 ≤ v < ``n_values``). Both are 0 past a row's end. Returns ``n [N, T]`` and ``c [N, T, V]``
-    int64 (exact prefixes, by the same rolling hash as negative synthesis).
+    Both are ``[rows, T]`` id arrays padded with ``-1`` on the right (``within`` defaults to
+    ``symbols``; its width may differ). For row i and position j < its length, u = ``symbols[i, :j]``:
+    ``n[i, j]`` counts the rows of ``within`` that continue u (are longer than j and start with u), and
+    ``c`` those that continue it with a given id: ``c[i, j, v]`` for every id 0 ≤ v < ``n_values``
+    (``values`` None; ``[N, T, V]``), or ``c[i, j]`` for the one id ``values[i, j]`` (an ``[N, T]``
+    array, e.g. ``symbols`` itself: memory ``N × T``). Counts are 0 past a row's end; exact
+    prefixes, by the same rolling hash as negative synthesis. Returns ``n`` and ``c``, int64.
     """
     symbols = np.asarray(symbols)
-    within = symbols if within is None else np.asarray(within)
+    same = within is None
+    within = symbols if same else np.asarray(within)
+    if isinstance(n_values, bool) or not isinstance(n_values, (int, np.integer)) or n_values < 1:
+        raise LatmosConfigError(f"continuation_counts: n_values must be an integer >= 1, got {n_values!r}")
+    for name, sym in (("symbols", symbols), ("within", within)):
+        if sym.ndim != 2 or (sym.size and not np.issubdtype(sym.dtype, np.integer)):
+            raise LatmosConfigError(f"continuation_counts: {name} must be a 2-D integer id array, got shape {sym.shape}")
+        if sym.size and (sym.max() >= n_values or sym.min() < -1):
+            raise LatmosConfigError(f"continuation_counts: {name} has ids outside 0..{n_values - 1} (and -1 padding)")
+        if ((sym[:, 1:] >= 0) & (sym[:, :-1] < 0)).any():
+            raise LatmosConfigError(f"continuation_counts: {name} has -1 padding before an id (pad on the right only)")
+    if values is not None and np.shape(values) != symbols.shape:
+        raise LatmosConfigError(f"continuation_counts: values {np.shape(values)} must be shaped like symbols {symbols.shape}")
     mask, wmask = symbols >= 0, within >= 0
-    h, wh = padded_prefix_hashes(symbols)[:, :-1], padded_prefix_hashes(within)
+    full = padded_prefix_hashes(symbols)
+    h, wh = full[:, :-1], full if same else padded_prefix_hashes(within)
     n = np.where(mask, hash_counter(wh[:, :-1][wmask])(h), 0)
-    ext = _extend_hash(h[..., None], np.arange(n_values, dtype=np.int64))
-    c = np.where(mask[..., None], hash_counter(wh[:, 1:][wmask])(ext), 0)
+    if values is None:
+        ext, m = _extend_hash(h[..., None], np.arange(n_values, dtype=np.int64)), mask[..., None]
+    else:
+        ext, m = _extend_hash(h, np.maximum(np.asarray(values), 0)), mask
+    c = np.where(m, hash_counter(wh[:, 1:][wmask])(ext), 0)
     return n, c
 
 

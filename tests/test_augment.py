@@ -141,3 +141,14 @@ def test_continuation_counts_by_hand():
     n2, c2 = continuation_counts(seqs, 4, within=walks)
     assert n2.tolist() == [[4, 0, 0], [4, 3, 0]] and c2[1, 1].tolist() == [0, 2, 1, 0]
     assert c2[0, 0].tolist() == [3, 1, 0, 0]
+    # one id per prefix (the sequences' own): the matching column of the full counts, memory N x T
+    n3, own = continuation_counts(seqs, 4, within=walks, values=seqs)
+    assert np.array_equal(n3, n2) and own.tolist() == [[0, 0, 0], [3, 0, 0]]
+    assert continuation_counts(walks[:, :2], 3, within=walks)[0].tolist() == [[4, 3], [4, 3], [4, 3], [4, 0]]  # widths differ
+    for args, msg in (((walks[0], 3), "2-D integer id array"), ((walks, 0), "n_values must be an integer >= 1"),
+                      ((walks, 2), "ids outside 0..1"), ((np.array([[0, -1, 1]]), 3), "padding before an id"),
+                      ((walks.astype(float), 3), "2-D integer id array")):
+        with pytest.raises(LatmosConfigError, match=msg):
+            continuation_counts(*args)
+    with pytest.raises(LatmosConfigError, match="values"):
+        continuation_counts(walks, 3, values=walks[:, :2])

@@ -178,6 +178,8 @@ def test_next_posterior_counts_by_hand():
     assert q.dtype == np.float32 and np.allclose(q, want)
     assert np.allclose(next_posterior(p, seqs, train, 0.0)[0], [3 / 4, 2 / 3, 1.0])  # the counts alone where seen
     assert np.allclose(next_posterior(p, seqs, train[:0], 5.0), p)  # no training walk: the model unchanged
+    empty = -np.ones((2, 3), int)  # no valuation at all: nothing to score
+    assert next_posterior(np.zeros((2, 3)), empty, empty, 1.0).tolist() == [[0.0] * 3] * 2
     for bad in (-1.0, float("nan"), "2"):
         with pytest.raises(LatmosConfigError, match="strength"):
             next_posterior(p, seqs, train, bad)
@@ -208,6 +210,16 @@ def test_support_targets_and_loss():
     want = (0.0 - np.log(1 - 0.5 * 0.6)) / 2
     assert np.isclose(float(support_loss(logits, mask, ab, cf)), want)
     assert float(support_loss(logits, mask, ab, cf * 0)) == 0.0
+    # a padded step counts for nothing, whatever its targets
+    pad = torch.tensor([[True, True, False]])
+    logits3 = torch.cat([logits, logits[:, 1:]], 1)
+    ab3, cf3 = torch.cat([ab, ab[:, 1:]], 1), torch.tensor([[0.0, 0.5, 0.9]])
+    assert np.isclose(float(support_loss(logits3, pad, ab3, cf3)), want)
+    with pytest.raises(LatmosConfigError, match="min_p"):
+        support_targets(walks, 3, 1.5)
+    # against other walks: only theirs count (the training rows, never the held-out ones)
+    absent2, conf2 = support_targets(walks, 3, 0.5, within=walks[:2])
+    assert np.allclose(conf2[0], [0, 1 - 0.5 ** 2, 0]) and absent2[0, 1].tolist() == [True, False, True]
     with pytest.raises(LatmosConfigError, match="support_weight"):
         TrainConfig(support_weight=1.0)  # a term of the next objective only
     for bad in (0.0, 1.0, float("nan")):
@@ -215,7 +227,7 @@ def test_support_targets_and_loss():
             TrainConfig(objective="next", support_min_p=bad)
 
 
-def test_support_term_moves_mass_off_unseen_continuations():
+def test_support_term_moves_mass_off_unseen_continuations(monkeypatch):
     """Trained with the support term, a ``next`` model puts less of its mass on the valuations that
     the walks never took after a well-visited prefix (here the dead steps out of ltl0's start)."""
     import torch
@@ -239,6 +251,21 @@ def test_support_term_moves_mass_off_unseen_continuations():
             pr = torch.softmax(model.next_logits(model(o, m).latent)[:, :-1], -1).numpy()
         mass[weight] = float((pr * absent).sum(-1)[sure].mean())
     assert mass[1000.0] < 0.5 * mass[0.0], mass  # 0.21 -> 0.03 when written
+    # the held-out walks feed no count: the targets come from the training rows alone
+    import pipeline.automata.train as T
+
+    seen = []
+    real = T.support_targets
+
+    def spy(symbols, n_values, min_p, within=None):
+        seen.append((len(symbols), len(within)))
+        return real(symbols, n_values, min_p, within=within)
+
+    monkeypatch.setattr(T, "support_targets", spy)
+    model = build_model(model_config(dfa.n_atoms, dfa.n_states, "gru", 1, pos.symbols.shape[1], next_vocab=dfa.symbol_vectors()))
+    fit = train_model(model, pos.obs, pos.mask, None, TrainConfig(objective="next", epochs=1, val_frac=0.2,
+                                                                  support_weight=1.0))
+    assert seen == [(len(pos), len(pos) - fit["n_val"])]
 
 
 # -- data -----------------------------------------------------------------------------------------

@@ -608,7 +608,7 @@ def run_benchmark(preset: str | dict[str, Any] = "quick", seeds: int | list[int]
             extra["threshold"] = decision_threshold("positive", kw.get("objective", "accept"))
             if kw.get("objective") == "next":
                 extra["prior"] = NEXT_PRIOR_STRENGTH
-                extra["support"] = NEXT_TRAIN["support_weight"]
+                extra["support"] = train_kw.get("support_weight", NEXT_TRAIN["support_weight"])
         cid = _cell_id(kind, **kw, **extra)
         return cid if full else _short_id(cid)
 

@@ -59,10 +59,13 @@ class TrainConfig:
         support_weight: objective ``next``: weight of the *support* term added to the training loss
             (0 = off; see :func:`support_loss`): where the training walks continue a prefix u n(u)
             times and never with some valuations, the model is asked to put no mass on those, as
-            confidently as n(u) allows. The held-out loss stays the plain cross-entropy.
+            confidently as n(u) allows. Only the training rows' walks are counted (not the
+            ``val_frac`` held-out ones), and the held-out loss stays the plain cross-entropy; the
+            training loss (``final_loss``, and the plateau rule without ``val_frac``) includes the term.
         support_min_p: objective ``next``: the smallest P(valuation | prefix) still called live (the
             decision's line); a valuation no walk of n(u) took is dead with confidence
-            1 - (1 - support_min_p)^n(u).
+            1 - (1 - support_min_p)^n(u). The benchmark sets it to its decision's line, NEXT_RATIO /
+            number of valuations (0.02 is that line for 16 valuations).
         val_frac: share of the sequences held out (seeded) to stop on and restore the best epoch;
             0 = stop on the training loss.
         max_seconds: wall-clock cap on training.
@@ -157,10 +160,13 @@ def support_targets(symbols: np.ndarray, n_values: int, min_p: float,
     """
     from pipeline.augment import continuation_counts
 
+    require_real("min_p", min_p)
+    if not min_p < 1.0:
+        raise LatmosConfigError(f"support_targets: min_p {min_p!r} must be a probability in (0, 1)")
     n, c = continuation_counts(symbols, n_values, within=within)
     absent = (c == 0) & (n > 0)[..., None]
     conf = np.where(n > 0, 1.0 - (1.0 - min_p) ** n, 0.0).astype(np.float32)
-    conf[:, 0] = 0.0
+    conf[:, :1] = 0.0
     return absent, conf
 
 
@@ -172,9 +178,10 @@ def support_loss(logits: torch.Tensor, mask: torch.Tensor, absent: torch.Tensor,
     It is the log-likelihood of "the next valuation is one the walks were seen to take", each
     unseen valuation counted dead only as far as the counts make it so. Plain cross-entropy rewards
     learning a rare state by its share of all steps (on a task whose walks leave their start state
-    after a step or two, 0.004 nats a step); this term rewards it wherever the walks' counts show
-    a dead valuation, so the model learns the state where the counts are many and carries it to
-    longer prefixes where they are few.
+    after a step or two, such as ltl0: 0.0036 nats of its 2.61 a step); this term rewards it
+    wherever the walks' counts show a dead valuation, so the model can learn the state where the
+    counts are many and carry it to longer prefixes where they are few. (A step whose mass is
+    clamped at 1 - 1e-6 gets no gradient from the term; the cross-entropy still moves it.)
     """
     mass = (torch.softmax(logits, -1) * absent.to(logits.dtype)).sum(-1) * conf
     nll = -torch.log1p(-mass.clamp(max=1.0 - 1e-6))
@@ -384,9 +391,10 @@ def next_posterior(p: np.ndarray, symbols: np.ndarray, train_symbols: np.ndarray
             raise LatmosConfigError(f"next_posterior: {name} has -1 padding before a valuation (pad on the right only)")
     mask = symbols >= 0
     n_values = int(max(symbols.max(initial=-1), train_symbols.max(initial=-1))) + 1
-    n, c = continuation_counts(symbols, n_values, within=train_symbols)
-    n_u = n[mask]  # training walks that continue prefix u
-    c_uv = np.take_along_axis(c, np.maximum(symbols, 0)[..., None], -1)[..., 0][mask]  # ... and continue it with this valuation
+    if not mask.any():
+        return np.zeros(p.shape, dtype=np.float32)
+    n, c = continuation_counts(symbols, n_values, within=train_symbols, values=symbols)
+    n_u, c_uv = n[mask], c[mask]  # training walks that continue prefix u, and those that continue it with this valuation
     pm = p[mask].astype(np.float64)
     out = np.zeros(p.shape, dtype=np.float32)
     with np.errstate(invalid="ignore", divide="ignore"):

@@ -1,0 +1,59 @@
+"""Positive protocol, learner ``next``: the support term's weight, swept on tuning cells.
+
+The experiment behind ``NEXT_TRAIN["support_weight"]`` (issue 4; docs/automata.md "Data and
+protocols"). Each cell is a benchmark cell (:func:`run_cell`, GRU, hidden factor 4, ``objective="next"``,
+the preset's data and training) with only the support weight changed; the decision is the
+benchmark's (the posterior of ``NEXT_PRIOR_STRENGTH``), and ``model_only`` is the model's P alone.
+The tuning cells are never benchmark tasks: LTLf formulas with a transient start state, written
+after ltl0 showed that failure (A, C, D), another formula (T1), and random DFAs (seeds 100+).
+Formulas need the ``mona`` binary.
+
+It appends one JSON line per (weight, cell) to ``--out``:
+``{"task", "seed", "lam", "acc", "model_only", "step", "secs", "epochs", "best"}``.
+
+    python benchmarks/automata_next_support.py --weight 1 --out rows.jsonl A:0 C:1 random-10-2-s100:0
+
+``automata_next_support.jsonl`` holds the sweep of 2026-12-17 (weights 1, 3, 10 on the 11 cells;
+weight 0 on A seed 0 only — the other weight-0 numbers are the posterior's tuning, in the notes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+from pipeline.automata.benchmark import NEXT_RATIO, run_cell
+from pipeline.automata.dfa import load_task
+from pipeline.automata.ltlf import formula_to_dfa
+
+#: the tuning formulas (never reported tasks)
+FORMULAS = {"A": "(p0 U p1) & G F p2", "C": "(p0 U (p1 | p2)) & G F p3", "D": "(p1 U p0) & F p2 & F p3",
+            "T1": "(p0 U (p1 & X p2)) | G !p1"}
+#: the 11 tuning cells of the posterior's strength and of the support weight
+CELLS = ["A:0", "A:1", "C:0", "C:1", "D:0", "T1:0", "T1:1", "random-10-2-s100:0", "random-10-2-s100:1",
+         "random-10-2-s101:0", "random-6-4-s100:0"]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--weight", type=float, required=True, help="support_weight of the cells")
+    ap.add_argument("--out", required=True, help="JSON-lines file to append to")
+    ap.add_argument("cells", nargs="*", default=CELLS, help="TASK:SEED (a formula key or a task name); default: the 11")
+    args = ap.parse_args()
+    for spec in args.cells:
+        task, seed = spec.rsplit(":", 1)
+        dfa = formula_to_dfa(FORMULAS[task], name=task) if task in FORMULAS else load_task(task)
+        t0 = time.time()
+        r = run_cell(dfa, "base", "gru", 4, int(seed), "positive", objective="next",
+                     train={"support_weight": args.weight, "support_min_p": NEXT_RATIO / dfa.n_symbols})
+        row = {"task": task, "seed": int(seed), "lam": args.weight, "acc": r["accuracy"],
+               "model_only": r["model_only"]["accuracy"], "step": r["step_accuracy"], "secs": round(time.time() - t0, 1),
+               "epochs": r["epochs"], "best": r.get("best_epoch")}
+        print(json.dumps(row), flush=True)
+        with open(args.out, "a") as f:
+            f.write(json.dumps(row) + "\n")
+
+
+if __name__ == "__main__":
+    main()
