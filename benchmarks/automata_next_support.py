@@ -23,7 +23,7 @@ import argparse
 import json
 import time
 
-from pipeline.automata.benchmark import NEXT_RATIO, run_cell
+from pipeline.automata.benchmark import run_cell
 from pipeline.automata.dfa import load_task
 from pipeline.automata.ltlf import formula_to_dfa
 
@@ -45,8 +45,8 @@ def main() -> None:
         task, seed = spec.rsplit(":", 1)
         dfa = formula_to_dfa(FORMULAS[task], name=task) if task in FORMULAS else load_task(task)
         t0 = time.time()
-        r = run_cell(dfa, "base", "gru", 4, int(seed), "positive", objective="next",
-                     train={"support_weight": args.weight, "support_min_p": NEXT_RATIO / dfa.n_symbols})
+        # run_cell sets support_min_p to the decision's line, NEXT_RATIO / number of valuations
+        r = run_cell(dfa, "base", "gru", 4, int(seed), "positive", objective="next", train={"support_weight": args.weight})
         row = {"task": task, "seed": int(seed), "lam": args.weight, "acc": r["accuracy"],
                "model_only": r["model_only"]["accuracy"], "step": r["step_accuracy"], "secs": round(time.time() - t0, 1),
                "epochs": r["epochs"], "best": r.get("best_epoch")}

@@ -36,7 +36,7 @@ from pipeline.errors import LatmosConfigError, LatmosDataError
 from pipeline.io import atomic_path
 
 __all__ = ["SequenceSet", "take_sequences", "synthesize", "plan_negatives", "NegativePlan", "write_sequences", "read_sequences", "step_labels",
-           "padded_prefix_hashes", "hash_counter", "continuation_counts"]
+           "continuation_counts"]
 
 _P = np.uint64(1_000_003)  # rolling-hash multiplier for step-id prefixes
 
@@ -146,14 +146,14 @@ def _prefix_hashes(steps: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     return _hash_columns(dense)[keep]
 
 
-def padded_prefix_hashes(symbols: np.ndarray) -> np.ndarray:
+def _padded_prefix_hashes(symbols: np.ndarray) -> np.ndarray:
     """The same hashes for ``[n, T]`` ids padded with ``-1`` on the right: ``[n, T + 1]``, column j
     hashing a row's first j ids (j ≤ its length; columns past its end hash no prefix of any row)."""
     symbols = np.asarray(symbols)
     return _hash_columns(np.where(symbols >= 0, symbols.astype(np.int64) + 1, 0).astype(np.uint64))
 
 
-def hash_counter(hashes: np.ndarray):
+def _hash_counter(hashes: np.ndarray):
     """``count(keys)``: how many times each of ``keys`` occurs in ``hashes`` (sorted once, looked up by
     binary search; any shapes)."""
     uniq, n = np.unique(hashes, return_counts=True)
@@ -200,14 +200,14 @@ def continuation_counts(symbols: np.ndarray, n_values: int, within: np.ndarray |
     if values is not None and np.shape(values) != symbols.shape:
         raise LatmosConfigError(f"continuation_counts: values {np.shape(values)} must be shaped like symbols {symbols.shape}")
     mask, wmask = symbols >= 0, within >= 0
-    full = padded_prefix_hashes(symbols)
-    h, wh = full[:, :-1], full if same else padded_prefix_hashes(within)
-    n = np.where(mask, hash_counter(wh[:, :-1][wmask])(h), 0)
+    full = _padded_prefix_hashes(symbols)
+    h, wh = full[:, :-1], full if same else _padded_prefix_hashes(within)
+    n = np.where(mask, _hash_counter(wh[:, :-1][wmask])(h), 0)
     if values is None:
         ext, m = _extend_hash(h[..., None], np.arange(n_values, dtype=np.int64)), mask[..., None]
     else:
         ext, m = _extend_hash(h, np.maximum(np.asarray(values), 0)), mask
-    c = np.where(m, hash_counter(wh[:, 1:][wmask])(ext), 0)
+    c = np.where(m, _hash_counter(wh[:, 1:][wmask])(ext), 0)
     return n, c
 
 
@@ -264,7 +264,7 @@ def plan_negatives(steps: np.ndarray, offsets: np.ndarray, pool_steps: np.ndarra
 
     # Reject first replacements that continue a real prefix.
     hashes = _prefix_hashes(steps, offsets)
-    count = hash_counter(hashes)
+    count = _hash_counter(hashes)
 
     def is_valid(h: np.ndarray) -> np.ndarray:
         return count(h) > 0

@@ -108,8 +108,8 @@ def test_feature_noise_scale_uses_training_rows_only():
 
 def test_prefix_hashes_agree_across_layouts_and_count():
     """The flat (negative synthesis) and the right-padded (automata ``next`` posterior) prefix hashes
-    are one hash, and ``hash_counter`` counts occurrences of it."""
-    from pipeline.augment import _extend_hash, _prefix_hashes, hash_counter, padded_prefix_hashes
+    are one hash, and ``_hash_counter`` counts occurrences of it."""
+    from pipeline.augment import _extend_hash, _hash_counter, _padded_prefix_hashes, _prefix_hashes
 
     rows = [[0, 1, 2], [0, 1], [], [2, 0, 0, 1]]
     lengths = np.array([len(r) for r in rows])
@@ -117,15 +117,15 @@ def test_prefix_hashes_agree_across_layouts_and_count():
     padded = np.full((len(rows), 4), -1)
     for i, r in enumerate(rows):
         padded[i, :len(r)] = r
-    h = padded_prefix_hashes(padded)
+    h = _padded_prefix_hashes(padded)
     assert h.shape == (4, 5) and np.array_equal(flat, h[np.arange(5)[None, :] <= lengths[:, None]])
     full = [0, 1, 3]  # the rows with at least two steps: their 1-step prefix extended by the second step
     assert np.array_equal(_extend_hash(h[full, 1], padded[full, 1]), h[full, 2])
-    count = hash_counter(flat)
+    count = _hash_counter(flat)
     assert count(h[:, 0]).tolist() == [4, 4, 4, 4]  # the empty prefix, once per row
     assert count(h[0, 2]) == 2 and count(h[0, 3]) == 1 and count(h[3, 2]) == 1
     assert count(_extend_hash(h[:1, 1], np.array([0]))).tolist() == [0]  # (0, 0) starts no row
-    assert hash_counter(flat[:0])(h[:, 0]).tolist() == [0, 0, 0, 0]
+    assert _hash_counter(flat[:0])(h[:, 0]).tolist() == [0, 0, 0, 0]
 
 
 def test_continuation_counts_by_hand():
