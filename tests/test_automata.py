@@ -189,6 +189,27 @@ def test_next_posterior_counts_by_hand():
         next_posterior(p, seqs, np.array([[0, -1, 1]]), 1.0)
 
 
+def test_walk_prefixes_by_hand():
+    """Steps whose prefix starts a training walk (live for certain in the positive protocol)."""
+    from pipeline.automata.train import walk_prefixes
+
+    train = np.array([[0, 1, -1], [0, 1, 2], [0, 2, -1], [1, -1, -1]])
+    seqs = np.array([[0, 1, 2], [0, 3, -1], [3, 0, -1], [1, 0, -1], [0, 1, 2]])
+    want = [[True, True, True],  # (0), (0, 1), (0, 1, 2) all start the second walk
+            [True, False, False],  # (0, 3) starts no walk; padding is never a prefix
+            [False, False, False],  # no walk starts with 3, so no longer prefix does either
+            [True, False, False],  # (1) is a whole walk; (1, 0) goes past it
+            [True, True, True]]
+    got = walk_prefixes(seqs, train)
+    assert got.dtype == bool and got.tolist() == want
+    assert not walk_prefixes(seqs, train[:0]).any()  # no training walk: nothing known
+    assert not walk_prefixes(-np.ones((2, 3), int), train).any()
+    with pytest.raises(LatmosConfigError, match="walk_prefixes: .*must be 2-D"):
+        walk_prefixes(seqs[0], train)
+    with pytest.raises(LatmosConfigError, match="padding before"):
+        walk_prefixes(seqs, np.array([[0, -1, 1]]))
+
+
 def test_support_targets_and_loss():
     """The ``next`` objective's support term: unseen continuations of a prefix, as sure as its count."""
     import torch
@@ -630,9 +651,13 @@ def test_benchmark_writes_tables(tmp_path):
 
     nxt = [c for c in res["cells"] if c.get("objective") == "next" and c["model"].startswith("latmos")]
     assert len(nxt) == 1 and nxt[0]["decision"] == NEXT_DECISION and "extraction" in nxt[0]
+    # it calls a prefix of a training walk live; that never costs a sequence the model had right
+    assert "a prefix of an accepted training walk is live" in nxt[0]["decision"]
+    assert nxt[0]["accuracy"] >= nxt[0]["model_only"]["accuracy"] and 0 < nxt[0]["test_walk_prefix_share"] < 1
     assert "next-valuation head on the positives alone" in res["tables"]["table_positive"]
     next_file = next((tmp_path / "cells").glob("cell_*objective=next*.json"))
-    assert f"threshold={NEXT_RATIO}" in next_file.name and f"prior={NEXT_PRIOR_STRENGTH}" in next_file.name
+    # the id's tail past 200 characters becomes a digest; the decision (threshold included) is checked above
+    assert f"prior={NEXT_PRIOR_STRENGTH}" in next_file.name and str(NEXT_RATIO) in nxt[0]["decision"]
     assert "P updated with the training walks" in res["tables"]["table_positive"]
     assert "the same model's P alone" in res["tables"]["table_positive"]
     # its longer walks (NEXT_TRAIN_LEN_FACTOR x max_len), and the RPNI reference on the same data

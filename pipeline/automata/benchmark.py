@@ -34,6 +34,7 @@ from pipeline.automata.train import (
     prefix_closed,
     sequence_metrics,
     train_model,
+    walk_prefixes,
 )
 from pipeline.errors import LatmosConfigError
 from pipeline.io import atomic_write_json, atomic_write_text, read_json
@@ -73,6 +74,14 @@ NEXT_TRAIN_LEN_FACTOR = 6
 #: (dead prefixes accepted); 0.02 keeps a margin from that edge. (0.2 was chosen on random-8-2 DFAs
 #: with 12-step walks.)
 POSITIVE_THRESHOLD = 0.02
+#: positive protocol, learner ``next`` (since 2026-12-17, third session): a test step whose prefix is a
+#: prefix of an accepted training walk (the exact valuations, :func:`pipeline.automata.train.walk_prefixes`)
+#: is live for certain, whatever the model says. No parameter, nothing tuned: it can only accept a
+#: live step the model rejected, so no sequence that was right turns wrong. The ``accept`` learner
+#: does not need it: its head is trained to 1 on exactly those prefixes, and on the six seed-0
+#: ``accept`` cells of the paper preset the rule changed no step's decision. ``next`` cells report the
+#: share of test steps it covers as ``test_walk_prefix_share``.
+POSITIVE_WALK_PREFIXES_LIVE = "a prefix of an accepted training walk is live"
 #: the positive protocol's decision as written into its cells
 POSITIVE_DECISION = f"running min of P(accept) > {POSITIVE_THRESHOLD}"
 #: positive protocol, learner ``next`` (objective ``next``): the next-observation head is trained on
@@ -119,7 +128,8 @@ NEXT_RATIO = 0.32
 #: random DFAs unchanged (0.996-0.998), random-6-4-s100 0.870 → 0.873.
 NEXT_PRIOR_STRENGTH = 40.0
 NEXT_DECISION = (f"running min of |valuations| x P(valuation | prefix) > {NEXT_RATIO}, P = (training walks continuing the "
-                 f"prefix with it + {NEXT_PRIOR_STRENGTH:g} x model P) / (training walks continuing the prefix + {NEXT_PRIOR_STRENGTH:g})")
+                 f"prefix with it + {NEXT_PRIOR_STRENGTH:g} x model P) / (training walks continuing the prefix + {NEXT_PRIOR_STRENGTH:g}); "
+                 f"{POSITIVE_WALK_PREFIXES_LIVE}")
 #: learners of a positive-protocol LATMOS cell: ``accept`` (acceptance head on positives + synthesized
 #: negatives, the LATMOS claim) and ``next`` (next-observation head on the positives alone)
 POSITIVE_OBJECTIVES = OBJECTIVES
@@ -287,9 +297,14 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
     p = predict_proba(model, bd.test.obs, bd.test.mask)
     threshold = decision_threshold(protocol, objective, dfa.n_symbols)
     model_only: dict[str, float] = {}
+    walk_info: dict[str, float] = {}
     if nxt:  # the model's prediction alone, then with the training walks' evidence (the decision)
         model_only = sequence_metrics(prefix_closed(p, bd.test.mask) > threshold, bd.test.labels, bd.test.mask)
         p = next_posterior(p, bd.test.symbols, train_split.symbols, NEXT_PRIOR_STRENGTH)
+        # a prefix of an accepted training walk is live for certain (POSITIVE_WALK_PREFIXES_LIVE)
+        seen = walk_prefixes(bd.test.symbols, train_split.symbols)
+        walk_info = {"test_walk_prefix_share": float(seen.sum() / max(1, int(bd.test.mask.sum())))}
+        p = np.where(seen, np.float32(1.0), p)
     pred = prefix_closed(p, bd.test.mask) > threshold if protocol == "positive" else p > threshold
     metrics = sequence_metrics(pred, bd.test.labels, bd.test.mask)
     result: dict[str, Any] = {
@@ -301,7 +316,7 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
         "train_seconds": fit["train_seconds"], "epochs": fit["epochs"], "stopped": fit["stopped"],
         "final_loss": fit["final_loss"], **{k: fit[k] for k in ("best_epoch", "val_loss", "n_val") if k in fit},
         **({"decision": NEXT_DECISION if nxt else POSITIVE_DECISION} if protocol == "positive" else {}),
-        **({"model_only": model_only} if nxt else {}),
+        **({"model_only": model_only, **walk_info} if nxt else {}),
         **{k: v for k, v in bd.info.items()},
         "train_config": tcfg.to_dict(), "data": cell_data_kw(protocol, data, objective) if splits is None else "splits passed in",
     }
@@ -607,6 +622,7 @@ def run_benchmark(preset: str | dict[str, Any] = "quick", seeds: int | list[int]
             # its decision rule (cells of another are not reused)
             extra["threshold"] = decision_threshold("positive", kw.get("objective", "accept"))
             if kw.get("objective") == "next":
+                extra["walk_prefixes"] = "live"
                 extra["prior"] = NEXT_PRIOR_STRENGTH
                 extra["support"] = train_kw.get("support_weight", NEXT_TRAIN["support_weight"])
         cid = _cell_id(kind, **kw, **extra)
@@ -773,8 +789,10 @@ def write_tables(cells: list[dict[str, Any]], spec: dict[str, Any], out: Path) -
             sup = sorted({c["train_config"].get("support_weight", 0.0) for c in nxt if "train_config" in c})
             walks += f", support term weight {'/'.join(f'{w:g}' for w in sup)}" if any(sup) else ""
             vals = [_ms([c["accuracy"] for c in _select(nxt, task=t)]) for t in ptasks]
+            rule = (", prefixes of training walks live"
+                    if nxt and all(POSITIVE_WALK_PREFIXES_LIVE in c.get("decision", "") for c in nxt) else "")
             lines.append(f"| LATMOS ({bb}), next-valuation head on the positives alone, prefix-closed decision, "
-                         f"P updated with the training walks through the prefix{walks} | " + " | ".join(vals) + " |")
+                         f"P updated with the training walks through the prefix{rule}{walks} | " + " | ".join(vals) + " |")
             alone = [_ms([c["model_only"]["accuracy"] for c in _select(nxt, task=t) if "model_only" in c]) for t in ptasks]
             if any(v != "–" for v in alone):
                 lines.append(f"| LATMOS ({bb}), the same model's P alone{walks} | " + " | ".join(alone) + " |")

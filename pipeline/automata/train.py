@@ -29,7 +29,7 @@ from pipeline.model import TaskModel, TaskModelConfig
 from pipeline.optim import lr_factor
 
 __all__ = ["OBJECTIVES", "TrainConfig", "model_config", "build_model", "train_model", "predict_proba", "next_posterior", "prefix_closed",
-           "support_targets", "support_loss",
+           "walk_prefixes", "support_targets", "support_loss",
            "sequence_metrics"]
 
 BACKBONES = ("attention", "gru", "ssm")
@@ -400,6 +400,33 @@ def next_posterior(p: np.ndarray, symbols: np.ndarray, train_symbols: np.ndarray
     with np.errstate(invalid="ignore", divide="ignore"):
         out[mask] = np.where(n_u > 0, (c_uv + strength * pm) / (n_u + strength), pm)
     return out
+
+
+def walk_prefixes(symbols: np.ndarray, train_symbols: np.ndarray) -> np.ndarray:
+    """Which steps of ``symbols`` end a prefix of a training walk: ``[N, T]`` bool, True at step t iff
+    ``symbols[i, :t + 1]`` (the exact valuations) starts some row of ``train_symbols``.
+
+    In the positive protocol every training walk is an accepted trace, so each of its prefixes is
+    live for certain: the benchmark's decisions call such a step live whatever the model says. That
+    can only turn a rejected live step into an accepted one, and a sequence with a rejected live step
+    was wrong already, so sequence accuracy never falls by it (step accuracy can, at a later dead step
+    that the running minimum no longer rejects).
+
+    Args:
+        symbols: ``[N, T]`` valuation ids, ``-1`` padded on the right.
+        train_symbols: ``[M, T']`` the training walks' ids, ``-1`` padded on the right.
+    """
+    from pipeline.augment import continuation_counts
+
+    symbols, train_symbols = np.asarray(symbols), np.asarray(train_symbols)
+    if symbols.ndim != 2 or train_symbols.ndim != 2:
+        raise LatmosConfigError(f"walk_prefixes: symbols {symbols.shape} and train_symbols {train_symbols.shape} must be 2-D")
+    mask = symbols >= 0
+    if not mask.any():
+        return np.zeros(symbols.shape, dtype=bool)
+    n_values = int(max(symbols.max(), train_symbols.max(initial=-1))) + 1
+    _, c = continuation_counts(symbols, n_values, within=train_symbols, values=symbols)
+    return (c > 0) & mask
 
 
 def prefix_closed(p: np.ndarray, mask: np.ndarray) -> np.ndarray:

@@ -1,0 +1,96 @@
+"""Positive protocol, learner ``next``: its decision on tuning cells, with and without the walk-prefix rule.
+
+The experiment behind ``POSITIVE_WALK_PREFIXES_LIVE`` (issue 4; docs/automata.md "Data and
+protocols"). Each cell is a benchmark cell (:func:`run_cell`, GRU, hidden factor 4,
+``objective="next"``, the preset's data and training), trained once with its model saved under
+``--models``; the decisions are then scored on the cell's test set from the saved model. None of
+them changes training, so every row scores the same model:
+
+* ``model``: the model's P alone (a cell's ``model_only``);
+* ``post40``: P updated with the training walks through the prefix (``next_posterior``,
+  ``NEXT_PRIOR_STRENGTH``; the decision before the walk-prefix rule);
+* ``post40+walk``: the same, and a prefix of an accepted training walk is live (the benchmark's
+  decision since 2026-12-17, third session; a cell's ``accuracy``);
+* ``test<a>+walk``: instead of the posterior, a valuation no training walk took after prefix u is
+  dead when, were the model's P right, the n(u) walks would all have missed it with probability
+  below a; otherwise the model's P stands. An alternative to the posterior's shrinkage, not adopted.
+
+The tuning cells are never benchmark tasks (the same 11 as ``automata_next_support.py``). Formulas
+need the ``mona`` binary. It appends one JSON line per cell to ``--out`` and prints the means.
+
+    python benchmarks/automata_next_decision.py --models /tmp/next_decision --out rows.jsonl
+
+``automata_next_decision.jsonl`` holds the run of 2026-12-17 (third session).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from automata_next_support import CELLS, FORMULAS  # the same tuning cells (this script's folder is on sys.path)
+
+from pipeline.augment import continuation_counts
+from pipeline.automata import benchmark as B
+from pipeline.automata.dfa import DFA, load_task
+from pipeline.automata.ltlf import formula_to_dfa
+from pipeline.automata.train import next_posterior, predict_proba, prefix_closed, sequence_metrics, walk_prefixes
+from pipeline.io import atomic_write_json, read_json
+from pipeline.model import TaskModel
+
+ALPHAS = (0.01, 0.02, 0.05, 0.1, 0.2)
+
+
+def score(dfa: DFA, seed: int, model: TaskModel) -> dict[str, float]:
+    """Sequence accuracy of each decision on the cell's own test set (same data as :func:`run_cell`)."""
+    bd = B._cell_data(dfa, "base", "positive", seed, {}, "next")
+    walks = B._positives(bd).symbols
+    p = predict_proba(model, bd.test.obs, bd.test.mask)
+    m = bd.test.mask
+    line = B.decision_threshold("positive", "next", dfa.n_symbols)
+
+    def acc(q: np.ndarray) -> float:
+        return sequence_metrics(prefix_closed(q, m) > line, bd.test.labels, m)["accuracy"]
+
+    seen = walk_prefixes(bd.test.symbols, walks)  # the step ends a prefix of a training walk
+    n, _ = continuation_counts(bd.test.symbols, dfa.n_symbols, within=walks, values=bd.test.symbols)
+    post = next_posterior(p, bd.test.symbols, walks, B.NEXT_PRIOR_STRENGTH)
+    out = {"model": acc(p), "post40": acc(post), "post40+walk": acc(np.where(seen, 1.0, post))}
+    miss = np.exp(n * np.log1p(-np.clip(p, 0.0, 1.0 - 1e-9)))  # P(all n(u) walks missed v | the model's P)
+    for a in ALPHAS:
+        out[f"test{a}+walk"] = acc(np.where(seen, 1.0, np.where((n > 0) & (miss < a), 0.0, p)))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--models", required=True, help="folder of the trained cells (reused when there)")
+    ap.add_argument("--out", required=True, help="JSON-lines file to append to")
+    ap.add_argument("cells", nargs="*", default=CELLS, help="TASK:SEED (a formula key or a task name); default: the 11")
+    args = ap.parse_args()
+    rows = []
+    for spec in args.cells:
+        task, seed = spec.rsplit(":", 1)
+        dfa = formula_to_dfa(FORMULAS[task], name=task) if task in FORMULAS else load_task(task)
+        d = Path(args.models) / f"{task}_s{seed}"
+        if not (d / "cell.json").is_file():
+            t0 = time.time()
+            cell = B.run_cell(dfa, "base", "gru", 4, int(seed), "positive", objective="next", out_dir=d)
+            atomic_write_json(d / "cell.json", {**cell, "script_seconds": time.time() - t0})
+        cell = read_json(d / "cell.json")
+        got = score(dfa, int(seed), TaskModel.from_pretrained(d / "model").eval())
+        row = {"task": task, "seed": int(seed), **{k: round(v, 4) for k, v in got.items()},
+               "train_seconds": round(cell["train_seconds"], 1), "best_epoch": cell.get("best_epoch")}
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+        with open(args.out, "a") as f:
+            f.write(json.dumps(row) + "\n")
+    keys = [k for k in rows[0] if k not in ("task", "seed", "train_seconds", "best_epoch")]
+    print("mean of", len(rows), "cells:", json.dumps({k: round(float(np.mean([r[k] for r in rows])), 4) for k in keys}))
+
+
+if __name__ == "__main__":
+    main()
