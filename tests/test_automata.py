@@ -206,8 +206,24 @@ def test_walk_prefixes_by_hand():
     assert not walk_prefixes(-np.ones((2, 3), int), train).any()
     with pytest.raises(LatmosConfigError, match="walk_prefixes: .*must be 2-D"):
         walk_prefixes(seqs[0], train)
-    with pytest.raises(LatmosConfigError, match="padding before"):
-        walk_prefixes(seqs, np.array([[0, -1, 1]]))
+    for bad in (seqs, -np.ones((2, 3), int)):  # checked before the early return on all-padding input
+        with pytest.raises(LatmosConfigError, match="walk_prefixes: train_symbols has -1 padding before"):
+            walk_prefixes(bad, np.array([[0, -1, 1]]))
+
+
+def test_next_decision_p():
+    """The ``next`` decision's P: the posterior, and 1 wherever the prefix starts a training walk."""
+    from pipeline.automata.benchmark import NEXT_PRIOR_STRENGTH, _next_decision_p
+    from pipeline.automata.train import next_posterior
+
+    train = np.array([[0, 1, -1], [0, 1, 2], [0, 2, -1], [1, -1, -1]])
+    seqs = np.array([[0, 1, 2], [0, 3, -1], [1, 0, -1]])
+    p = np.full(seqs.shape, 1e-4, dtype=np.float32) * (seqs >= 0)  # the model calls every step dead
+    q, seen = _next_decision_p(p, seqs, train)
+    post = next_posterior(p, seqs, train, NEXT_PRIOR_STRENGTH)
+    assert seen.tolist() == [[True, True, True], [True, False, False], [True, False, False]]
+    assert np.all(q[seen] == 1.0) and np.allclose(q[~seen], post[~seen])
+    assert post[seen].max() < 0.8  # the rule, not the counts, makes those steps certain
 
 
 def test_support_targets_and_loss():
@@ -651,9 +667,12 @@ def test_benchmark_writes_tables(tmp_path):
 
     nxt = [c for c in res["cells"] if c.get("objective") == "next" and c["model"].startswith("latmos")]
     assert len(nxt) == 1 and nxt[0]["decision"] == NEXT_DECISION and "extraction" in nxt[0]
-    # it calls a prefix of a training walk live; that never costs a sequence the model had right
+    # it calls a prefix of a training walk live (the rule itself: test_next_decision_p), and says so
     assert "a prefix of an accepted training walk is live" in nxt[0]["decision"]
-    assert nxt[0]["accuracy"] >= nxt[0]["model_only"]["accuracy"] and 0 < nxt[0]["test_walk_prefix_share"] < 1
+    assert 0 < nxt[0]["test_walk_prefix_share"] < 1
+    assert "prefixes of training walks live" in res["tables"]["table_positive"]
+    # the cell id carries the rule (past 200 characters it is in the digest, so match on the full id)
+    run_benchmark(spec, 1, tmp_path, progress=False, cached_only=True, only=["objective=next,walk_prefixes=live"])
     assert "next-valuation head on the positives alone" in res["tables"]["table_positive"]
     next_file = next((tmp_path / "cells").glob("cell_*objective=next*.json"))
     # the id's tail past 200 characters becomes a digest; the decision (threshold included) is checked above

@@ -76,18 +76,21 @@ NEXT_TRAIN_LEN_FACTOR = 6
 POSITIVE_THRESHOLD = 0.02
 #: positive protocol, learner ``next`` (since 2026-12-17, third session): a test step whose prefix is a
 #: prefix of an accepted training walk (the exact valuations, :func:`pipeline.automata.train.walk_prefixes`)
-#: is live for certain, whatever the model says. No parameter, nothing tuned: it can only accept a
-#: live step the model rejected, so no sequence that was right turns wrong. The ``accept`` learner
-#: does not need it: its head is trained to 1 on exactly those prefixes, and on the six seed-0
-#: ``accept`` cells of the paper preset the rule changed no step's decision. ``next`` cells report the
-#: share of test steps it covers as ``test_walk_prefix_share``.
+#: is live for certain, whatever its P (the posterior below) says. No parameter, nothing tuned: it
+#: raises P only at live steps, so a sequence it changes was wrong already and no sequence that was
+#: right turns wrong. The ``accept`` learner does not need it: its head is trained to 1 on exactly
+#: those prefixes, and on the six seed-0 ``accept`` cells of the paper preset the rule changed no
+#: step's decision (``benchmarks/automata_accept_walk_rule.jsonl``). ``next`` cells report the share
+#: of test steps it covers as ``test_walk_prefix_share``.
 POSITIVE_WALK_PREFIXES_LIVE = "a prefix of an accepted training walk is live"
 #: the positive protocol's decision as written into its cells
 POSITIVE_DECISION = f"running min of P(accept) > {POSITIVE_THRESHOLD}"
 #: positive protocol, learner ``next`` (objective ``next``): the next-observation head is trained on
 #: the accepted training walks alone, no synthesized negatives and no labels, and a prefix is live iff
 #: the running minimum of |Σ| × P(valuation_t | prefix before it) exceeds NEXT_RATIO (|Σ| = number of
-#: valuations, so the rule reads "no step less than NEXT_RATIO times as likely as a uniform guess").
+#: valuations, so the rule reads "no step less than NEXT_RATIO times as likely as a uniform guess";
+#: P is the model's, since updated with the walks' counts, NEXT_PRIOR_STRENGTH, and set to 1 on a
+#: prefix of a training walk, POSITIVE_WALK_PREFIXES_LIVE: :func:`_next_decision_p`).
 #: By the walk generator, the valuations that follow a state in accepted walks are exactly those
 #: that lead to a live state, so a well-fitted next-valuation distribution puts no mass on a dead
 #: step. The model memorises the random walks fast (training cross-entropy 0.50 after 150 epochs
@@ -300,11 +303,8 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
     walk_info: dict[str, float] = {}
     if nxt:  # the model's prediction alone, then with the training walks' evidence (the decision)
         model_only = sequence_metrics(prefix_closed(p, bd.test.mask) > threshold, bd.test.labels, bd.test.mask)
-        p = next_posterior(p, bd.test.symbols, train_split.symbols, NEXT_PRIOR_STRENGTH)
-        # a prefix of an accepted training walk is live for certain (POSITIVE_WALK_PREFIXES_LIVE)
-        seen = walk_prefixes(bd.test.symbols, train_split.symbols)
+        p, seen = _next_decision_p(p, bd.test.symbols, train_split.symbols)
         walk_info = {"test_walk_prefix_share": float(seen.sum() / max(1, int(bd.test.mask.sum())))}
-        p = np.where(seen, np.float32(1.0), p)
     pred = prefix_closed(p, bd.test.mask) > threshold if protocol == "positive" else p > threshold
     metrics = sequence_metrics(pred, bd.test.labels, bd.test.mask)
     result: dict[str, Any] = {
@@ -326,6 +326,14 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
         result["extraction"] = _extract(model, dfa, bd, seed, out_dir)
     result["cell_seconds"] = time.perf_counter() - t0
     return result
+
+
+def _next_decision_p(p: np.ndarray, symbols: np.ndarray, walks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The P a ``next`` cell decides on: the model's ``p`` updated with the training ``walks`` through
+    each prefix (:data:`NEXT_PRIOR_STRENGTH`), then 1 where the prefix starts a training walk
+    (:data:`POSITIVE_WALK_PREFIXES_LIVE`). Returns it and that walk-prefix mask."""
+    seen = walk_prefixes(symbols, walks)
+    return np.where(seen, np.float32(1.0), next_posterior(p, symbols, walks, NEXT_PRIOR_STRENGTH)), seen
 
 
 def decision_threshold(protocol: str, objective: str = "accept", n_symbols: int | None = None) -> float:

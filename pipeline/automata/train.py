@@ -407,9 +407,9 @@ def walk_prefixes(symbols: np.ndarray, train_symbols: np.ndarray) -> np.ndarray:
     ``symbols[i, :t + 1]`` (the exact valuations) starts some row of ``train_symbols``.
 
     In the positive protocol every training walk is an accepted trace, so each of its prefixes is
-    live for certain: the benchmark's decisions call such a step live whatever the model says. That
-    can only turn a rejected live step into an accepted one, and a sequence with a rejected live step
-    was wrong already, so sequence accuracy never falls by it (step accuracy can, at a later dead step
+    live for certain: the ``next`` learner's decision calls such a step live whatever its P says.
+    That raises P only at live steps; a sequence it changes had a live step rejected, so it was
+    wrong already, and sequence accuracy never falls by it (step accuracy can, at a later dead step
     that the running minimum no longer rejects).
 
     Args:
@@ -421,6 +421,9 @@ def walk_prefixes(symbols: np.ndarray, train_symbols: np.ndarray) -> np.ndarray:
     symbols, train_symbols = np.asarray(symbols), np.asarray(train_symbols)
     if symbols.ndim != 2 or train_symbols.ndim != 2:
         raise LatmosConfigError(f"walk_prefixes: symbols {symbols.shape} and train_symbols {train_symbols.shape} must be 2-D")
+    for name, sym in (("symbols", symbols), ("train_symbols", train_symbols)):
+        if ((sym[:, 1:] >= 0) & (sym[:, :-1] < 0)).any():
+            raise LatmosConfigError(f"walk_prefixes: {name} has -1 padding before a valuation (pad on the right only)")
     mask = symbols >= 0
     if not mask.any():
         return np.zeros(symbols.shape, dtype=bool)
