@@ -671,12 +671,13 @@ def test_benchmark_writes_tables(tmp_path):
     assert "a prefix of an accepted training walk is live" in nxt[0]["decision"]
     assert 0 < nxt[0]["test_walk_prefix_share"] < 1
     assert "prefixes of training walks live" in res["tables"]["table_positive"]
-    # the cell id carries the rule (past 200 characters it is in the digest, so match on the full id)
-    run_benchmark(spec, 1, tmp_path, progress=False, cached_only=True, only=["objective=next,walk_prefixes=live"])
+    # the cell id carries its decision (past 200 characters the file name ends in a digest, so match
+    # on the full id: --only raises when no cell matches)
+    run_benchmark(spec, 1, tmp_path, progress=False, cached_only=True,
+                  only=[f"objective=next,threshold={NEXT_RATIO},walk_prefixes=live"])
     assert "next-valuation head on the positives alone" in res["tables"]["table_positive"]
     next_file = next((tmp_path / "cells").glob("cell_*objective=next*.json"))
-    # the id's tail past 200 characters becomes a digest; the decision (threshold included) is checked above
-    assert f"prior={NEXT_PRIOR_STRENGTH}" in next_file.name and str(NEXT_RATIO) in nxt[0]["decision"]
+    assert f"prior={NEXT_PRIOR_STRENGTH}" in next_file.name
     assert "P updated with the training walks" in res["tables"]["table_positive"]
     assert "the same model's P alone" in res["tables"]["table_positive"]
     # its longer walks (NEXT_TRAIN_LEN_FACTOR x max_len), and the RPNI reference on the same data
