@@ -37,7 +37,7 @@ from pipeline.augment import continuation_counts
 from pipeline.automata import benchmark as B
 from pipeline.automata.dfa import DFA, load_task
 from pipeline.automata.ltlf import formula_to_dfa
-from pipeline.automata.train import next_posterior, predict_proba, prefix_closed, sequence_metrics, walk_prefixes
+from pipeline.automata.train import next_posterior, predict_proba, prefix_closed, sequence_metrics
 from pipeline.io import atomic_write_json, read_json
 from pipeline.model import TaskModel
 
@@ -55,10 +55,10 @@ def score(dfa: DFA, seed: int, model: TaskModel) -> dict[str, float]:
     def acc(q: np.ndarray) -> float:
         return sequence_metrics(prefix_closed(q, m) > line, bd.test.labels, m)["accuracy"]
 
-    seen = walk_prefixes(bd.test.symbols, walks)  # the step ends a prefix of a training walk
+    decided, seen = B._next_decision_p(p, bd.test.symbols, walks)  # the cells' own decision
     n, _ = continuation_counts(bd.test.symbols, dfa.n_symbols, within=walks, values=bd.test.symbols)
     post = next_posterior(p, bd.test.symbols, walks, B.NEXT_PRIOR_STRENGTH)
-    out = {"model": acc(p), "post40": acc(post), "post40+walk": acc(np.where(seen, 1.0, post))}
+    out = {"model": acc(p), "post40": acc(post), "post40+walk": acc(decided)}
     miss = np.exp(n * np.log1p(-np.clip(p, 0.0, 1.0 - 1e-9)))  # P(all n(u) walks missed v | the model's P)
     for a in ALPHAS:
         out[f"test{a}+walk"] = acc(np.where(seen, 1.0, np.where((n > 0) & (miss < a), 0.0, p)))

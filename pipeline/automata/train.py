@@ -379,21 +379,14 @@ def next_posterior(p: np.ndarray, symbols: np.ndarray, train_symbols: np.ndarray
     Returns:
         ``[N, T]`` float32, 0 on padding.
     """
-    from pipeline.augment import continuation_counts
-
     require_real("strength", strength, low=0.0, strict=False)
     p, symbols, train_symbols = np.asarray(p), np.asarray(symbols), np.asarray(train_symbols)
     if symbols.ndim != 2 or train_symbols.ndim != 2 or p.shape != symbols.shape:
         raise LatmosConfigError(f"next_posterior: p {p.shape} and symbols {symbols.shape} must be the same [N, T], "
                                 f"train_symbols 2-D (got {train_symbols.shape})")
-    for name, sym in (("symbols", symbols), ("train_symbols", train_symbols)):
-        if ((sym[:, 1:] >= 0) & (sym[:, :-1] < 0)).any():
-            raise LatmosConfigError(f"next_posterior: {name} has -1 padding before a valuation (pad on the right only)")
-    mask = symbols >= 0
-    n_values = int(max(symbols.max(initial=-1), train_symbols.max(initial=-1))) + 1
+    mask, n, c = _walk_counts("next_posterior", symbols, train_symbols)
     if not mask.any():
         return np.zeros(p.shape, dtype=np.float32)
-    n, c = continuation_counts(symbols, n_values, within=train_symbols, values=symbols)
     n_u, c_uv = n[mask], c[mask]  # training walks that continue prefix u, and those that continue it with this valuation
     pm = p[mask].astype(np.float64)
     out = np.zeros(p.shape, dtype=np.float32)
@@ -416,20 +409,30 @@ def walk_prefixes(symbols: np.ndarray, train_symbols: np.ndarray) -> np.ndarray:
         symbols: ``[N, T]`` valuation ids, ``-1`` padded on the right.
         train_symbols: ``[M, T']`` the training walks' ids, ``-1`` padded on the right.
     """
-    from pipeline.augment import continuation_counts
-
     symbols, train_symbols = np.asarray(symbols), np.asarray(train_symbols)
     if symbols.ndim != 2 or train_symbols.ndim != 2:
         raise LatmosConfigError(f"walk_prefixes: symbols {symbols.shape} and train_symbols {train_symbols.shape} must be 2-D")
+    mask, _, c = _walk_counts("walk_prefixes", symbols, train_symbols)
+    return (c > 0) & mask
+
+
+def _walk_counts(caller: str, symbols: np.ndarray, train_symbols: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For 2-D ``symbols`` and ``train_symbols`` (``-1`` right-padded): the real-step mask of
+    ``symbols``, and for each step t the training walks that continue ``symbols[i, :t]`` (``n``) and
+    those that continue it with ``symbols[i, t]`` (``c``; :func:`pipeline.augment.continuation_counts`).
+    Padding errors name ``caller`` and its argument; all-padding ``symbols`` give zero counts."""
+    from pipeline.augment import continuation_counts
+
     for name, sym in (("symbols", symbols), ("train_symbols", train_symbols)):
         if ((sym[:, 1:] >= 0) & (sym[:, :-1] < 0)).any():
-            raise LatmosConfigError(f"walk_prefixes: {name} has -1 padding before a valuation (pad on the right only)")
+            raise LatmosConfigError(f"{caller}: {name} has -1 padding before a valuation (pad on the right only)")
     mask = symbols >= 0
     if not mask.any():
-        return np.zeros(symbols.shape, dtype=bool)
+        zero = np.zeros(symbols.shape, dtype=np.int64)
+        return mask, zero, zero
     n_values = int(max(symbols.max(), train_symbols.max(initial=-1))) + 1
-    _, c = continuation_counts(symbols, n_values, within=train_symbols, values=symbols)
-    return (c > 0) & mask
+    n, c = continuation_counts(symbols, n_values, within=train_symbols, values=symbols)
+    return mask, n, c
 
 
 def prefix_closed(p: np.ndarray, mask: np.ndarray) -> np.ndarray:
