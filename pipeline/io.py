@@ -15,16 +15,29 @@ from pipeline.errors import LatmosDataError
 __all__ = ["atomic_path", "atomic_write_text", "atomic_write_json", "read_json"]
 
 
+def _process_umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+#: read once at import (reading it means setting it, which would race with threads creating files later)
+_UMASK = _process_umask()
+
+
 @contextlib.contextmanager
 def atomic_path(target: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside ``target``; on success rename it over ``target``.
 
     A crash or exception leaves ``target`` untouched (the old file or nothing) and removes the
-    temporary file, so a rerun never reads a half-written file.
+    temporary file, so a rerun never reads a half-written file. The file gets the mode that ``open``
+    would give a new file (0666 less the umask), not ``mkstemp``'s private 0600, so results are as
+    readable as any other file the user writes.
     """
     target = Path(target)
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    os.fchmod(fd, 0o666 & ~_UMASK)
     os.close(fd)
     tmp_path = Path(tmp)
     try:
