@@ -761,10 +761,23 @@ def test_cli_cell_json_and_errors(tmp_path, capsys):
                           (["--protocol", "positive", "--support-weight", "2"],
                            "--support-weight applies to one LATMOS cell with --objective next"),
                           (["--preset", "quick", "--out", str(tmp_path / "q"), "--train-max-len", "20"],
-                           "--train-max-len applies to one cell")):
+                           "--train-max-len applies to one cell"),
+                          (["--rank-factor", "4"], "--rank-factor applies to one cell with --model baselines"),
+                          (["--extract"], "--extract applies to one LATMOS cell and needs --out DIR"),
+                          (["--extract", "--model", "baselines", "--out", str(tmp_path / "x")],
+                           "--extract applies to one LATMOS cell"),
+                          (["--preset", "quick", "--out", str(tmp_path / "q"), "--extract"],
+                           "--extract applies to one cell; a preset"),
+                          (["--preset", "quick", "--out", str(tmp_path / "q"), "--save-task", str(tmp_path / "s.json")],
+                           "--save-task FILE needs --formula, --task or --task-file")):
         rc = main(["automata", "--task", "ltl0", *bad_args, "--json"])
         err = capsys.readouterr().err
         assert rc == 2 and msg in err and err.count("\n") == 1
+    assert not (tmp_path / "q").exists() and not (tmp_path / "s.json").exists()
+    # --save-task writes the task and stops, whatever its source (no cell is trained)
+    rc = main(["automata", "--task", "ltl1", "--save-task", str(tmp_path / "ltl1.json"), "--json"])
+    io = capsys.readouterr()
+    assert rc == 0 and io.out == "" and "wrote" in io.err and load_dfa(tmp_path / "ltl1.json").n_states == 7
     rc = main(["automata", "--task-file", str(write(tmp_path, GOOD, "good.json")), "--model", "baselines",
                "--n-train", "40", "--n-test", "20", "--max-len", "4", "--json"])
     assert rc == 0 and {r["model"] for r in json.loads(capsys.readouterr().out)} == {"alergia", "spectral", "rpni"}

@@ -67,7 +67,7 @@ def add_subparser(subparsers) -> None:
     c.add_argument("--json", action="store_true", help="print the result as one JSON object")
     o = p.add_argument_group("tasks")
     o.add_argument("--list-tasks", action="store_true", help="list the shipped tasks")
-    o.add_argument("--save-task", type=Path, help="write the selected task as JSON (with --formula/--task)")
+    o.add_argument("--save-task", type=Path, help="write the selected task (--formula, --task or --task-file) as JSON and stop")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=handle)
 
@@ -114,6 +114,16 @@ def handle(args) -> int:
     if args.objective != "accept" and (args.preset or args.protocol != "positive"):
         raise LatmosConfigError("--objective applies to one cell with --protocol positive (with --model baselines: "
                                 "the baselines on that learner's data)")
+    if args.rank_factor is not None and (args.preset or args.model != "baselines"):
+        raise LatmosConfigError("--rank-factor applies to one cell with --model baselines (Sp-Learn's rank)")
+    if args.extract and args.preset:
+        raise LatmosConfigError("--extract applies to one cell; a preset chooses its own extraction cells")
+    if args.extract and (args.model != "latmos" or args.out is None):
+        raise LatmosConfigError("--extract applies to one LATMOS cell and needs --out DIR (where the extracted DFA "
+                                "goes, as DOT and JSON)")
+    if args.save_task is not None and (args.preset or (args.task is None and args.task_file is None
+                                                       and args.formula is None)):
+        raise LatmosConfigError("--save-task FILE needs --formula, --task or --task-file (and no --preset)")
     if args.model == "baselines" and not args.preset and (args.epochs is not None or args.max_seconds is not None):
         raise LatmosConfigError("--epochs and --max-seconds apply to LATMOS training, not to --model baselines")
     if args.preset:
@@ -137,8 +147,7 @@ def handle(args) -> int:
     if args.save_task:
         dfa.save_json(args.save_task)
         print(f"wrote {args.save_task} ({dfa.n_states} states, atoms {dfa.atoms})", file=sys.stderr)
-        if not args.json and args.task is None and args.task_file is None:
-            return 0
+        return 0
     if args.model == "baselines":
         rows = benchmark.run_baselines(dfa, args.variant, args.seed, args.protocol,
                                        tuple(args.rank_factor or [1.0]), data=_data_kw(args), objective=args.objective)
