@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import nbformat
@@ -14,4 +15,11 @@ def test_automata_notebook_executes(tmp_path):
     nb = nbformat.read(NB, as_version=4)
     NotebookClient(nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}).execute()
     text = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
-    assert "LATMOS test:" in text and "aalpy loaded" in text and "rpni" in text
+    # the numbers, not just the lines: LATMOS learns the task (1.000 on an idle 2-core box, 30 epochs,
+    # no time cap reached), the extracted DFA agrees with the truth and aalpy reads every state back
+    latmos = float(re.search(r"LATMOS test: \{'accuracy': ([0-9.]+)", text).group(1))
+    rpni = float(re.search(r"^rpni +accuracy ([0-9.]+)", text, re.M).group(1))
+    agree = float(re.search(r"ground truth on the test set: \{'agreement': ([0-9.]+)", text).group(1))
+    n_ext = int(re.search(r"^extracted (\d+) states", text, re.M).group(1))
+    n_aalpy = int(re.search(r"aalpy loaded (\d+) states", text).group(1))
+    assert latmos >= 0.95 and rpni >= 0.95 and agree >= 0.95 and n_aalpy == n_ext
