@@ -1,7 +1,7 @@
 """Positive protocol, learner ``next``: the support term's weight, swept on tuning cells.
 
-The experiment behind ``NEXT_TRAIN["support_weight"]`` (issue 4; docs/automata.md "Data and
-protocols"). Each cell is a benchmark cell (:func:`run_cell`, GRU, hidden factor 4, ``objective="next"``,
+The experiment behind ``NEXT_TRAIN["support_weight"]`` (issue 4; docs/automata.md
+"Positive protocol: how the settings were chosen"). Each cell is a benchmark cell (:func:`run_cell`, GRU, hidden factor 4, ``objective="next"``,
 the preset's data and training) with only the support weight changed; the decision is the
 benchmark's (the posterior of ``NEXT_PRIOR_STRENGTH``), and ``model_only`` is the model's P alone.
 The tuning cells are never benchmark tasks: LTLf formulas with a transient start state, written
