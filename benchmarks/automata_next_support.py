@@ -9,12 +9,16 @@ after ltl0 showed that failure (A, C, D), another formula (T1), and random DFAs 
 Formulas need the ``mona`` binary.
 
 It appends one JSON line per (weight, cell) to ``--out``:
-``{"task", "seed", "lam", "acc", "model_only", "step", "secs", "epochs", "best"}``.
+``{"task", "seed", "lam", "power", "acc", "model_only", "step", "secs", "epochs", "best"}``.
 
-    python benchmarks/automata_next_support.py --weight 1 --out rows.jsonl A:0 C:1 random-10-2-s100:0
+    python benchmarks/automata_next_support.py --weight 10 --power 4 --out rows.jsonl A:0 C:1 random-10-2-s100:0
 
-``automata_next_support.jsonl`` holds the sweep of 2026-12-17 (weights 1, 3, 10 on the 11 cells;
-weight 0 on A seed 0 only — the other weight-0 numbers are the posterior's tuning, in the notes).
+``automata_next_support.jsonl`` holds the sweep of 2026-12-17 (power 1; weights 1, 3, 10 on the 11
+cells; weight 0 on A seed 0 only — the other weight-0 numbers are the posterior's tuning, in the
+notes; the decision had no walk-prefix rule yet). ``automata_next_support_power.jsonl`` holds the
+run of 2026-12-18 that chose ``NEXT_TRAIN``'s weight 10 with the confidence to the power 4
+(``support_power``), on the same 11 cells with the walk-prefix rule; its baseline, weight 1 and
+power 1 with the same decision, is the ``post40+walk`` column of ``automata_next_decision.jsonl``.
 """
 
 from __future__ import annotations
@@ -38,6 +42,7 @@ CELLS = ["A:0", "A:1", "C:0", "C:1", "D:0", "T1:0", "T1:1", "random-10-2-s100:0"
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--weight", type=float, required=True, help="support_weight of the cells")
+    ap.add_argument("--power", type=float, default=1.0, help="support_power of the cells (default 1: the confidence as it is)")
     ap.add_argument("--out", required=True, help="JSON-lines file to append to")
     ap.add_argument("cells", nargs="*", default=CELLS, help="TASK:SEED (a formula key or a task name); default: the 11")
     args = ap.parse_args()
@@ -46,8 +51,9 @@ def main() -> None:
         dfa = formula_to_dfa(FORMULAS[task], name=task) if task in FORMULAS else load_task(task)
         t0 = time.time()
         # run_cell sets support_min_p to the decision's line, NEXT_RATIO / number of valuations
-        r = run_cell(dfa, "base", "gru", 4, int(seed), "positive", objective="next", train={"support_weight": args.weight})
-        row = {"task": task, "seed": int(seed), "lam": args.weight, "acc": r["accuracy"],
+        r = run_cell(dfa, "base", "gru", 4, int(seed), "positive", objective="next",
+                     train={"support_weight": args.weight, "support_power": args.power})
+        row = {"task": task, "seed": int(seed), "lam": args.weight, "power": args.power, "acc": r["accuracy"],
                "model_only": r["model_only"]["accuracy"], "step": r["step_accuracy"], "secs": round(time.time() - t0, 1),
                "epochs": r["epochs"], "best": r.get("best_epoch")}
         print(json.dumps(row), flush=True)

@@ -257,6 +257,14 @@ def test_support_targets_and_loss():
     # against other walks: only theirs count (the training rows, never the held-out ones)
     absent2, conf2 = support_targets(walks, 3, 0.5, within=walks[:2])
     assert np.allclose(conf2[0], [0, 1 - 0.5 ** 2, 0]) and absent2[0, 1].tolist() == [True, False, True]
+    # the power fades the term where few walks continue a prefix: 3 walks 0.875 -> 0.586, 1 walk 0.5 -> 0.0625
+    absent4, conf4 = support_targets(walks, 3, 0.5, power=4.0)
+    assert np.array_equal(absent4, absent) and conf4.dtype == np.float32
+    assert np.allclose(conf4[0], [0, (1 - 0.5 ** 3) ** 4, 0]) and np.allclose(conf4[1, 2], 0.5 ** 4)
+    with pytest.raises(LatmosConfigError, match="power"):
+        support_targets(walks, 3, 0.5, power=0.5)
+    with pytest.raises(LatmosConfigError, match="support_power"):
+        TrainConfig(objective="next", support_power=0.9)
     with pytest.raises(LatmosConfigError, match="support_weight"):
         TrainConfig(support_weight=1.0)  # a term of the next objective only
     for bad in (0.0, 1.0, float("nan")):
@@ -294,9 +302,9 @@ def test_support_term_moves_mass_off_unseen_continuations(monkeypatch):
     seen = []
     real = T.support_targets
 
-    def spy(symbols, n_values, min_p, within=None):
+    def spy(symbols, n_values, min_p, within=None, power=1.0):
         seen.append((len(symbols), len(within)))
-        return real(symbols, n_values, min_p, within=within)
+        return real(symbols, n_values, min_p, within=within, power=power)
 
     monkeypatch.setattr(T, "support_targets", spy)
     model = build_model(model_config(dfa.n_atoms, dfa.n_states, "gru", 1, pos.symbols.shape[1], next_vocab=dfa.symbol_vectors()))
@@ -674,8 +682,9 @@ def test_benchmark_writes_tables(tmp_path):
     # the cell id carries its decision (past 200 characters the file name ends in a digest, so match
     # on the full id: --only raises when no cell matches)
     run_benchmark(spec, 1, tmp_path, progress=False, cached_only=True,
-                  only=[f"objective=next,threshold={NEXT_RATIO},walk_prefixes=live"])
+                  only=[f"objective=next,threshold={NEXT_RATIO},walk_prefixes=live,support=10.0,support_power=4.0"])
     assert "next-valuation head on the positives alone" in res["tables"]["table_positive"]
+    assert "support term weight 10 (confidence ^ 4)" in res["tables"]["table_positive"]
     next_file = next((tmp_path / "cells").glob("cell_*objective=next*.json"))
     assert f"prior={NEXT_PRIOR_STRENGTH}" in next_file.name
     assert "P updated with the training walks" in res["tables"]["table_positive"]
@@ -760,6 +769,8 @@ def test_cli_cell_json_and_errors(tmp_path, capsys):
                           (["--objective", "next"], "--objective applies to one cell with --protocol positive"),
                           (["--protocol", "positive", "--support-weight", "2"],
                            "--support-weight applies to one LATMOS cell with --objective next"),
+                          (["--protocol", "positive", "--support-power", "2"],
+                           "--support-power applies to one LATMOS cell with --objective next"),
                           (["--preset", "quick", "--out", str(tmp_path / "q"), "--train-max-len", "20"],
                            "--train-max-len applies to one cell"),
                           (["--rank-factor", "4"], "--rank-factor applies to one cell with --model baselines"),
@@ -790,9 +801,9 @@ def test_cli_cell_json_and_errors(tmp_path, capsys):
     # --support-weight reaches a 'next' cell's training (0: plain cross-entropy)
     rc = main(["automata", "--task", "ltl1", "--protocol", "positive", "--objective", "next", "--backbone", "gru",
                "--hidden-factor", "1", "--n-train", "30", "--n-test", "20", "--max-len", "4", "--epochs", "1",
-               "--support-weight", "0", "--json"])
+               "--support-weight", "0", "--support-power", "2", "--json"])
     cell = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert rc == 0 and cell["train_config"]["support_weight"] == 0.0
+    assert rc == 0 and cell["train_config"]["support_weight"] == 0.0 and cell["train_config"]["support_power"] == 2.0
     # the baselines on the 'next' learner's data (its longer walks: 6 x --max-len), tagged so
     rc = main(["automata", "--task", "ltl1", "--protocol", "positive", "--model", "baselines", "--objective", "next",
                "--n-train", "30", "--n-test", "20", "--max-len", "4", "--json"])
@@ -869,7 +880,8 @@ def test_next_learner_positive_only():
     a = run_cell(**kw)
     assert a["model"] == "latmos-gru-next" and a["objective"] == "next" and a["decision"] == NEXT_DECISION
     # the support term is on, its line the decision's (NEXT_RATIO / 4 valuations)
-    assert a["train_config"]["support_weight"] == 1.0 and a["train_config"]["support_min_p"] == pytest.approx(0.08)
+    assert a["train_config"]["support_weight"] == 10.0 and a["train_config"]["support_power"] == 4.0
+    assert a["train_config"]["support_min_p"] == pytest.approx(0.08)
     assert a["n_train"] == 400  # the accepted walks only: no synthesized negatives
     assert 1 <= a["best_epoch"] <= a["epochs"] and a["val_loss"] > 0 and 0 < a["n_val"] < 400
     # 1.000 when written (10 s); about a third of this test set's prefixes are dead

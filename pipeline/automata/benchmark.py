@@ -110,10 +110,22 @@ POSITIVE_DECISION = f"running min of P(accept) > {POSITIVE_THRESHOLD}"
 #: valuations, not by its share of all steps. Mean sequence accuracy of the 11 tuning cells of
 #: NEXT_PRIOR_STRENGTH (below; decision with the posterior / model's P alone): weight 0 0.977 / 0.942,
 #: 1 (kept) 0.982 / 0.975, 3 0.981 / 0.974, 10 0.969 / 0.963 (at 10 random-10-2-s100 seeds 0 / 1 fell
-#: from 0.996 / 0.997 to 0.963 / 0.926; not diagnosed). Weight 1 took (p0 U p1) & G F p2 seed 0 from
-#: 0.981 / 0.935 to 0.999 / 0.999.
+#: from 0.996 / 0.997 to 0.963 / 0.926). Weight 1 took (p0 U p1) & G F p2 seed 0 from
+#: 0.981 / 0.935 to 0.999 / 0.999. Since 2026-12-18 the weight is 10 and the confidence is raised to
+#: the power 4 (``support_power``). Why weight 10 had hurt: on random-10-2-s100 seed 1, 38 of its 40
+#: errors were live steps rejected, at prefixes continued by 0-11 walks, of valuations (generator
+#: probability 1/6-1/4) that no walk had taken there by chance — the term, at conf <= 0.6 on such
+#: prefixes, had taught the model chance absences. conf^4 fades it there (0.6 -> 0.13) and keeps it
+#: where many walks continue a prefix, where a rare state (a transient start) shows its dead
+#: valuations. On the 11 tuning cells, with the walk-prefix rule (decision / model's P alone):
+#: weight 1, power 1 0.9838 / 0.9748; weight 10, power 4 0.9861 / 0.9832 — (p0 U (p1 | p2)) & G F p3
+#: seeds 0 / 1 0.994 / 0.988 -> 0.998 / 0.999 (models alone 0.954 / 0.945 -> 0.997 / 0.999: they
+#: now learn the start state), T1 seed 0 0.988 -> 0.998, random-10-2-s100 seeds 0 / 1 0.997 / 0.995
+#: -> 1.000 / 0.999; three cells lower: T1 seed 1 0.994 -> 0.992, random-10-2-s101 0.999 -> 0.997,
+#: random-6-4-s100 0.871 -> 0.865 (``benchmarks/automata_next_support_power.jsonl``). One setting
+#: was tried, not a grid.
 NEXT_TRAIN: dict[str, Any] = {"objective": "next", "epochs": 200, "weight_decay": 0.0, "val_frac": 0.1,
-                              "patience": 15, "max_seconds": 600.0, "support_weight": 1.0}
+                              "patience": 15, "max_seconds": 600.0, "support_weight": 10.0, "support_power": 4.0}
 NEXT_DROPOUT = 0.5
 NEXT_RATIO = 0.32
 #: positive protocol, learner ``next``: the P of the decision is the model's prediction updated with
@@ -633,6 +645,7 @@ def run_benchmark(preset: str | dict[str, Any] = "quick", seeds: int | list[int]
                 extra["walk_prefixes"] = "live"
                 extra["prior"] = NEXT_PRIOR_STRENGTH
                 extra["support"] = train_kw.get("support_weight", NEXT_TRAIN["support_weight"])
+                extra["support_power"] = train_kw.get("support_power", NEXT_TRAIN["support_power"])
         cid = _cell_id(kind, **kw, **extra)
         return cid if full else _short_id(cid)
 
@@ -794,8 +807,10 @@ def write_tables(cells: list[dict[str, Any]], spec: dict[str, Any], out: Path) -
             nxt = _select(pos, model=f"latmos-{bb}-next")
             steps = sorted({c["train_max_len"] for c in nxt if "train_max_len" in c})
             walks = f" (walks ≤ {'/'.join(map(str, steps))} steps)" if steps else ""
-            sup = sorted({c["train_config"].get("support_weight", 0.0) for c in nxt if "train_config" in c})
-            walks += f", support term weight {'/'.join(f'{w:g}' for w in sup)}" if any(sup) else ""
+            sup = sorted({(c["train_config"].get("support_weight", 0.0), c["train_config"].get("support_power", 1.0))
+                          for c in nxt if "train_config" in c})
+            walks += (", support term weight " + "/".join(f"{w:g}" + (f" (confidence ^ {k:g})" if k != 1 else "")
+                                                         for w, k in sup)) if any(w for w, _ in sup) else ""
             vals = [_ms([c["accuracy"] for c in _select(nxt, task=t)]) for t in ptasks]
             rule = (", prefixes of training walks live"
                     if nxt and all(POSITIVE_WALK_PREFIXES_LIVE in c.get("decision", "") for c in nxt) else "")

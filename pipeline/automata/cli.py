@@ -61,8 +61,10 @@ def add_subparser(subparsers) -> None:
     c.add_argument("--epochs", type=int, help="maximum training epochs")
     c.add_argument("--max-seconds", type=float, help="training wall-clock cap")
     c.add_argument("--support-weight", type=float,
-                   help="--objective next: weight of the support term in its training loss (default 1; 0 = plain "
+                   help="--objective next: weight of the support term in its training loss (default 10; 0 = plain "
                         "cross-entropy)")
+    c.add_argument("--support-power", type=float,
+                   help="--objective next: the support term's confidence is raised to this power (>= 1; default 4)")
     c.add_argument("--extract", action="store_true", help="extract a DFA from the trained model (DOT/JSON into --out)")
     c.add_argument("--json", action="store_true", help="print the result as one JSON object")
     o = p.add_argument_group("tasks")
@@ -90,6 +92,8 @@ def _train_kw(args) -> dict:
         kw["max_seconds"] = args.max_seconds
     if args.support_weight is not None:
         kw["support_weight"] = args.support_weight
+    if args.support_power is not None:
+        kw["support_power"] = args.support_power
     return kw
 
 
@@ -109,8 +113,9 @@ def handle(args) -> int:
         raise LatmosConfigError("--novel-frac applies to one cell with --variant novel only")
     if args.seeds is not None and (not args.preset or args.seeds < 1):
         raise LatmosConfigError("--seeds N (N >= 1) applies to --preset only; one cell takes --seed N")
-    if args.support_weight is not None and (args.preset or args.objective != "next" or args.model != "latmos"):
-        raise LatmosConfigError("--support-weight applies to one LATMOS cell with --objective next")
+    for flag, value in (("--support-weight", args.support_weight), ("--support-power", args.support_power)):
+        if value is not None and (args.preset or args.objective != "next" or args.model != "latmos"):
+            raise LatmosConfigError(f"{flag} applies to one LATMOS cell with --objective next")
     if args.objective != "accept" and (args.preset or args.protocol != "positive"):
         raise LatmosConfigError("--objective applies to one cell with --protocol positive (with --model baselines: "
                                 "the baselines on that learner's data)")

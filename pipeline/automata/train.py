@@ -66,6 +66,10 @@ class TrainConfig:
             decision's line); a valuation no walk of n(u) took is dead with confidence
             1 - (1 - support_min_p)^n(u). The benchmark sets it to its decision's line, NEXT_RATIO /
             number of valuations (0.02 is that line for 16 valuations).
+        support_power: objective ``next``: that confidence is raised to this power (≥ 1; 1 = as it
+            is). Above 1 the term fades on prefixes that few walks continue, where a valuation no
+            walk took is often live by chance, and stays near full weight where many do: it lets a
+            larger ``support_weight`` teach a rare state without memorising chance absences.
         val_frac: share of the sequences held out (seeded) to stop on and restore the best epoch;
             0 = stop on the training loss.
         max_seconds: wall-clock cap on training.
@@ -89,6 +93,7 @@ class TrainConfig:
     val_frac: float = 0.0
     support_weight: float = 0.0
     support_min_p: float = 0.02
+    support_power: float = 1.0
 
     def __post_init__(self) -> None:
         if self.objective not in OBJECTIVES:
@@ -109,6 +114,7 @@ class TrainConfig:
         require_real("support_min_p", self.support_min_p)
         if not self.support_min_p < 1.0:
             raise LatmosConfigError(f"support_min_p {self.support_min_p!r}: a probability in (0, 1)")
+        require_real("support_power", self.support_power, low=1.0, strict=False)
         if self.support_weight > 0 and self.objective != "next":
             raise LatmosConfigError("support_weight is a term of the 'next' objective")
 
@@ -148,24 +154,26 @@ def build_model(cfg: TaskModelConfig, seed: int = 0) -> TaskModel:
 
 
 def support_targets(symbols: np.ndarray, n_values: int, min_p: float,
-                    within: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                    within: np.ndarray | None = None, power: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """The support term's targets for the prefixes of ``symbols`` (``-1`` right-padded ids).
 
     For row i, position j (the prefix u of its first j ids, j ≥ 1): ``absent[i, j, v]`` is True where
     the walks of ``within`` (default ``symbols``) continue u but never with ``v``, and ``conf[i, j]``
     = 1 - (1 - ``min_p``)^n(u) is how sure that makes a valuation's death: the chance that n(u)
-    walks would have shown a continuation of probability ≥ ``min_p``. The empty prefix (j = 0) gets
+    walks would have shown a continuation of probability ≥ ``min_p``, raised to ``power``
+    (:attr:`TrainConfig.support_power`). The empty prefix (j = 0) gets
     confidence 0: its distribution has no input and is fitted to the first valuations' frequencies.
     Returns ``absent [N, T, V]`` bool and ``conf [N, T]`` float32.
     """
     from pipeline.augment import continuation_counts
 
     require_real("min_p", min_p)
+    require_real("power", power, low=1.0, strict=False)
     if not min_p < 1.0:
         raise LatmosConfigError(f"support_targets: min_p {min_p!r} must be a probability in (0, 1)")
     n, c = continuation_counts(symbols, n_values, within=within)
     absent = (c == 0) & (n > 0)[..., None]
-    conf = np.where(n > 0, 1.0 - (1.0 - min_p) ** n, 0.0).astype(np.float32)
+    conf = np.where(n > 0, 1.0 - (1.0 - min_p) ** n, 0.0).astype(np.float32) ** power  # float32 throughout
     conf[:, :1] = 0.0
     return absent, conf
 
@@ -258,7 +266,8 @@ def train_model(model: TaskModel, obs: np.ndarray, mask: np.ndarray, labels: np.
     if cfg.objective == "next" and cfg.support_weight > 0:  # targets from the training rows' walks only
         with torch.no_grad():
             sym = torch.where(m, model.vocab_index(o), -1).numpy()
-        absent, conf = support_targets(sym, int(model.next_vocab.shape[0]), cfg.support_min_p, within=sym[rows])
+        absent, conf = support_targets(sym, int(model.next_vocab.shape[0]), cfg.support_min_p, within=sym[rows],
+                                       power=cfg.support_power)
         sup_absent, sup_conf = torch.as_tensor(absent), torch.as_tensor(conf)
 
     def batch_loss(idx: np.ndarray, train: bool) -> torch.Tensor:
