@@ -7,6 +7,7 @@ The experiment behind ``POSITIVE_WALK_PREFIXES_LIVE`` (issue 4; docs/automata.md
 them changes training, so every row scores the same model:
 
 * ``model``: the model's P alone (a cell's ``model_only``);
+* ``model+walk``: the model's P, and a prefix of an accepted training walk is live (no counts);
 * ``post40``: P updated with the training walks through the prefix (``next_posterior``,
   ``NEXT_PRIOR_STRENGTH``; the decision before the walk-prefix rule);
 * ``post40+walk``: the same, and a prefix of an accepted training walk is live (the benchmark's
@@ -20,7 +21,13 @@ need the ``mona`` binary. It appends one JSON line per cell to ``--out`` and pri
 
     python benchmarks/automata_next_decision.py --models /tmp/next_decision --out rows.jsonl
 
-``automata_next_decision.jsonl`` holds the run of 2026-12-17 (third session).
+``automata_next_decision.jsonl`` holds the run of 2026-12-17 (third session; support weight 1,
+before the ``model+walk`` column). ``automata_next_decision_power.jsonl``: the same 11 cells
+trained with the preset of 2026-12-18 (support weight 10, confidence to the power 4; the models of
+``automata_next_support_power.jsonl``). ``automata_next_decision_paper.jsonl``: the 18 ``next``
+cells of the paper preset, rerun on 2026-12-18, scored the same way afterwards from their saved
+models (each row's ``post40+walk`` is the cell's ``accuracy``) — a report, not a choice: the
+decision was fixed on the tuning cells before.
 """
 
 from __future__ import annotations
@@ -58,7 +65,7 @@ def score(dfa: DFA, seed: int, model: TaskModel) -> dict[str, float]:
     decided, seen = B._next_decision_p(p, bd.test.symbols, walks)  # the cells' own decision
     n, _ = continuation_counts(bd.test.symbols, dfa.n_symbols, within=walks, values=bd.test.symbols)
     post = next_posterior(p, bd.test.symbols, walks, B.NEXT_PRIOR_STRENGTH)
-    out = {"model": acc(p), "post40": acc(post), "post40+walk": acc(decided)}
+    out = {"model": acc(p), "model+walk": acc(np.where(seen, 1.0, p)), "post40": acc(post), "post40+walk": acc(decided)}
     miss = np.exp(n * np.log1p(-np.clip(p, 0.0, 1.0 - 1e-9)))  # P(all n(u) walks missed v | the model's P)
     for a in ALPHAS:
         out[f"test{a}+walk"] = acc(np.where(seen, 1.0, np.where((n > 0) & (miss < a), 0.0, p)))
