@@ -9,7 +9,7 @@ after ltl0 showed that failure (A, C, D), another formula (T1), and random DFAs 
 Formulas need the ``mona`` binary.
 
 It appends one JSON line per (weight, cell) to ``--out``:
-``{"task", "seed", "lam", "power", "acc", "model_only", "step", "secs", "epochs", "best"}``.
+``{"task", "seed", "lam", "power", "in_val", "acc", "model_only", "step", "secs", "epochs", "best"}``.
 
     python benchmarks/automata_next_support.py --weight 10 --power 4 --out rows.jsonl A:0 C:1 random-10-2-s100:0
 
@@ -18,7 +18,13 @@ cells; weight 0 on A seed 0 only — the other weight-0 numbers are the posterio
 notes; the decision had no walk-prefix rule yet). ``automata_next_support_power.jsonl`` holds the
 run of 2026-12-18 that chose ``NEXT_TRAIN``'s weight 10 with the confidence to the power 4
 (``support_power``), on the same 11 cells with the walk-prefix rule; its baseline, weight 1 and
-power 1 with the same decision, is the ``post40+walk`` column of ``automata_next_decision.jsonl``.
+power 1 with the same decision, is the ``post40+walk`` column of ``automata_next_decision.jsonl``;
+it also has six more seeds of the transient-start formulas (A seeds 2-3, C seeds 2-3, D seeds 1-2),
+run afterwards to look for a tuning cell that fails like ltl0 seed 2 (C seed 2 does).
+``automata_next_support_inval.jsonl``: those 17 cells again with ``--in-val`` (``support_in_val``,
+the preset since 2026-12-18, later).
+
+    python benchmarks/automata_next_support.py --weight 10 --power 4 --in-val --out rows.jsonl C:2
 """
 
 from __future__ import annotations
@@ -43,6 +49,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--weight", type=float, required=True, help="support_weight of the cells")
     ap.add_argument("--power", type=float, default=1.0, help="support_power of the cells (default 1: the confidence as it is)")
+    ap.add_argument("--in-val", action="store_true", help="support_in_val: the held-out loss includes the term")
     ap.add_argument("--out", required=True, help="JSON-lines file to append to")
     ap.add_argument("cells", nargs="*", default=CELLS, help="TASK:SEED (a formula key or a task name); default: the 11")
     args = ap.parse_args()
@@ -52,8 +59,9 @@ def main() -> None:
         t0 = time.time()
         # run_cell sets support_min_p to the decision's line, NEXT_RATIO / number of valuations
         r = run_cell(dfa, "base", "gru", 4, int(seed), "positive", objective="next",
-                     train={"support_weight": args.weight, "support_power": args.power})
-        row = {"task": task, "seed": int(seed), "lam": args.weight, "power": args.power, "acc": r["accuracy"],
+                     train={"support_weight": args.weight, "support_power": args.power, "support_in_val": args.in_val})
+        row = {"task": task, "seed": int(seed), "lam": args.weight, "power": args.power, "in_val": args.in_val,
+               "acc": r["accuracy"],
                "model_only": r["model_only"]["accuracy"], "step": r["step_accuracy"], "secs": round(time.time() - t0, 1),
                "epochs": r["epochs"], "best": r.get("best_epoch")}
         print(json.dumps(row), flush=True)

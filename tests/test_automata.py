@@ -311,6 +311,19 @@ def test_support_term_moves_mass_off_unseen_continuations(monkeypatch):
     fit = train_model(model, pos.obs, pos.mask, None, TrainConfig(objective="next", epochs=1, val_frac=0.2,
                                                                   support_weight=1.0))
     assert seen == [(len(pos), len(pos) - fit["n_val"])]
+    # support_in_val: the held-out loss is the training objective (cross-entropy + the term), so it is
+    # larger than the cross-entropy alone on the same weights (one epoch: training does not see it)
+    monkeypatch.setattr(T, "support_targets", real)
+    val = {}
+    for in_val in (False, True):
+        model = build_model(model_config(dfa.n_atoms, dfa.n_states, "gru", 1, pos.symbols.shape[1],
+                                         next_vocab=dfa.symbol_vectors()))
+        val[in_val] = train_model(model, pos.obs, pos.mask, None, TrainConfig(
+            objective="next", epochs=1, val_frac=0.2, support_weight=10.0, support_min_p=0.02,
+            support_in_val=in_val))["val_loss"]
+    assert val[True] > val[False] > 0, val
+    with pytest.raises(LatmosConfigError, match="support_in_val"):
+        TrainConfig(objective="next", support_in_val="yes")
 
 
 # -- data -----------------------------------------------------------------------------------------
@@ -682,7 +695,8 @@ def test_benchmark_writes_tables(tmp_path):
     # the cell id carries its decision (past 200 characters the file name ends in a digest, so match
     # on the full id: --only raises when no cell matches)
     run_benchmark(spec, 1, tmp_path, progress=False, cached_only=True,
-                  only=[f"objective=next,threshold={NEXT_RATIO},walk_prefixes=live,support=10.0,support_power=4.0"])
+                  only=[f"objective=next,threshold={NEXT_RATIO},walk_prefixes=live,support=10.0,support_power=4.0,"
+                        "val=ce+support"])
     assert "next-valuation head on the positives alone" in res["tables"]["table_positive"]
     assert "support term weight 10 (confidence ^ 4)" in res["tables"]["table_positive"]
     next_file = next((tmp_path / "cells").glob("cell_*objective=next*.json"))
@@ -881,6 +895,7 @@ def test_next_learner_positive_only():
     assert a["model"] == "latmos-gru-next" and a["objective"] == "next" and a["decision"] == NEXT_DECISION
     # the support term is on, its line the decision's (NEXT_RATIO / 4 valuations)
     assert a["train_config"]["support_weight"] == 10.0 and a["train_config"]["support_power"] == 4.0
+    assert a["train_config"]["support_in_val"] is True  # the stop watches the whole objective
     assert a["train_config"]["support_min_p"] == pytest.approx(0.08)
     assert a["n_train"] == 400  # the accepted walks only: no synthesized negatives
     assert 1 <= a["best_epoch"] <= a["epochs"] and a["val_loss"] > 0 and 0 < a["n_val"] < 400

@@ -60,8 +60,9 @@ class TrainConfig:
             (0 = off; see :func:`support_loss`): where the training walks continue a prefix u n(u)
             times and never with some valuations, the model is asked to put no mass on those, as
             confidently as n(u) allows. Only the training rows' walks are counted (not the
-            ``val_frac`` held-out ones), and the held-out loss stays the plain cross-entropy; the
-            training loss (``final_loss``, and the plateau rule without ``val_frac``) includes the term.
+            ``val_frac`` held-out ones), and the held-out loss is the plain cross-entropy unless
+            ``support_in_val``; the training loss (``final_loss``, and the plateau rule without
+            ``val_frac``) includes the term.
         support_min_p: objective ``next``: the smallest P(valuation | prefix) still called live (the
             decision's line); a valuation no walk of n(u) took is dead with confidence
             1 - (1 - support_min_p)^n(u). The benchmark sets it to its decision's line, NEXT_RATIO /
@@ -70,6 +71,11 @@ class TrainConfig:
             is). Above 1 the term fades on prefixes that few walks continue, where a valuation no
             walk took is often live by chance, and stays near full weight where many do: it lets a
             larger ``support_weight`` teach a rare state without memorising chance absences.
+        support_in_val: objective ``next`` with ``val_frac``: the held-out loss that stops training
+            and picks the epoch includes the support term too (its counts still from the training
+            rows), so it is the training objective on held-out walks. Without it the stop is blind
+            to what the term teaches: learning a rare state barely moves the cross-entropy, and
+            training can stop on a plateau before the state is learned.
         val_frac: share of the sequences held out (seeded) to stop on and restore the best epoch;
             0 = stop on the training loss.
         max_seconds: wall-clock cap on training.
@@ -94,6 +100,7 @@ class TrainConfig:
     support_weight: float = 0.0
     support_min_p: float = 0.02
     support_power: float = 1.0
+    support_in_val: bool = False
 
     def __post_init__(self) -> None:
         if self.objective not in OBJECTIVES:
@@ -115,6 +122,8 @@ class TrainConfig:
         if not self.support_min_p < 1.0:
             raise LatmosConfigError(f"support_min_p {self.support_min_p!r}: a probability in (0, 1)")
         require_real("support_power", self.support_power, low=1.0, strict=False)
+        if not isinstance(self.support_in_val, bool):
+            raise LatmosConfigError(f"support_in_val must be true or false, got {self.support_in_val!r}")
         if self.support_weight > 0 and self.objective != "next":
             raise LatmosConfigError("support_weight is a term of the 'next' objective")
 
@@ -278,7 +287,7 @@ def train_model(model: TaskModel, obs: np.ndarray, mask: np.ndarray, labels: np.
         if train and cfg.input_noise > 0:
             ob = clean + torch.randn(clean.shape, generator=gen) * math.sqrt(cfg.input_noise) * mb[..., None]
         support = None
-        if train and sup_absent is not None:
+        if sup_absent is not None and (train or cfg.support_in_val):
             support = (sup_absent[it, :t_max], sup_conf[it, :t_max], cfg.support_weight)
         return _loss(model, ob, mb, y[it, :t_max], cfg.neg_weight, cfg.objective, clean, support)
 
