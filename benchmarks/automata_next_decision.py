@@ -25,9 +25,11 @@ need the ``mona`` binary. It appends one JSON line per cell to ``--out`` and pri
 before the ``model+walk`` column). ``automata_next_decision_power.jsonl``: the same 11 cells
 trained with the preset of 2026-12-18 (support weight 10, confidence to the power 4; the models of
 ``automata_next_support_power.jsonl``). ``automata_next_decision_paper.jsonl``: the 18 ``next``
-cells of the paper preset, rerun on 2026-12-18, scored the same way afterwards from their saved
-models (each row's ``post40+walk`` is the cell's ``accuracy``) — a report, not a choice: the
-decision was fixed on the tuning cells before.
+cells of the paper preset as committed (2026-12-18, with ``support_in_val``), scored the same way
+afterwards from their saved models (each row's ``post40+walk`` is the cell's ``accuracy``) — a
+report, not a choice: the decision was fixed on the tuning cells before;
+``automata_next_decision_paper_w10.jsonl`` the same for the cells of the first rerun that day
+(before ``support_in_val``).
 """
 
 from __future__ import annotations
