@@ -23,10 +23,12 @@ need the ``mona`` binary. It appends one JSON line per cell to ``--out`` and pri
 
 ``automata_next_decision.jsonl`` holds the run of 2026-12-17 (third session; support weight 1,
 before the ``model+walk`` column). ``automata_next_decision_power.jsonl``: the same 11 cells
-trained with the preset of 2026-12-18 (support weight 10, confidence to the power 4; the models of
-``automata_next_support_power.jsonl``). ``automata_next_decision_paper.jsonl``: the 18 ``next``
+trained at support weight 10, confidence to the power 4, without ``support_in_val`` (the models of
+``automata_next_support_power.jsonl``, linked into the ``--models`` layout, ``<task>_s<seed>/model``
+with a ``cell.json``). ``automata_next_decision_paper.jsonl``: the 18 ``next``
 cells of the paper preset as committed (2026-12-18, with ``support_in_val``), scored the same way
-afterwards from their saved models (each row's ``post40+walk`` is the cell's ``accuracy``) — a
+afterwards by :func:`score` from the models the preset saves under ``OUT/models/<cell id>/model``
+(each row's ``post40+walk`` is the cell's ``accuracy``) — a
 report, not a choice: the decision was fixed on the tuning cells before;
 ``automata_next_decision_paper_w10.jsonl`` the same for the cells of the first rerun that day
 (before ``support_in_val``).

@@ -1,9 +1,12 @@
 """Positive protocol, learner ``next``: the support term's weight, swept on tuning cells.
 
 The experiment behind ``NEXT_TRAIN["support_weight"]`` (issue 4; docs/automata.md
-"Positive protocol: how the settings were chosen"). Each cell is a benchmark cell (:func:`run_cell`, GRU, hidden factor 4, ``objective="next"``,
-the preset's data and training) with only the support weight changed; the decision is the
-benchmark's (the posterior of ``NEXT_PRIOR_STRENGTH``), and ``model_only`` is the model's P alone.
+"Positive protocol: how the settings were chosen"). Each cell is a benchmark cell (:func:`run_cell`,
+GRU, hidden factor 4, ``objective="next"``, the preset's data and training) with the support
+term's settings given here: ``--weight``, ``--power`` (default 1) and ``--in-val`` (default off) —
+so ``--weight 10`` alone is not the preset; the preset is ``--weight 10 --power 4 --in-val``. The
+decision is the benchmark's (the posterior of ``NEXT_PRIOR_STRENGTH`` and, since 2026-12-17, the
+walk-prefix rule), and ``model_only`` is the model's P alone.
 The tuning cells are never benchmark tasks: LTLf formulas with a transient start state, written
 after ltl0 showed that failure (A, C, D), another formula (T1), and random DFAs (seeds 100+).
 Formulas need the ``mona`` binary.

@@ -127,7 +127,7 @@ POSITIVE_DECISION = f"running min of P(accept) > {POSITIVE_THRESHOLD}"
 #: the term: ltl0 seed 2 had stopped after 31 s without learning its start state, and so did one of
 #: six more tuning seeds, (p0 U (p1 | p2)) & G F p3 seed 2 (best epoch 17; the cross-entropy alone
 #: barely moves when the state is learned). With it that cell trains to epoch 86: 0.984 -> 0.993, its
-#: model alone 0.948 -> 0.985; of the other 16 cells 14 are unchanged (the same epoch is kept),
+#: model alone 0.948 -> 0.985; of the other 16 cells 14 are unchanged (13 keep the same epoch),
 #: random-6-4-s100 0.865 -> 0.864 and D seed 2 1.000 -> 0.996; mean of the 17 0.9896 -> 0.9899, model
 #: alone 0.9861 -> 0.9880 (``benchmarks/automata_next_support_inval.jsonl``).
 NEXT_TRAIN: dict[str, Any] = {"objective": "next", "epochs": 200, "weight_decay": 0.0, "val_frac": 0.1,
@@ -653,7 +653,7 @@ def run_benchmark(preset: str | dict[str, Any] = "quick", seeds: int | list[int]
                 extra["prior"] = NEXT_PRIOR_STRENGTH
                 extra["support"] = train_kw.get("support_weight", NEXT_TRAIN["support_weight"])
                 extra["support_power"] = train_kw.get("support_power", NEXT_TRAIN["support_power"])
-                if train_kw.get("support_in_val", NEXT_TRAIN["support_in_val"]):
+                if extra["support"] and train_kw.get("support_in_val", NEXT_TRAIN["support_in_val"]):
                     extra["val"] = "ce+support"
         cid = _cell_id(kind, **kw, **extra)
         return cid if full else _short_id(cid)

@@ -123,12 +123,15 @@ def handle(args) -> int:
         raise LatmosConfigError("--rank-factor applies to one cell with --model baselines (Sp-Learn's rank)")
     if args.extract and args.preset:
         raise LatmosConfigError("--extract applies to one cell; a preset chooses its own extraction cells")
-    if args.extract and (args.model != "latmos" or args.out is None):
-        raise LatmosConfigError("--extract applies to one LATMOS cell and needs --out DIR (where the extracted DFA "
-                                "goes, as DOT and JSON)")
+    if args.extract and args.model != "latmos":
+        raise LatmosConfigError("--extract applies to one LATMOS cell, not to --model baselines")
+    if args.extract and args.out is None:
+        raise LatmosConfigError("--extract needs --out DIR (where the extracted DFA goes, as DOT and JSON)")
     if args.save_task is not None and (args.preset or (args.task is None and args.task_file is None
                                                        and args.formula is None)):
         raise LatmosConfigError("--save-task FILE needs --formula, --task or --task-file (and no --preset)")
+    if args.save_task is not None and (args.extract or args.model != "latmos"):
+        raise LatmosConfigError("--save-task only writes the task; run the cell (--extract, --model baselines) separately")
     if args.model == "baselines" and not args.preset and (args.epochs is not None or args.max_seconds is not None):
         raise LatmosConfigError("--epochs and --max-seconds apply to LATMOS training, not to --model baselines")
     if args.preset:
