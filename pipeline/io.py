@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import tempfile
+import secrets
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -15,32 +15,25 @@ from pipeline.errors import LatmosDataError
 __all__ = ["atomic_path", "atomic_write_text", "atomic_write_json", "read_json"]
 
 
-def _process_umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-#: read once at import (reading it means setting it, which would race with threads creating files later)
-_UMASK = _process_umask()
-
-
 @contextlib.contextmanager
 def atomic_path(target: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside ``target``; on success rename it over ``target``.
 
     A crash or exception leaves ``target`` untouched (the old file or nothing) and removes the
-    temporary file, so a rerun never reads a half-written file. The file gets the mode that ``open``
-    would give a new file (0666 less the umask), not ``mkstemp``'s private 0600, so results are as
-    readable as any other file the user writes.
+    temporary file, so a rerun never reads a half-written file. The temporary file is created the
+    way ``open`` creates a new file (mode 0666, which the kernel reduces by the umask), not with
+    ``mkstemp``'s private 0600, so results are as readable as any other file the user writes.
     """
     target = Path(target)
     target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    os.close(fd)
-    tmp_path = Path(tmp)
+    while True:  # O_EXCL: a name no one else holds (a clash of 64 random bits only retries)
+        tmp_path = target.parent / f".{target.name}.{secrets.token_hex(8)}.tmp"
+        try:
+            os.close(os.open(tmp_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+            break
+        except FileExistsError:
+            continue
     try:
-        os.chmod(tmp_path, 0o666 & ~_UMASK)
         yield tmp_path
         os.replace(tmp_path, target)
     finally:

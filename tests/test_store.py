@@ -87,17 +87,19 @@ def test_embedding_cache(tmp_path):
     assert np.array_equal(read_segment_table(p, splits=["train"]).embeddings, emb)
 
 
-def test_atomic_writes_get_the_umask_mode_not_mkstemps_private_one(tmp_path, monkeypatch):
+def test_atomic_writes_get_the_umask_mode_not_mkstemps_private_one(tmp_path):
     import os
     import stat
 
-    import pipeline.io as io
     from pipeline.io import atomic_path, atomic_write_json
 
-    monkeypatch.setattr(io, "_UMASK", 0o022)  # the usual umask, whatever the runner's: 0644, not 0600
-    out = atomic_write_json(tmp_path / "r.json", {"a": 1})
-    with atomic_path(tmp_path / "sub" / "m.bin") as tmp:  # a writer that fills the temporary path itself
-        tmp.write_bytes(b"x")
+    old = os.umask(0o022)  # the usual umask, whatever the runner's: 0644, not 0600
+    try:
+        out = atomic_write_json(tmp_path / "r.json", {"a": 1})
+        with atomic_path(tmp_path / "sub" / "m.bin") as tmp:  # a writer that fills the temporary path itself
+            tmp.write_bytes(b"x")
+    finally:
+        os.umask(old)
     for p in (out, tmp_path / "sub" / "m.bin"):
         assert stat.S_IMODE(os.stat(p).st_mode) == 0o644
     assert not list(tmp_path.rglob("*.tmp"))
