@@ -20,6 +20,7 @@ The tuning cells are never benchmark tasks (the same 11 as ``automata_next_suppo
 need the ``mona`` binary. It appends one JSON line per cell to ``--out`` and prints the means.
 
     python benchmarks/automata_next_decision.py --models /tmp/next_decision --out rows.jsonl
+    python benchmarks/automata_next_decision.py --preset-out runs/automata --out rows.jsonl  # a preset's cells
 
 ``automata_next_decision.jsonl`` holds the run of 2026-12-17 (third session; support weight 1,
 before the ``model+walk`` column). ``automata_next_decision_power.jsonl``: the same 11 cells
@@ -27,8 +28,8 @@ trained at support weight 10, confidence to the power 4, without ``support_in_va
 ``automata_next_support_power.jsonl``, linked into the ``--models`` layout, ``<task>_s<seed>/model``
 with a ``cell.json``). ``automata_next_decision_paper.jsonl``: the 18 ``next``
 cells of the paper preset as committed (2026-12-18, with ``support_in_val``), scored the same way
-afterwards by :func:`score` from the models the preset saves under ``OUT/models/<cell id>/model``
-(each row's ``post40+walk`` is the cell's ``accuracy``) — a
+afterwards with ``--preset-out`` (the two folders their rerun was split into, ltl tasks then random
+DFAs; each row's ``post40+walk`` is the cell's ``accuracy``) — a
 report, not a choice: the decision was fixed on the tuning cells before;
 ``automata_next_decision_paper_w10.jsonl`` the same for the cells of the first rerun that day
 (before ``support_in_val``).
@@ -76,25 +77,50 @@ def score(dfa: DFA, seed: int, model: TaskModel) -> dict[str, float]:
     return out
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--models", required=True, help="folder of the trained cells (reused when there)")
-    ap.add_argument("--out", required=True, help="JSON-lines file to append to")
-    ap.add_argument("cells", nargs="*", default=CELLS, help="TASK:SEED (a formula key or a task name); default: the 11")
-    args = ap.parse_args()
-    rows = []
-    for spec in args.cells:
+def _tuning_rows(models: Path, cells: list[str]):
+    """The tuning cells, trained into ``models/<task>_s<seed>`` unless there already."""
+    for spec in cells:
         task, seed = spec.rsplit(":", 1)
         dfa = formula_to_dfa(FORMULAS[task], name=task) if task in FORMULAS else load_task(task)
-        d = Path(args.models) / f"{task}_s{seed}"
+        d = models / f"{task}_s{seed}"
         if not (d / "cell.json").is_file():
             t0 = time.time()
             cell = B.run_cell(dfa, "base", "gru", 4, int(seed), "positive", objective="next", out_dir=d)
             atomic_write_json(d / "cell.json", {**cell, "script_seconds": time.time() - t0})
         cell = read_json(d / "cell.json")
         got = score(dfa, int(seed), TaskModel.from_pretrained(d / "model").eval())
-        row = {"task": task, "seed": int(seed), **{k: round(v, 4) for k, v in got.items()},
+        yield {"task": task, "seed": int(seed), **{k: round(v, 4) for k, v in got.items()},
                "train_seconds": round(cell["train_seconds"], 1), "best_epoch": cell.get("best_epoch")}
+
+
+def _preset_rows(outs: list[Path]):
+    """The ``next`` cells of ``latmos automata --preset`` output folders, scored from the models the
+    preset saved (``OUT/models/<cell file name>/model``); each cell's own ``accuracy`` must come out
+    as ``post40+walk``, else the folder holds another decision's cells."""
+    for out in outs:
+        for f in sorted((out / "cells").glob("cell_*.json")):
+            cell = read_json(f)
+            if not cell.get("model", "").endswith("-next"):
+                continue
+            got = score(B.resolve_task(cell["task"]), cell["seed"],
+                        TaskModel.from_pretrained(out / "models" / f.stem / "model").eval())
+            if abs(got["post40+walk"] - cell["accuracy"]) > 1e-9:
+                raise SystemExit(f"{f}: its accuracy {cell['accuracy']} is not this decision's {got['post40+walk']}")
+            yield {"task": cell["task"], "seed": cell["seed"], **{k: round(v, 4) for k, v in got.items()}}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--models", help="folder of the trained tuning cells (reused when there)")
+    ap.add_argument("--preset-out", type=Path, action="append",
+                    help="instead of the tuning cells: a --preset output folder whose next cells to score (repeatable)")
+    ap.add_argument("--out", required=True, help="JSON-lines file to append to")
+    ap.add_argument("cells", nargs="*", default=CELLS, help="TASK:SEED (a formula key or a task name); default: the 11")
+    args = ap.parse_args()
+    if (args.models is None) == (args.preset_out is None):
+        ap.error("give --models (tuning cells) or --preset-out (a preset's cells)")
+    rows = []
+    for row in (_preset_rows(args.preset_out) if args.preset_out else _tuning_rows(Path(args.models), args.cells)):
         rows.append(row)
         print(json.dumps(row), flush=True)
         with open(args.out, "a") as f:
