@@ -25,7 +25,8 @@ power 1 with the same decision, is the ``post40+walk`` column of ``automata_next
 it also has six more seeds of the transient-start formulas (A seeds 2-3, C seeds 2-3, D seeds 1-2),
 run afterwards to look for a tuning cell that fails like ltl0 seed 2 (C seed 2 does).
 ``automata_next_support_inval.jsonl``: those 17 cells again with ``--in-val`` (``support_in_val``,
-the preset since 2026-12-18, later).
+the preset since 2026-12-18, later). The rows of those two files were written by an earlier form of
+this loop and have no ``step`` column.
 
     python benchmarks/automata_next_support.py --weight 10 --power 4 --in-val --out rows.jsonl C:2
 """
