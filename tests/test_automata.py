@@ -644,6 +644,8 @@ def test_run_cell_same_seed_same_result():
     with pytest.raises(LatmosConfigError, match="not both"):
         run_cell(**{**kw, "data": {"n_train": 5}}, splits=bd)
     assert run_cell(**{**kw, "data": None}, splits=bd)["data"] == "splits passed in"
+    with pytest.raises(LatmosConfigError, match="distil trains on the extracted automaton with Boolean guards"):
+        run_cell(**{**kw, "protocol": "positive"}, distil=True)
 
 
 def test_benchmark_writes_tables(tmp_path):
@@ -651,7 +653,7 @@ def test_benchmark_writes_tables(tmp_path):
 
     spec = {"tasks": ["ltl1"], "backbones": ["attention"], "hidden_factors": [1], "rank_factors": [1],
             "table2_variants": ["noisy-0.1", "novel"], "table2_hidden_factor": 1, "table2_rank_factor": 1,
-            "table2_extract": {"novel": ["attention"]},
+            "table2_extract": {"novel": ["attention"]}, "table2_distil": {"novel": ["attention"]},
             "positive_tasks": ["ltl1"], "positive_backbones": ["gru"], "positive_hidden_factor": 1,
             "positive_objectives": ["accept", "next"],
             "extract": True, "data": {"n_train": 40, "n_test": 30, "max_len": 5}, "train": {"epochs": 1}}
@@ -670,6 +672,15 @@ def test_benchmark_writes_tables(tmp_path):
         assert ("guards" in c["extraction"]) == (c["protocol"] == "paper")
         if c["protocol"] == "paper":
             assert 0.0 <= c["extraction"]["guards"]["agreement"] <= 1.0
+        # the novel cell also trains its network on the guarded DFA (guard distillation), a row of its own
+        assert ("distilled" in c) == (c["variant"] == "novel")
+    novel_cell = next(c for c in ex_cells if c["variant"] == "novel")
+    dist = novel_cell["distilled"]
+    # (this tiny cell's guarded DFA may take every reachable pair in training: then nothing is taught)
+    assert 0.0 <= dist["accuracy"] <= 1.0 and (dist["n_walks"] > 0) == (dist["epochs"] > 0)
+    assert "LATMOS (attention), guard-distilled" in res["tables"]["table2"]
+    novel_id = next(f.stem for f in (tmp_path / "cells").glob("cell_*distil=True*.json"))
+    assert (tmp_path / "models" / novel_id / "model_distilled").is_dir()
     assert json.loads((tmp_path / "results.json").read_text())["cells"]
     n_cells = len(list((tmp_path / "cells").iterdir()))
     run_benchmark(spec, 1, tmp_path, progress=False)  # cached: nothing recomputed
@@ -681,6 +692,8 @@ def test_benchmark_writes_tables(tmp_path):
     again = run_benchmark(spec, 1, tmp_path, progress=False, cached_only=True)
     assert [c["extraction"]["agreement"] for c in again["cells"] if "extraction" in c] == \
         [e["agreement"] for e in before]
+    # ... and the same distillation, redone from the saved model on that extraction
+    assert [c["distilled"]["accuracy"] for c in again["cells"] if "distilled" in c] == [novel_cell["distilled"]["accuracy"]]
     assert again["missing_cells"] == 0
     # a positive cell decided by another threshold is left alone (its accuracy would not match), said so
     # both positive learners are cells of their own (the 'next' one under its own decision rule), with rows
@@ -751,6 +764,7 @@ def test_benchmark_writes_tables(tmp_path):
     novel = write_tables(res["cells"], {**spec, "table2_variants": ["novel"]}, tmp_path / "t_novel")["table2"]
     assert "Thresholded rows" in noisy and "Extracted rows" not in noisy
     assert "Extracted rows" in novel and "Thresholded rows" not in novel
+    assert "Guard-distilled rows" in novel and "Guard-distilled rows" not in noisy
 
 
 def test_cli_cell_json_and_errors(tmp_path, capsys):
@@ -795,6 +809,9 @@ def test_cli_cell_json_and_errors(tmp_path, capsys):
                            "--save-task only writes the task"),
                           (["--preset", "quick", "--out", str(tmp_path / "q"), "--extract"],
                            "--extract applies to one cell; a preset"),
+                          (["--protocol", "positive", "--distil"], "--distil applies to one LATMOS cell on the paper"),
+                          (["--model", "baselines", "--distil"], "--distil applies to one LATMOS cell on the paper"),
+                          (["--save-task", str(tmp_path / "s.json"), "--distil"], "--save-task only writes the task"),
                           (["--preset", "quick", "--out", str(tmp_path / "q"), "--save-task", str(tmp_path / "s.json")],
                            "--save-task FILE needs --formula, --task or --task-file")):
         rc = main(["automata", "--task", "ltl0", *bad_args, "--json"])
@@ -885,6 +902,8 @@ def test_automata_train_config_is_checked(field, value, needle):
     TrainConfig(max_seconds=float("inf"), threads=None, weight_decay=0.0, input_noise=0.0)  # the edges that are fine
     TrainConfig(epochs=np.int64(3), lr=np.float32(1e-3))  # numpy scalars (from arrays, JSON round trips) too
     assert json.loads(json.dumps(TrainConfig(max_seconds=float("inf")).to_dict(), allow_nan=False))["max_seconds"] is None
+    for cfg in (TrainConfig(max_seconds=float("inf"), input_noise=0.05), TrainConfig(seed=3)):  # a results file's copy reads back
+        assert TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
 
 
 def test_next_learner_positive_only():
@@ -934,3 +953,49 @@ def test_next_learner_positive_only():
 
     with pytest.raises(LatmosConfigError, match="objective 'next' is a positive-protocol learner; the paper protocol trains 'accept' on its own data"):
         run_baselines("ltl1", protocol="paper", objective="next", data=kw["data"])
+
+
+def test_walks_off_seen_take_an_untaken_pair():
+    from pipeline.automata.data import walks_off_seen
+
+    d = load_task("ltl2")
+    seen = np.array([[0, 1, 2], [3, 3, -1]])
+    walks = walks_off_seen(d, seen, 50, 6, np.random.default_rng(0))
+    taken = d.taken(seen)
+    states = d.run(walks)[:, :-1]
+    assert len(walks) == 50 and walks.shape[1] == 6
+    for s_row, v_row in zip(states, walks):
+        m = v_row >= 0
+        assert (~taken[s_row[m], v_row[m]]).any()
+    # the parity DFA: every reachable pair taken, nothing to walk through; state 1 never left, every walk leaves it
+    p = parity_dfa()
+    assert len(walks_off_seen(p, np.array([[0, 1, 0, 1, 1]]), 10, 4, np.random.default_rng(0))) == 0
+    off = walks_off_seen(p, np.array([[0, 1]]), 10, 4, np.random.default_rng(0))
+    assert len(off) == 10 and all((p.run(w[None])[0, :-1][w >= 0] == 1).any() for w in off)
+
+
+def test_distil_guards_teaches_the_network_its_teacher(tmp_path):
+    """Guard distillation moves the teacher's reading of never-seen transitions into the network: with
+    the true DFA as the teacher, the distilled model gets the novel test set right where the model
+    trained on the data alone cannot know it."""
+    from pipeline.automata.benchmark import distil_guards
+    from pipeline.automata.data import make_dataset
+    from pipeline.automata.train import (
+        TrainConfig,
+        build_model,
+        model_config,
+        predict_proba,
+        sequence_metrics,
+        train_model,
+    )
+
+    d = load_task("ltl2")
+    bd = make_dataset(d, "novel", "paper", n_train=300, n_test=200, max_len=8, seed=1)
+    model = build_model(model_config(3, d.n_states, "gru", 4, 8), seed=0)
+    cfg = TrainConfig(**TINY_TRAIN)
+    train_model(model, bd.train.obs, bd.train.mask, bd.train.labels, cfg)
+    before = sequence_metrics(predict_proba(model, bd.test.obs, bd.test.mask) > 0.5, bd.test.labels, bd.test.mask)
+    res = distil_guards(model, d, bd, cfg, seed=0, out_dir=tmp_path)
+    assert res["n_walks"] == len(bd.train) and res["epochs"] >= 1
+    assert res["accuracy"] >= 0.95 > before["accuracy"], (before, res)
+    assert (tmp_path / "model_distilled").is_dir()

@@ -21,7 +21,16 @@ from typing import Any
 import numpy as np
 
 from pipeline.automata.baselines import run_alergia, run_rpni, run_spectral, symbolize
-from pipeline.automata.data import BenchmarkData, Split, make_dataset, not_in, random_sequences, sequence_keys
+from pipeline.automata.data import (
+    BenchmarkData,
+    Split,
+    make_dataset,
+    not_in,
+    observations,
+    random_sequences,
+    sequence_keys,
+    walks_off_seen,
+)
 from pipeline.automata.dfa import DFA, load_dfa, load_task
 from pipeline.automata.extract import agreement, extract_best, generalise_guards, label_dfa
 from pipeline.automata.train import (
@@ -175,6 +184,13 @@ NOVEL_INPUT_NOISE = 0.05
 #: it keeps the model's guess (tuned on the three tuning formulas of NOVEL_INPUT_NOISE, seeds 0–1,
 #: never on the benchmark tasks: unlimited depth 0.690, depth 1 0.725, depth 2 0.779; model 0.604)
 GUARD_MAX_DEPTH = 2
+#: guard distillation (``run_cell(distil=True)``): walks on the guarded extracted automaton, each
+#: taking a (state, valuation) pair that no training sequence takes, per training walk; after its own
+#: training the model trains again on the training sequences (their labels) plus these walks
+#: (labelled by that automaton) (checked on the three tuning formulas of NOVEL_INPUT_NOISE, seeds 0–1,
+#: never on the benchmark tasks: model 0.587, guarded automaton 0.757, distilled model 0.754;
+#: benchmarks/automata_novel_distil.jsonl)
+DISTIL_WALKS = 1.0
 #: the baselines of :func:`run_baselines` (``rpni-synthesized``: positive protocol only)
 BASELINE_METHODS: tuple[str, ...] = ("alergia", "spectral", "rpni", "rpni-synthesized")
 #: dropout of the LATMOS cells on noisy variants
@@ -191,6 +207,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "table2_rank_factor": 1,
         # Table II cells that also extract an automaton (with and without Boolean guards): variant -> backbones
         "table2_extract": {"novel": ["attention"]},
+        # of those, the cells that also train the model on the guarded automaton (guard distillation)
+        "table2_distil": {"novel": ["attention"]},
         "positive_tasks": ["ltl0", "ltl1", "ltl2", "random-10-2-s0", "random-10-2-s1", "random-10-2-s2"],
         # GRU only: the stronger positive-only backbone (random DFAs, 12-step walks: 0.85-0.93 against
         # attention's 0.79-0.84), and with the long training walks a cell trains for minutes
@@ -256,7 +274,7 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
              hidden_factor: float = 12, seed: int = 0, protocol: str = "paper", task_file: str | Path | None = None,
              data: dict[str, Any] | None = None, train: dict[str, Any] | None = None, extract: bool = False,
              out_dir: str | Path | None = None, progress: bool = False,
-             splits: BenchmarkData | None = None, objective: str = "accept") -> dict[str, Any]:
+             splits: BenchmarkData | None = None, objective: str = "accept", distil: bool = False) -> dict[str, Any]:
     """Train and test LATMOS on one cell.
 
     Args:
@@ -280,6 +298,9 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
             the synthesized negatives, decided by :data:`POSITIVE_DECISION`) or ``next`` (the
             next-observation head on the positives alone, decided by :data:`NEXT_DECISION`; model
             ``latmos-<backbone>-next``).
+        distil: paper protocol, implies ``extract``: then train the model further on its own
+            extracted automaton with Boolean guards (:func:`distil_guards`; the result's ``distilled``,
+            the model saved as ``out_dir/model_distilled``). ``accuracy`` stays the model's before it.
 
     Returns:
         The cell's result: ``accuracy`` (sequence-level acceptance accuracy on the test set),
@@ -287,6 +308,10 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
     """
     dfa = resolve_task(task, task_file)
     _check_objective(objective, protocol)
+    if distil and protocol != "paper":
+        raise LatmosConfigError("distil trains on the extracted automaton with Boolean guards, which only the "
+                                "paper protocol has (on the positive protocol an untaken transition is evidence of a dead step)")
+    extract = extract or distil
     nxt = objective == "next"
     t0 = time.perf_counter()
     if splits is not None:
@@ -342,9 +367,42 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
     if out_dir is not None:
         model.save_pretrained(Path(out_dir) / "model")
     if extract:
-        result["extraction"] = _extract(model, dfa, bd, seed, out_dir)
+        result["extraction"], guarded = _extract(model, dfa, bd, seed, out_dir)
+        if distil:
+            result["distilled"] = distil_guards(model, guarded, bd, tcfg, seed, out_dir)
     result["cell_seconds"] = time.perf_counter() - t0
     return result
+
+
+def distil_guards(model, guarded: DFA, bd: BenchmarkData, cfg: TrainConfig, seed: int,
+                  out_dir: str | Path | None = None) -> dict[str, Any]:
+    """Guard distillation: train ``model`` (in place) on its own extracted automaton with Boolean
+    guards, so that the network itself reads a never-seen (state, valuation) pair as the guard does.
+
+    The model, already trained on ``bd.train``, trains again with ``cfg`` on the training sequences
+    with their own labels plus :data:`DISTIL_WALKS` × as many walks on ``guarded`` that each take a
+    pair no training sequence takes, labelled by ``guarded`` (the teacher; nothing of the test set is
+    read). Scored on the test set like the cell; written to ``out_dir/model_distilled`` if given.
+    Returns ``accuracy``, ``step_accuracy``, ``n_walks`` (teacher walks) and the fit's figures.
+    """
+    rng = np.random.default_rng([seed, 11])
+    n = int(round(DISTIL_WALKS * len(bd.train)))
+    max_len = bd.train.symbols.shape[1]
+    walks = walks_off_seen(guarded, bd.train.symbols, n, max_len, rng)
+    res: dict[str, Any] = {"n_walks": int(len(walks))}
+    if len(walks):
+        obs = np.concatenate([bd.train.obs, observations(guarded, walks)])
+        mask = np.concatenate([bd.train.mask, walks >= 0])
+        labels = np.concatenate([bd.train.labels, guarded.prefix_labels(walks, "accept").astype(np.float32)])
+        fit = train_model(model, obs, mask, labels, cfg)
+        res.update({k: fit[k] for k in ("train_seconds", "epochs", "stopped", "final_loss")})
+    else:  # the guards decide no reachable pair that the model did not see: nothing to teach
+        res.update({"train_seconds": 0.0, "epochs": 0, "stopped": "nothing to distil"})
+    p = predict_proba(model, bd.test.obs, bd.test.mask)
+    res.update(sequence_metrics(p > decision_threshold(bd.protocol), bd.test.labels, bd.test.mask))
+    if out_dir is not None:
+        model.save_pretrained(Path(out_dir) / "model_distilled")
+    return res
 
 
 def _next_decision_p(p: np.ndarray, symbols: np.ndarray, walks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -400,11 +458,13 @@ def extraction_probes(bd: BenchmarkData, seed: int, n: int = EXTRACT_PROBES) -> 
     return probes[not_in(probes, set(sequence_keys(bd.test.symbols)))]
 
 
-def _extract(model, dfa: DFA, bd: BenchmarkData, seed: int, out_dir: str | Path | None) -> dict[str, Any]:
+def _extract(model, dfa: DFA, bd: BenchmarkData, seed: int,
+             out_dir: str | Path | None) -> tuple[dict[str, Any], DFA | None]:
     """Extract a DFA from ``model`` (on the training sequences), compare it with the ground truth on
     the test set, and write it (DOT + JSON) to ``out_dir`` if given. On the paper protocol also the
     same DFA with Boolean guards for never-seen (state, valuation) pairs (``guards``;
-    ``extracted_guards.json``)."""
+    ``extracted_guards.json``). Returns the report and the guarded DFA (``None`` on the positive
+    protocol)."""
     positive = bd.protocol == "positive"
     threshold = decision_threshold(bd.protocol, "next" if model.next_head is not None else "accept", dfa.n_symbols)
     ex, scores = extract_best(model, dfa.atoms, bd.train.symbols, seed=seed, name=f"{dfa.name}-extracted",
@@ -436,7 +496,7 @@ def _extract(model, dfa: DFA, bd: BenchmarkData, seed: int, out_dir: str | Path 
         res["dot"] = str(Path(out_dir) / "extracted.dot")
         if guarded is not None:
             guarded.save_json(Path(out_dir) / "extracted_guards.json")
-    return res
+    return res, guarded
 
 
 def reference_sequences(bd: BenchmarkData, seed: int, data: dict[str, Any] | None = None) -> tuple[Split, int]:
@@ -584,9 +644,11 @@ def _plan(preset: dict[str, Any], seeds: list[int]) -> list[tuple[str, dict[str,
                                               extract=bool(preset["extract"]) and hf == max(preset["hidden_factors"]))))
                 for v in preset["table2_variants"]:
                     extract = bool(preset["extract"]) and bb in preset.get("table2_extract", {}).get(v, ())
+                    distil = extract and bb in preset.get("table2_distil", {}).get(v, ())
                     jobs.append(("cell", dict(task=task, variant=v, backbone=bb,
                                               hidden_factor=preset["table2_hidden_factor"], seed=seed,
-                                              protocol="paper", extract=extract)))
+                                              protocol="paper", extract=extract,
+                                              **({"distil": True} if distil else {}))))
         for task in preset["positive_tasks"]:
             jobs.append(("baselines", dict(task=task, variant="base", seed=seed, protocol="positive",
                                            rank_factors=(preset["table2_rank_factor"],), **pos_methods)))
@@ -790,11 +852,20 @@ def write_tables(cells: list[dict[str, Any]], spec: dict[str, Any], out: Path) -
                 vals.append(_ms(_avg_over_tasks(scored)))
             if any(v != "–" for v in vals):
                 lines.append(f"| LATMOS ({bb}) → {label} | " + " | ".join(vals) + " |")
+        vals = [_ms(_avg_over_tasks([{"seed": c["seed"], "accuracy": c["distilled"]["accuracy"]}
+                                     for c in _select(paper_cells, variant=v, model=f"latmos-{bb}", hidden_factor=hf2)
+                                     if "distilled" in c])) for v in variants]
+        if any(v != "–" for v in vals):
+            lines.append(f"| LATMOS ({bb}), guard-distilled network | " + " | ".join(vals) + " |")
     if any("→ extracted DFA" in line for line in lines):
         lines += ["", "Extracted rows: the DFA read from the trained model on its training sequences "
                   "(`extract_best`); with Boolean guards, every (state, valuation) pair that training never "
                   "took is re-decided by a decision tree over the valuations seen in that state "
                   "(`generalise_guards`) instead of by the model."]
+    if any("guard-distilled" in line for line in lines):
+        lines += ["", "Guard-distilled rows: the same network after a second training on its training "
+                  "sequences plus walks on that guarded DFA through pairs training never took, labelled by it "
+                  "(`distil_guards`); its own decisions, scored like the cell."]
     if any("thresholded obs" in line for line in lines):
         lines += ["", "Thresholded rows: the baselines given a hand-made denoiser (bit = obs > 0.5); "
                   "the plain rows match symbols exactly, as the paper's baselines do."]
@@ -903,7 +974,8 @@ def _plot(base: list[dict[str, Any]], spec: dict[str, Any], path: Path) -> None:
 def reextract(out: str | Path, pattern: str = "*") -> int:
     """Redo the automaton extraction of every cached extraction cell from its saved model.
 
-    Data are regenerated from the cell's seed (deterministic), so only the extraction changes.
+    Data are regenerated from the cell's seed (deterministic), so only the extraction changes (and
+    a cell's guard distillation, redone from the saved model on the new extraction).
     ``pattern`` narrows the cells (a glob on the cell id; an id longer than :data:`MAX_CELL_ID` is matched on its shortened file name). Returns the number of cells updated.
     """
     from pipeline.model import TaskModel
@@ -928,7 +1000,10 @@ def reextract(out: str | Path, pattern: str = "*") -> int:
         data.setdefault("train_max_len", data.get("max_len"))  # cells from before train_max_len trained up to max_len
         bd = _cell_data(dfa, cell["variant"], cell["protocol"], cell["seed"], data)
         model = TaskModel.from_pretrained(model_dir)
-        cell["extraction"] = _extract(model, dfa, bd, cell["seed"], model_dir.parent)
+        cell["extraction"], guarded = _extract(model, dfa, bd, cell["seed"], model_dir.parent)
+        if "distilled" in cell:  # taught by the old extraction: distil again from the same trained model
+            cell["distilled"] = distil_guards(model, guarded, bd, TrainConfig.from_dict(cell["train_config"]),
+                                              cell["seed"], model_dir.parent)
         atomic_write_json(path, cell)
         n += 1
     if skipped:

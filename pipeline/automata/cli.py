@@ -66,6 +66,9 @@ def add_subparser(subparsers) -> None:
     c.add_argument("--support-power", type=float,
                    help="--objective next: the support term's confidence is raised to this power (>= 1; default 4)")
     c.add_argument("--extract", action="store_true", help="extract a DFA from the trained model (DOT/JSON into --out)")
+    c.add_argument("--distil", action="store_true",
+                   help="paper protocol: also extract the DFA with Boolean guards and train the network further on it "
+                        "(guard distillation; the distilled model into --out if given)")
     c.add_argument("--json", action="store_true", help="print the result as one JSON object")
     o = p.add_argument_group("tasks")
     o.add_argument("--list-tasks", action="store_true", help="list the shipped tasks")
@@ -127,11 +130,15 @@ def handle(args) -> int:
         raise LatmosConfigError("--extract applies to one LATMOS cell, not to --model baselines")
     if args.extract and args.out is None:
         raise LatmosConfigError("--extract needs --out DIR (where the extracted DFA goes, as DOT and JSON)")
+    if args.distil and (args.preset or args.model != "latmos" or args.protocol != "paper"):
+        raise LatmosConfigError("--distil applies to one LATMOS cell on the paper protocol (a preset chooses its own "
+                                "distillation cells)")
     if args.save_task is not None and (args.preset or (args.task is None and args.task_file is None
                                                        and args.formula is None)):
         raise LatmosConfigError("--save-task FILE needs --formula, --task or --task-file (and no --preset)")
-    if args.save_task is not None and (args.extract or args.model != "latmos"):
-        raise LatmosConfigError("--save-task only writes the task; run the cell (--extract, --model baselines) separately")
+    if args.save_task is not None and (args.extract or args.distil or args.model != "latmos"):
+        raise LatmosConfigError("--save-task only writes the task; run the cell (--extract, --distil, --model baselines) "
+                                "separately")
     if args.model == "baselines" and not args.preset and (args.epochs is not None or args.max_seconds is not None):
         raise LatmosConfigError("--epochs and --max-seconds apply to LATMOS training, not to --model baselines")
     if args.preset:
@@ -170,7 +177,7 @@ def handle(args) -> int:
     res = benchmark.run_cell(dfa, args.variant, args.backbone, args.hidden_factor, args.seed, args.protocol,
                              data=_data_kw(args), train=_train_kw(args), extract=args.extract,
                              out_dir=args.out, progress=not args.no_progress and not args.json,
-                             objective=args.objective)
+                             objective=args.objective, distil=args.distil)
     if args.json:
         print(json.dumps(res, default=float))
     else:
@@ -179,5 +186,10 @@ def handle(args) -> int:
               f"train {res['train_seconds']:.1f} s  (n_train {res['n_train']}, n_test {res['n_test']})")
         if "extraction" in res:
             e = res["extraction"]
-            print(f"extracted DFA: {e['n_states']} states (true {e['n_states_true']}), agreement {e['agreement']:.3f}")
+            print(f"extracted DFA: {e['n_states']} states (true {e['n_states_true']}), agreement {e['agreement']:.3f}"
+                  + (f"; with Boolean guards {e['guards']['agreement']:.3f}" if "guards" in e else ""))
+        if "distilled" in res:
+            d = res["distilled"]
+            print(f"guard-distilled network: accuracy {d['accuracy']:.3f}  step {d['step_accuracy']:.3f}  "
+                  f"train {d['train_seconds']:.1f} s  ({d['n_walks']} walks on the guarded DFA)")
     return 0

@@ -30,7 +30,7 @@ from pipeline.automata.dfa import DFA
 from pipeline.errors import LatmosConfigError
 
 __all__ = ["Split", "BenchmarkData", "not_in", "parse_variant", "random_walks", "random_sequences", "novel_holdout",
-           "synthesize_negatives", "make_dataset", "sequence_keys"]
+           "synthesize_negatives", "make_dataset", "sequence_keys", "walks_off_seen", "observations"]
 
 PROTOCOLS = ("paper", "positive")
 
@@ -215,10 +215,14 @@ def novel_holdout(dfa: DFA, rng: np.random.Generator, frac: float = 0.25) -> np.
     return allowed
 
 
-def _obs(dfa: DFA, symbols: np.ndarray, noise_var: float, rng: np.random.Generator) -> np.ndarray:
+def observations(dfa: DFA, symbols: np.ndarray, noise_var: float = 0.0, rng: np.random.Generator | None = None) -> np.ndarray:
+    """The valuation vectors ``[N, T, n_atoms]`` of ``symbols`` (zeros on padding), plus N(0, ``noise_var``)
+    noise drawn from ``rng`` when ``noise_var`` > 0."""
     bits = dfa.symbol_vectors()
     obs = bits[np.maximum(symbols, 0)]
     if noise_var > 0:
+        if rng is None:
+            raise ValueError("noisy observations need an rng")
         obs = obs + rng.normal(0.0, math.sqrt(noise_var), size=obs.shape).astype(np.float32)
     return (obs * (symbols >= 0)[..., None]).astype(np.float32)
 
@@ -237,6 +241,26 @@ def _uses_heldout(dfa: DFA, symbols: np.ndarray, allowed: np.ndarray) -> np.ndar
     states = dfa.run(symbols)[:, :-1]
     valid = symbols >= 0
     return (valid & ~allowed[states, np.maximum(symbols, 0)]).any(1)
+
+
+def walks_off_seen(dfa: DFA, seen_symbols: np.ndarray, n: int, max_len: int, rng: np.random.Generator,
+                   tries: int = 50) -> np.ndarray:
+    """Up to ``n`` random walks on ``dfa`` (:func:`random_walks`, lengths 1..``max_len``) that each take
+    at least one (state, valuation) transition that the sequences ``seen_symbols`` never take — the
+    pairs a model trained on ``seen_symbols`` had to guess. Fewer (possibly none) when such walks are
+    rare or no such pair is reachable; ``[m, max_len]``, ``-1`` padded."""
+    allowed = dfa.taken(seen_symbols)
+    if (allowed | ~dfa.reachable()[:, None]).all():
+        return -np.ones((0, max_len), dtype=np.int64)
+    parts, got = [], 0
+    for _ in range(tries):
+        cand = random_walks(dfa, 4 * n + 16, max_len, rng)
+        cand = cand[_uses_heldout(dfa, cand, allowed)][:n - got]
+        parts.append(cand)
+        got += len(cand)
+        if got >= n:
+            break
+    return np.concatenate(parts)
 
 
 def make_dataset(dfa: DFA, variant: str = "base", protocol: str = "paper", n_train: int = 1000,
@@ -343,7 +367,7 @@ def make_dataset(dfa: DFA, variant: str = "base", protocol: str = "paper", n_tra
     label_kind = "accept" if protocol == "paper" else "live"
     info["label_kind"] = label_kind
     test_lab = dfa.prefix_labels(test_sym, label_kind).astype(np.float32)
-    train = Split(train_sym, train_lab, _obs(dfa, train_sym, var, rng))
-    test = Split(test_sym, test_lab, _obs(dfa, test_sym, 0.0, rng))
+    train = Split(train_sym, train_lab, observations(dfa, train_sym, var, rng))
+    test = Split(test_sym, test_lab, observations(dfa, test_sym, 0.0, rng))
     info["test_positive_rate"] = float(test_lab[test.mask].mean()) if test.mask.any() else 0.0
     return BenchmarkData(dfa, variant, protocol, train, test, info)

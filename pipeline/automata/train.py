@@ -135,6 +135,12 @@ class TrainConfig:
             d["max_seconds"] = None
         return d
 
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        """The inverse of :meth:`to_dict` (a results file's ``train_config``)."""
+        return cls(**{**d, "max_seconds": math.inf if d.get("max_seconds", cls.max_seconds) is None
+                      else d.get("max_seconds", cls.max_seconds)})
+
 
 def model_config(obs_dim: int, n_states: int, backbone: str, hidden_factor: float, max_len: int,
                  dropout: float = 0.0, next_vocab: np.ndarray | None = None) -> TaskModelConfig:
