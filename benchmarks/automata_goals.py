@@ -52,9 +52,21 @@ def main(path: str) -> int:
             plain = [c["extraction"]["agreement"] for c in with_guards]
             extra = (f"; its extracted DFA {_mean(plain):.3f}, with Boolean guards {_mean(guarded):.3f} "
                      f"(n={len(guarded)})")
+        verdict = "met" if a >= goal else "missed"
+        distilled = [c for c in cs if "distilled" in c]
+        if distilled:  # the same network after guard distillation: its own decisions, a second training stage
+            d = _mean([c["distilled"]["accuracy"] for c in distilled])
+            dby = defaultdict(list)
+            for c in distilled:
+                dby[c["task"]].append(c["distilled"]["accuracy"])
+            extra += (f"; guard-distilled network {d:.3f} ({', '.join(f'{t} {_mean(v):.3f}' for t, v in sorted(dby.items()))}, "
+                      f"n={len(distilled)})")
+            if a < goal:
+                verdict = (f"missed by the network trained on the data alone, {'met' if d >= goal else 'missed'} "
+                           "by the guard-distilled network")
         out.append(f"- Table II {variant}, LATMOS attention ≥ {goal}: mean {a:.3f} "
                    f"({', '.join(f'{t} {_mean(v):.3f}' for t, v in sorted(by.items()))}){extra} — "
-                   f"**{'met' if a >= goal else 'missed'}**")
+                   f"**{verdict}**")
     # RPNI on the same data as each learner: the ``next`` cells have their own walks and test draw
     rp = defaultdict(list)
     for c in cells:
