@@ -688,7 +688,10 @@ def test_benchmark_writes_tables(tmp_path):
     from pipeline.automata.benchmark import reextract
 
     before = [c["extraction"] for c in res["cells"] if "extraction" in c]
+    distilled_dir = tmp_path / "models" / novel_id / "model_distilled"
+    stamp_distilled = max(f.stat().st_mtime_ns for f in distilled_dir.iterdir())
     assert reextract(tmp_path) == len(before) >= 1  # same models, same data -> same extraction
+    assert max(f.stat().st_mtime_ns for f in distilled_dir.iterdir()) > stamp_distilled  # distilled again
     again = run_benchmark(spec, 1, tmp_path, progress=False, cached_only=True)
     assert [c["extraction"]["agreement"] for c in again["cells"] if "extraction" in c] == \
         [e["agreement"] for e in before]
@@ -810,6 +813,8 @@ def test_cli_cell_json_and_errors(tmp_path, capsys):
                           (["--preset", "quick", "--out", str(tmp_path / "q"), "--extract"],
                            "--extract applies to one cell; a preset"),
                           (["--protocol", "positive", "--distil"], "--distil applies to one LATMOS cell on the paper"),
+                          (["--preset", "quick", "--out", str(tmp_path / "q"), "--distil"],
+                           "--distil applies to one LATMOS cell on the paper"),
                           (["--model", "baselines", "--distil"], "--distil applies to one LATMOS cell on the paper"),
                           (["--save-task", str(tmp_path / "s.json"), "--distil"], "--save-task only writes the task"),
                           (["--preset", "quick", "--out", str(tmp_path / "q"), "--save-task", str(tmp_path / "s.json")],
@@ -967,6 +972,12 @@ def test_walks_off_seen_take_an_untaken_pair():
     for s_row, v_row in zip(states, walks):
         m = v_row >= 0
         assert (~taken[s_row[m], v_row[m]]).any()
+    # walks that are, e.g., test sequences can be left out
+    from pipeline.automata.data import sequence_keys
+
+    banned = set(sequence_keys(walks[:25]))
+    again = walks_off_seen(d, seen, 50, 6, np.random.default_rng(0), exclude=banned)
+    assert len(again) == 50 and not set(sequence_keys(again)) & banned
     # the parity DFA: every reachable pair taken, nothing to walk through; state 1 never left, every walk leaves it
     p = parity_dfa()
     assert len(walks_off_seen(p, np.array([[0, 1, 0, 1, 1]]), 10, 4, np.random.default_rng(0))) == 0
@@ -992,10 +1003,22 @@ def test_distil_guards_teaches_the_network_its_teacher(tmp_path):
     d = load_task("ltl2")
     bd = make_dataset(d, "novel", "paper", n_train=300, n_test=200, max_len=8, seed=1)
     model = build_model(model_config(3, d.n_states, "gru", 4, 8), seed=0)
-    cfg = TrainConfig(**TINY_TRAIN)
+    cfg = TrainConfig(**{**TINY_TRAIN, "max_seconds": float("inf")})  # epochs only: the same on a busy machine
     train_model(model, bd.train.obs, bd.train.mask, bd.train.labels, cfg)
     before = sequence_metrics(predict_proba(model, bd.test.obs, bd.test.mask) > 0.5, bd.test.labels, bd.test.mask)
     res = distil_guards(model, d, bd, cfg, seed=0, out_dir=tmp_path)
     assert res["n_walks"] == len(bd.train) and res["epochs"] >= 1
     assert res["accuracy"] >= 0.95 > before["accuracy"], (before, res)
     assert (tmp_path / "model_distilled").is_dir()
+
+
+def test_run_cell_distil_same_seed_same_result():
+    """The benchmark's own path: the cell's extracted DFA with guards is the teacher; seeded."""
+    from pipeline.automata.benchmark import run_cell
+
+    kw = dict(task="ltl1", variant="novel", backbone="gru", hidden_factor=4, seed=0, distil=True,
+              data={"n_train": 200, "n_test": 50, "max_len": 8}, train={"epochs": 10, "max_seconds": float("inf")})
+    a, b = run_cell(**kw), run_cell(**kw)
+    assert "extraction" in a and "guards" in a["extraction"]  # distil implies extract
+    da, db = ({k: v for k, v in r["distilled"].items() if k != "train_seconds"} for r in (a, b))
+    assert da == db and da["n_walks"] == 200 and da["epochs"] >= 1

@@ -381,14 +381,17 @@ def distil_guards(model, guarded: DFA, bd: BenchmarkData, cfg: TrainConfig, seed
 
     The model, already trained on ``bd.train``, trains again with ``cfg`` on the training sequences
     with their own labels plus :data:`DISTIL_WALKS` × as many walks on ``guarded`` that each take a
-    pair no training sequence takes, labelled by ``guarded`` (the teacher; nothing of the test set is
-    read). Scored on the test set like the cell; written to ``out_dir/model_distilled`` if given.
-    Returns ``accuracy``, ``step_accuracy``, ``n_walks`` (teacher walks) and the fit's figures.
+    pair no training sequence takes, labelled by ``guarded`` (the teacher, made from the training
+    data alone) and noise-free (``cfg.input_noise`` still applies to every batch). Walks that are test
+    sequences are left out (as the extraction probes leave them out), so the network is scored on
+    inputs it never trained on. Scored on the test set like the cell; written to
+    ``out_dir/model_distilled`` if given. Returns ``accuracy``, ``step_accuracy``, ``n_walks``
+    (teacher walks) and the fit's figures.
     """
     rng = np.random.default_rng([seed, 11])
     n = int(round(DISTIL_WALKS * len(bd.train)))
     max_len = bd.train.symbols.shape[1]
-    walks = walks_off_seen(guarded, bd.train.symbols, n, max_len, rng)
+    walks = walks_off_seen(guarded, bd.train.symbols, n, max_len, rng, exclude=set(sequence_keys(bd.test.symbols)))
     res: dict[str, Any] = {"n_walks": int(len(walks))}
     if len(walks):
         obs = np.concatenate([bd.train.obs, observations(guarded, walks)])
@@ -863,9 +866,9 @@ def write_tables(cells: list[dict[str, Any]], spec: dict[str, Any], out: Path) -
                   "took is re-decided by a decision tree over the valuations seen in that state "
                   "(`generalise_guards`) instead of by the model."]
     if any("guard-distilled" in line for line in lines):
-        lines += ["", "Guard-distilled rows: the same network after a second training on its training "
-                  "sequences plus walks on that guarded DFA through pairs training never took, labelled by it "
-                  "(`distil_guards`); its own decisions, scored like the cell."]
+        lines += ["", "Guard-distilled rows: the same network after a second training stage, on its training "
+                  "sequences plus walks on that guarded DFA through pairs training never took (none of them a test "
+                  "sequence), labelled by that DFA (`distil_guards`); scored like the cell."]
     if any("thresholded obs" in line for line in lines):
         lines += ["", "Thresholded rows: the baselines given a hand-made denoiser (bit = obs > 0.5); "
                   "the plain rows match symbols exactly, as the paper's baselines do."]

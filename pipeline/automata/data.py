@@ -244,18 +244,22 @@ def _uses_heldout(dfa: DFA, symbols: np.ndarray, allowed: np.ndarray) -> np.ndar
 
 
 def walks_off_seen(dfa: DFA, seen_symbols: np.ndarray, n: int, max_len: int, rng: np.random.Generator,
-                   tries: int = 50) -> np.ndarray:
+                   exclude: set[bytes] | None = None, tries: int = 50) -> np.ndarray:
     """Up to ``n`` random walks on ``dfa`` (:func:`random_walks`, lengths 1..``max_len``) that each take
     at least one (state, valuation) transition that the sequences ``seen_symbols`` never take — the
-    pairs a model trained on ``seen_symbols`` had to guess. Fewer (possibly none) when such walks are
-    rare or no such pair is reachable; ``[m, max_len]``, ``-1`` padded."""
+    pairs a model trained on ``seen_symbols`` had to guess — and whose :func:`sequence_keys` key is not
+    in ``exclude`` (e.g. the test sequences). Fewer (possibly none) when such walks are rare or no such
+    pair is reachable; ``[m, max_len]``, ``-1`` padded."""
     allowed = dfa.taken(seen_symbols)
     if (allowed | ~dfa.reachable()[:, None]).all():
         return -np.ones((0, max_len), dtype=np.int64)
     parts, got = [], 0
     for _ in range(tries):
         cand = random_walks(dfa, 4 * n + 16, max_len, rng)
-        cand = cand[_uses_heldout(dfa, cand, allowed)][:n - got]
+        cand = cand[_uses_heldout(dfa, cand, allowed)]
+        if exclude:
+            cand = cand[not_in(cand, exclude)]
+        cand = cand[:n - got]
         parts.append(cand)
         got += len(cand)
         if got >= n:
