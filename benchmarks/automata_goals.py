@@ -18,6 +18,14 @@ def _mean(vals):
     return float(np.mean(vals)) if vals else float("nan")
 
 
+def _per_task(cells, value) -> str:
+    """``task mean`` for each task of ``cells``, of ``value(cell)``."""
+    by = defaultdict(list)
+    for c in cells:
+        by[c["task"]].append(value(c))
+    return ", ".join(f"{t} {_mean(v):.3f}" for t, v in sorted(by.items()))
+
+
 def main(path: str) -> int:
     res = read_json(path)
     cells = res["cells"]
@@ -42,9 +50,6 @@ def main(path: str) -> int:
     for variant, goal in (("noisy-0.1", 0.95), ("noisy-0.2", 0.90), ("novel", 0.95)):
         cs = sel(model="latmos-attention", variant=variant, protocol="paper", hidden_factor=12)
         a = _mean([c["accuracy"] for c in cs])
-        by = defaultdict(list)
-        for c in cs:
-            by[c["task"]].append(c["accuracy"])
         extra = ""
         with_guards = [c for c in cs if "guards" in c.get("extraction", {})]
         if with_guards:  # the same cells for both
@@ -56,16 +61,13 @@ def main(path: str) -> int:
         distilled = [c for c in cs if "distilled" in c]
         if distilled:  # the same network after guard distillation: its own decisions, a second training stage
             d = _mean([c["distilled"]["accuracy"] for c in distilled])
-            dby = defaultdict(list)
-            for c in distilled:
-                dby[c["task"]].append(c["distilled"]["accuracy"])
-            extra += (f"; guard-distilled network {d:.3f} ({', '.join(f'{t} {_mean(v):.3f}' for t, v in sorted(dby.items()))}, "
+            extra += (f"; guard-distilled network {d:.3f} ({_per_task(distilled, lambda c: c['distilled']['accuracy'])}, "
                       f"n={len(distilled)})")
             if a < goal:
                 verdict = (f"missed by the network trained on the data alone, {'met' if d >= goal else 'missed'} "
                            "by the guard-distilled network")
         out.append(f"- Table II {variant}, LATMOS attention ≥ {goal}: mean {a:.3f} "
-                   f"({', '.join(f'{t} {_mean(v):.3f}' for t, v in sorted(by.items()))}){extra} — "
+                   f"({_per_task(cs, lambda c: c['accuracy'])}){extra} — "
                    f"**{verdict}**")
     # RPNI on the same data as each learner: the ``next`` cells have their own walks and test draw
     rp = defaultdict(list)

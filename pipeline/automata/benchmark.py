@@ -720,6 +720,8 @@ def run_benchmark(preset: str | dict[str, Any] = "quick", seeds: int | list[int]
                 extra["support_power"] = train_kw.get("support_power", NEXT_TRAIN["support_power"])
                 if extra["support"] and train_kw.get("support_in_val", NEXT_TRAIN["support_in_val"]):
                     extra["val"] = "ce+support"
+        if kw.get("distil"):
+            extra["distil_walks"] = DISTIL_WALKS  # the teacher walks per training walk (another share: another cell)
         cid = _cell_id(kind, **kw, **extra)
         return cid if full else _short_id(cid)
 
@@ -846,20 +848,16 @@ def write_tables(cells: list[dict[str, Any]], spec: dict[str, Any], out: Path) -
         vals = [_ms(_avg_over_tasks(_select(paper_cells, variant=v, model=f"latmos-{bb}", hidden_factor=hf2)))
                 for v in variants]
         lines.append(f"| LATMOS ({bb}) | " + " | ".join(vals) + " |")
-        for label, pick in (("extracted DFA", lambda e: e), ("extracted DFA, Boolean guards", lambda e: e.get("guards"))):
-            vals = []
-            for v in variants:
-                scored = [{"seed": c["seed"], "accuracy": pick(c["extraction"])["agreement"]}
-                          for c in _select(paper_cells, variant=v, model=f"latmos-{bb}", hidden_factor=hf2)
-                          if "extraction" in c and pick(c["extraction"]) is not None]
-                vals.append(_ms(_avg_over_tasks(scored)))
+        # rows read off the same cells: their extracted DFA, with guards, and the guard-distilled network
+        for label, pick in ((" → extracted DFA", lambda c: (c.get("extraction") or {}).get("agreement")),
+                            (" → extracted DFA, Boolean guards",
+                             lambda c: ((c.get("extraction") or {}).get("guards") or {}).get("agreement")),
+                            (", guard-distilled network", lambda c: (c.get("distilled") or {}).get("accuracy"))):
+            vals = [_ms(_avg_over_tasks([{"seed": c["seed"], "accuracy": pick(c)}
+                                         for c in _select(paper_cells, variant=v, model=f"latmos-{bb}", hidden_factor=hf2)
+                                         if pick(c) is not None])) for v in variants]
             if any(v != "–" for v in vals):
-                lines.append(f"| LATMOS ({bb}) → {label} | " + " | ".join(vals) + " |")
-        vals = [_ms(_avg_over_tasks([{"seed": c["seed"], "accuracy": c["distilled"]["accuracy"]}
-                                     for c in _select(paper_cells, variant=v, model=f"latmos-{bb}", hidden_factor=hf2)
-                                     if "distilled" in c])) for v in variants]
-        if any(v != "–" for v in vals):
-            lines.append(f"| LATMOS ({bb}), guard-distilled network | " + " | ".join(vals) + " |")
+                lines.append(f"| LATMOS ({bb}){label} | " + " | ".join(vals) + " |")
     if any("→ extracted DFA" in line for line in lines):
         lines += ["", "Extracted rows: the DFA read from the trained model on its training sequences "
                   "(`extract_best`); with Boolean guards, every (state, valuation) pair that training never "

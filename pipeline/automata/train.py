@@ -138,8 +138,8 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
         """The inverse of :meth:`to_dict` (a results file's ``train_config``)."""
-        return cls(**{**d, "max_seconds": math.inf if d.get("max_seconds", cls.max_seconds) is None
-                      else d.get("max_seconds", cls.max_seconds)})
+        seconds = d.get("max_seconds", cls.max_seconds)
+        return cls(**{**d, "max_seconds": math.inf if seconds is None else seconds})
 
 
 def model_config(obs_dim: int, n_states: int, backbone: str, hidden_factor: float, max_len: int,
