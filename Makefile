@@ -5,7 +5,7 @@ PYTHON ?= python3
 VENV   ?= .venv
 RUN    ?= runs/demo
 
-.PHONY: demo test setup lint bench clean
+.PHONY: demo test test-fast setup lint bench clean
 
 $(VENV)/.installed: pyproject.toml requirements/torch.txt requirements/constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -21,8 +21,11 @@ demo: setup
 test: setup
 	HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1 $(VENV)/bin/python -m pytest -q
 
+test-fast: setup
+	HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1 $(VENV)/bin/python -m pytest -q -m "not slow"
+
 lint: setup
-	$(VENV)/bin/ruff check pipeline feature_extractors tests benchmarks
+	$(VENV)/bin/ruff check pipeline feature_extractors tests benchmarks results experiments
 
 bench: setup
 	$(VENV)/bin/python benchmarks/bench_pipeline.py

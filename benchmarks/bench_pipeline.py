@@ -1,6 +1,6 @@
 """Main-job benchmarks (figures printed, nothing asserted).
 
-1. Negative synthesis: the vectorised :func:`pipeline.augment.synthesize` vs a straightforward
+1. Negative synthesis: the vectorised :func:`pipeline.job.augment.synthesize` vs a straightforward
    per-take Python loop doing identical work (same pools, same prefix-validity rejection).
 2. Loading a 100k × 1536 segment table into a contiguous float32 array vs reading the same bytes
    raw (``np.fromfile``), each in a fresh process, with peak RSS relative to the data size.
@@ -68,7 +68,7 @@ def loop_synthesize(meta: pd.DataFrame, k: int, seed: int) -> list[list[int]]:
 
 
 def bench_augment(n_takes: int) -> dict:
-    from pipeline.augment import synthesize
+    from pipeline.job.augment import synthesize
 
     meta = synthetic_meta(n_takes)
     synthesize(meta.iloc[:50], "train", k=2, seed=0)  # warm-up (first-call import and allocation costs)
@@ -91,7 +91,7 @@ def hwm():  # peak resident set (kB) of this process so far
     return int(next(l for l in open("/proc/self/status") if l.startswith("VmHWM")).split()[1])
 mode, path, n, d = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
 if mode == "table":
-    from pipeline.store import read_segment_table
+    from pipeline.egoexo.store import read_segment_table
     import pyarrow, pandas
 base = hwm()
 t = time.perf_counter()
@@ -108,7 +108,7 @@ print(json.dumps({"seconds": dt, "peak_rss_mb": (hwm() - base) / 1024}))
 
 
 def bench_load(n: int, d: int = 1536) -> dict:
-    from pipeline.store import write_segment_table
+    from pipeline.egoexo.store import write_segment_table
 
     with tempfile.TemporaryDirectory() as tmp:
         rng = np.random.default_rng(0)
@@ -142,9 +142,9 @@ def bench_load(n: int, d: int = 1536) -> dict:
 def bench_train(epochs: int = 2) -> dict:
     import torch
 
-    from pipeline.augment import synthesize
-    from pipeline.model import TaskModelConfig
-    from pipeline.train import TrainConfig, fit_acceptance
+    from pipeline.core.model import TaskModelConfig
+    from pipeline.job.augment import synthesize
+    from pipeline.job.train import TrainConfig, fit_acceptance
 
     meta = synthetic_meta(150)
     meta["split"] = np.where(meta["take_uid"].str[-1].isin(list("01")), "val", "train")

@@ -38,7 +38,7 @@ import numpy as np
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent / "tests"))  # video_fixtures: tiny models, roots
+sys.path.insert(0, str(HERE.parent / "tests" / "features"))  # video_fixtures: tiny models, roots
 
 
 def encode_take(path: Path, seconds: float, gop: int, fps: int = 30, size: int = 448) -> Path:

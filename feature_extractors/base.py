@@ -21,8 +21,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from pipeline.egoexo import Take
-from pipeline.errors import LatmosConfigError
+from pipeline.core.errors import LatmosConfigError
+from pipeline.egoexo.readers import Take
 
 __all__ = ["Extractor", "TakeResult", "register", "get_extractor", "available_sources"]
 

@@ -1,7 +1,7 @@
 """The extraction job: takes of an Ego-Exo4D root → a segment-feature table, sharded and resumable.
 
 :func:`extract_features` reads the raw key-step annotations of the requested splits, runs a
-registered source over the takes and writes the segment table (DESIGN.md §3.1). A take that fails
+registered source over the takes and writes the segment table (README, "Data contracts"). A take that fails
 (no feature file, unreadable tensor, wrong dim, NaN rows, missing or undecodable video) is skipped
 and counted with its reason; one bad take never stops the job.
 
@@ -22,7 +22,7 @@ extracted on its own (a source never batches across parts, see
 * an output directory made with other settings (source, model, modality, splits, part size, take
   list) is refused rather than mixed (``overwrite=True`` clears it).
 
-Output: ``out`` is a directory of parts (what :func:`pipeline.store.read_segment_table` and pyarrow
+Output: ``out`` is a directory of parts (what :func:`pipeline.egoexo.store.read_segment_table` and pyarrow
 datasets read as one table), or — if it ends in ``.parquet`` — one file: the parts are built in a
 hidden ``.<name>.parts/`` work directory beside it (resumable the same way), merged atomically
 into ``out`` at the end and the work directory removed (one shard only).
@@ -30,7 +30,6 @@ into ``out`` at the end and the work directory removed (one shard only).
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import shutil
@@ -43,14 +42,13 @@ import numpy as np
 import pandas as pd
 
 from feature_extractors.base import TakeResult, get_extractor
-from pipeline.egoexo import SkipLog, Take, load_keystep_takes, takes_to_frame
-from pipeline.errors import LatmosConfigError, LatmosDataError
-from pipeline.io import atomic_write_json, read_json
-from pipeline.progress import progress_bar
-from pipeline.store import cache_path, read_segment_table, write_segment_table
+from pipeline.core.errors import LatmosConfigError, LatmosDataError
+from pipeline.core.io import atomic_write_json, read_json
+from pipeline.core.progress import progress_bar
+from pipeline.egoexo.readers import SkipLog, Take, load_keystep_takes, takes_to_frame
+from pipeline.egoexo.store import cache_path, read_segment_table, write_segment_table
 
-__all__ = ["ExtractSummary", "extract_features", "results_to_table", "add_extract_arguments", "extract_kwargs",
-           "run_extract_from_args", "plan_parts", "MANIFEST_DIR"]
+__all__ = ["ExtractSummary", "extract_features", "results_to_table", "plan_parts", "MANIFEST_DIR"]
 
 MANIFEST_DIR = "_manifests"
 MANIFEST_VERSION = 1
@@ -368,78 +366,3 @@ def _finish_part(work: Path, c: int, results: list[TakeResult], prov: dict[str, 
     manifest["parts"] = dict(sorted(manifest["parts"].items(), key=lambda kv: int(kv[0])))
     atomic_write_json(manifest_path, manifest)
     return rec
-
-
-# -- CLI helpers -------------------------------------------------------------------------------
-
-def add_extract_arguments(parser: argparse.ArgumentParser, common: bool = False) -> argparse.ArgumentParser:
-    """Add the source options and the sharding/resume options of ``latmos extract`` to ``parser``.
-
-    With ``common=True`` also ``--source``, ``--root``, ``--out``, ``--split`` and ``--no-progress``. Every option
-    defaults to None/unset, so a source's own defaults apply; :func:`extract_kwargs` turns the parsed
-    namespace into keyword arguments of :func:`extract_features`.
-    """
-    if common:
-        parser.add_argument("--source", required=True, help="omnivore, egovlpv2, xclip or open_clip")
-        parser.add_argument("--root", required=True, type=Path, help="Ego-Exo4D download root")
-        parser.add_argument("--out", required=True, type=Path,
-                            help="output directory of part files (or one .parquet file, unsharded)")
-        parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-        parser.add_argument("--split", dest="splits", nargs="+", action="extend", default=None,
-                            help="raw key-step splits to read (--split train val, or repeated; default train and val)")
-    g = parser.add_argument_group("video-model sources (xclip, open_clip)")
-    g.add_argument("--model", default=None,
-                   help="xclip: Hub id or save_pretrained directory (default microsoft/xclip-base-patch32); "
-                        "open_clip: architecture name, local directory or hf-hub:org/repo (default ViT-B-32)")
-    g.add_argument("--modality", default=None, choices=["video", "text", "video+text"],
-                   help="embedding modality (default video)")
-    g.add_argument("--pretrained", default=None,
-                   help="open_clip: pretrained tag or checkpoint file (default openai; 'none' = random weights)")
-    g.add_argument("--revision", default=None, help="xclip: Hub revision (branch, tag or commit)")
-    g.add_argument("--device", default=None, help="cpu, cuda, cuda:N (default: cuda if available)")
-    g.add_argument("--batch-size", type=int, default=None, help="segments per model batch (default 16)")
-    g.add_argument("--precision", default=None, choices=["fp32", "fp16", "bf16"], help="model precision")
-    g.add_argument("--num-workers", type=int, default=None,
-                   help="DataLoader worker processes decoding video (default 0 = in the main process)")
-    g.add_argument("--frames", type=int, default=None,
-                   help="frames per segment (open_clip, default 8; xclip: must equal the model's num_frames)")
-    g.add_argument("--text-conditioned-on-video", action="store_true", default=False,
-                   help="xclip: the reference's video-prompted text embedding (leaks the label into the feature)")
-    g.add_argument("--video-source", default=None, choices=["auto", "take", "clips"],
-                   help="take videos (downscaled/448), benchmark clips (clips_448p), or auto (take, else clips)")
-    s = parser.add_argument_group("sharding and resume")
-    s.add_argument("--shard-index", type=int, default=0, help="this task's shard, 0-based (e.g. $SLURM_ARRAY_TASK_ID)")
-    s.add_argument("--num-shards", type=int, default=1, help="number of shards")
-    s.add_argument("--takes-per-part", type=int, default=16, help="takes per part file (the resume unit)")
-    s.add_argument("--overwrite", action="store_true", default=False,
-                   help="clear an output directory made with other settings")
-    return parser
-
-
-def extract_kwargs(args: argparse.Namespace) -> dict[str, Any]:
-    """Keyword arguments of :func:`extract_features` from a namespace parsed with :func:`add_extract_arguments`
-    (``source``/``root``/``out``/``splits`` included when present)."""
-    keys = ["model", "modality", "pretrained", "revision", "device", "batch_size", "precision", "num_workers",
-            "frames", "text_conditioned_on_video", "video_source", "shard_index", "num_shards", "takes_per_part",
-            "overwrite"]
-    kw = {k: getattr(args, k) for k in keys if hasattr(args, k)}
-    for k in ("source", "root", "out"):
-        if getattr(args, k, None) is not None:
-            kw[k] = getattr(args, k)
-    if getattr(args, "splits", None):
-        kw["splits"] = tuple(args.splits)
-    return kw
-
-
-def run_extract_from_args(args: argparse.Namespace) -> ExtractSummary:
-    """Run :func:`extract_features` from a ``latmos extract`` namespace (``--source``, ``--root``,
-    ``--out``, ``--split`` (``dest="splits"``), ``--no-progress`` and the options of
-    :func:`add_extract_arguments`); prints :meth:`ExtractSummary.report` to stderr and returns the summary."""
-    import sys
-
-    kw = extract_kwargs(args)
-    splits = kw.pop("splits", None) or ("train", "val")
-    summary = extract_features(kw.pop("source"), kw.pop("root"), kw.pop("out"), tuple(splits),
-                               progress=not getattr(args, "no_progress", False), **kw)
-    print(summary.report(), file=sys.stderr)
-    return summary

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from feature_extractors.base import Extractor, TakeResult, register
-from pipeline.egoexo import Take
+from pipeline.egoexo.readers import Take
 
 __all__ = ["OmnivoreFeatures", "EgoVLPv2Features", "num_windows", "window_spans", "pool_segments", "load_window_tensor"]
 

@@ -28,7 +28,7 @@ import numpy as np
 
 from feature_extractors.base import register
 from feature_extractors.video import VideoModelExtractor, first_line, l2_normalise, weights_sha256
-from pipeline.errors import LatmosConfigError
+from pipeline.core.errors import LatmosConfigError
 
 __all__ = ["XCLIPFeatures", "DEFAULT_MODEL"]
 

@@ -1,11 +1,13 @@
 """LATMOS: Latent Automaton Task Model from Observation Sequences.
 
-The library: model API (:mod:`pipeline.model`), Ego-Exo4D readers (:mod:`pipeline.egoexo`),
-the segment-feature store (:mod:`pipeline.store`), negative synthesis (:mod:`pipeline.augment`),
-training (:mod:`pipeline.train`), the frozen-backbone key-step head (:mod:`pipeline.keystep`),
-evaluation and reporting (:mod:`pipeline.evaluate`, :mod:`pipeline.report`), the end-to-end job
-(:mod:`pipeline.run`), the automata benchmark (:mod:`pipeline.automata`) and the MiniGrid planner
-(:mod:`pipeline.planning`). The CLI (:mod:`pipeline.cli`) is a thin layer over these functions.
+Layers, each importing only those before it:
+
+* :mod:`pipeline.core` — the task model, encoders, backbones, negative synthesis, errors, I/O;
+* :mod:`pipeline.egoexo` — the Ego-Exo4D readers, the segment store, the synthetic world;
+* :mod:`pipeline.automata`, :mod:`pipeline.planning` — the automata benchmark and the DoorKey planner;
+* :mod:`feature_extractors` (a sibling package) — segment features from precomputed windows or video;
+* :mod:`pipeline.job` — the main job's stages (augment, train, keystep, evaluate, run);
+* :mod:`pipeline.cli` — the ``latmos`` command line, a thin layer over these functions.
 """
 
 __version__ = "0.1.0"

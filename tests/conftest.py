@@ -15,7 +15,7 @@ import pytest  # noqa: E402
 @pytest.fixture(scope="session")
 def tiny_world(tmp_path_factory) -> Path:
     """A small world (12 takes per scenario) written by the embedded-default generator."""
-    from pipeline.synthetic import SynthConfig, generate_world
+    from pipeline.egoexo.synthetic import SynthConfig, generate_world
 
     root = tmp_path_factory.mktemp("world")
     generate_world(root, seed=3, config=SynthConfig(takes_per_scenario=12, benchmark_min_instances=2))

@@ -7,13 +7,13 @@ Modules:
 * :mod:`~pipeline.automata.ltlf` — LTLf formula → DFA with ``ltlf2dfa`` + the ``mona`` binary.
 * :mod:`~pipeline.automata.data` — random walks, observation variants (base / noisy / novel), the two
   labelling protocols, negative synthesis for the positive-only protocol.
-* :mod:`~pipeline.automata.train` — a small seeded PyTorch loop around :class:`pipeline.model.TaskModel`.
+* :mod:`~pipeline.automata.train` — a small seeded PyTorch loop around :class:`pipeline.core.model.TaskModel`.
 * :mod:`~pipeline.automata.baselines` — ALERGIA and RPNI (aalpy), spectral learning (scikit-splearn).
 * :mod:`~pipeline.automata.extract` — DFA extraction from a trained model's latent states.
 * :mod:`~pipeline.automata.benchmark` — one cell (:func:`run_cell`) or the whole benchmark
   (:func:`run_benchmark`): Markdown tables, ``results.json`` and a plot.
 
-The CLI (``latmos automata``) lives in :mod:`pipeline.automata.cli`; library code never imports it.
+The CLI (``latmos automata``) lives in :mod:`pipeline.cli.automata`; library code never imports it.
 """
 
 from pipeline.automata.dfa import DFA, load_dfa, load_task, random_dfa, shipped_tasks

@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.errors import LatmosConfigError
+from pipeline.core.errors import LatmosConfigError
 
 __all__ = ["symbolize", "run_alergia", "run_rpni", "run_spectral", "prefix_dataset", "MAX_VOCAB"]
 

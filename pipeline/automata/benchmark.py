@@ -45,8 +45,8 @@ from pipeline.automata.train import (
     train_model,
     walk_prefixes,
 )
-from pipeline.errors import LatmosConfigError
-from pipeline.io import atomic_write_json, atomic_write_text, read_json
+from pipeline.core.errors import LatmosConfigError
+from pipeline.core.io import atomic_write_json, atomic_write_text, read_json
 
 __all__ = ["run_cell", "extraction_probes", "run_baselines", "reference_sequences", "run_benchmark", "reextract", "PRESETS", "resolve_task",
            "DEFAULTS", "cell_data_kw"]
@@ -89,7 +89,7 @@ POSITIVE_THRESHOLD = 0.02
 #: raises P only at live steps, so a sequence it changes was wrong already and no sequence that was
 #: right turns wrong. The ``accept`` learner does not need it: its head is trained to 1 on exactly
 #: those prefixes, and on the six seed-0 ``accept`` cells of the paper preset the rule changed no
-#: step's decision (``benchmarks/automata_accept_walk_rule.jsonl``). ``next`` cells report the share
+#: step's decision (``experiments/automata/accept_walk_rule.jsonl``). ``next`` cells report the share
 #: of test steps it covers as ``test_walk_prefix_share``.
 POSITIVE_WALK_PREFIXES_LIVE = "a prefix of an accepted training walk is live"
 #: the positive protocol's decision as written into its cells
@@ -131,14 +131,14 @@ POSITIVE_DECISION = f"running min of P(accept) > {POSITIVE_THRESHOLD}"
 #: seeds 0 / 1 0.994 / 0.988 -> 0.998 / 0.999 (models alone 0.954 / 0.945 -> 0.997 / 0.999: they
 #: now learn the start state), T1 seed 0 0.988 -> 0.998, random-10-2-s100 seeds 0 / 1 0.997 / 0.995
 #: -> 1.000 / 0.999; three cells lower: T1 seed 1 0.994 -> 0.992, random-10-2-s101 0.999 -> 0.997,
-#: random-6-4-s100 0.871 -> 0.865 (``benchmarks/automata_next_support_power.jsonl``). One setting
+#: random-6-4-s100 0.871 -> 0.865 (``experiments/automata/next_support_power.jsonl``). One setting
 #: was tried, not a grid. Then (``support_in_val``) the held-out loss that stops training includes
 #: the term: ltl0 seed 2 had stopped after 31 s without learning its start state, and so did one of
 #: six more tuning seeds, (p0 U (p1 | p2)) & G F p3 seed 2 (best epoch 17; the cross-entropy alone
 #: barely moves when the state is learned). With it that cell trains to epoch 86: 0.984 -> 0.993, its
 #: model alone 0.948 -> 0.985; of the other 16 cells 14 are unchanged (13 keep the same epoch),
 #: random-6-4-s100 0.865 -> 0.864 and D seed 2 1.000 -> 0.996; mean of the 17 0.9896 -> 0.9899, model
-#: alone 0.9861 -> 0.9880 (``benchmarks/automata_next_support_inval.jsonl``).
+#: alone 0.9861 -> 0.9880 (``experiments/automata/next_support_inval.jsonl``).
 NEXT_TRAIN: dict[str, Any] = {"objective": "next", "epochs": 200, "weight_decay": 0.0, "val_frac": 0.1,
                               "patience": 15, "max_seconds": 600.0, "support_weight": 10.0, "support_power": 4.0,
                               "support_in_val": True}
@@ -189,7 +189,7 @@ GUARD_MAX_DEPTH = 2
 #: training the model trains again on the training sequences (their labels) plus these walks
 #: (labelled by that automaton) (checked on the three tuning formulas of NOVEL_INPUT_NOISE, seeds 0–1,
 #: never on the benchmark tasks: model 0.587, guarded automaton 0.757, distilled model 0.754;
-#: benchmarks/automata_novel_distil.jsonl)
+#: experiments/automata/novel_distil.jsonl)
 DISTIL_WALKS = 1.0
 #: the baselines of :func:`run_baselines` (``rpni-synthesized``: positive protocol only)
 BASELINE_METHODS: tuple[str, ...] = ("alergia", "spectral", "rpni", "rpni-synthesized")
@@ -217,7 +217,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         # both positive-only learners (POSITIVE_OBJECTIVES)
         "positive_objectives": ["accept", "next"],
         # no rpni-synthesized: on the long training walks (POSITIVE_TRAIN_LEN_FACTOR) RPNI's merging
-        # under the noisy synthesized labels takes far longer than the cell itself (see automata_results.md)
+        # under the noisy synthesized labels takes far longer than the cell itself (see results/automata/results.md)
         "positive_baselines": ["alergia", "spectral", "rpni"],
         "extract": True,
         "data": dict(DEFAULTS),
@@ -291,7 +291,7 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
         extract: also extract a DFA from the trained model and compare it with the ground truth.
         out_dir: where to write the model and the extracted DFA (DOT + JSON); nothing written if None.
         splits: train/test data to use instead of generating them (e.g. the cell's own data with
-            other training labels, as ``benchmarks/automata_positive_ceiling.py`` does); made on the
+            other training labels, as ``experiments/automata/positive_ceiling.py`` does); made on the
             same task, variant and protocol, and not together with ``data``. The result's ``data``
             then says ``"splits passed in"``.
         objective: positive protocol: ``accept`` (LATMOS: the acceptance head on the positives and
@@ -732,7 +732,7 @@ def run_benchmark(preset: str | dict[str, Any] = "quick", seeds: int | list[int]
         raise LatmosConfigError(f"--only {' / '.join(alts)}: no cell of the {name} preset matches")
     cells: list[dict[str, Any]] = []
     missing = 0
-    from pipeline.progress import progress_bar
+    from pipeline.core.progress import progress_bar
 
     t0 = time.perf_counter()
     with progress_bar(len(jobs), f"automata {name}", unit="cell", enable=progress) as bar:
@@ -965,7 +965,7 @@ def _plot(base: list[dict[str, Any]], spec: dict[str, Any], path: Path) -> None:
     ax.set_title("Base tasks, paper protocol")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    from pipeline.io import atomic_path
+    from pipeline.core.io import atomic_path
 
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=120, format="png")
@@ -979,7 +979,7 @@ def reextract(out: str | Path, pattern: str = "*") -> int:
     a cell's guard distillation, redone from the saved model on the new extraction).
     ``pattern`` narrows the cells (a glob on the cell id; an id longer than :data:`MAX_CELL_ID` is matched on its shortened file name). Returns the number of cells updated.
     """
-    from pipeline.model import TaskModel
+    from pipeline.core.model import TaskModel
 
     out = Path(out)
     n = 0

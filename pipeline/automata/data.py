@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.automata.dfa import DFA
-from pipeline.errors import LatmosConfigError
+from pipeline.core.errors import LatmosConfigError
 
 __all__ = ["Split", "BenchmarkData", "not_in", "parse_variant", "random_walks", "random_sequences", "novel_holdout",
            "synthesize_negatives", "make_dataset", "sequence_keys", "walks_off_seen", "observations"]
@@ -138,7 +138,7 @@ def sequence_keys(symbols: np.ndarray) -> list[bytes]:
 
 def synthesize_negatives(seqs: np.ndarray, pool_size: int, rng: np.random.Generator, k: int = 1,
                          tail: str = "full", max_redraws: int = 20) -> tuple[np.ndarray, np.ndarray]:
-    """The main job's negative rule (:func:`pipeline.augment.plan_negatives`) on symbol sequences.
+    """The main job's negative rule (:func:`pipeline.job.augment.plan_negatives`) on symbol sequences.
 
     For every sequence ``j``, every cut ``i`` in ``0..L_j-1`` and ``k`` samples: copy the real
     prefix ``seqs[j, :i]`` and replace step ``i`` by a symbol drawn uniformly from
@@ -160,7 +160,7 @@ def synthesize_negatives(seqs: np.ndarray, pool_size: int, rng: np.random.Genera
         ``(negatives [M, T] int, labels [M, T] float32)``: labels are 1 on the kept prefix, 0 on the
         replaced steps and on padding.
     """
-    from pipeline.augment import plan_negatives
+    from pipeline.core.negatives import plan_negatives
 
     if tail not in ("full", "first"):
         raise LatmosConfigError(f"negative tail {tail!r}: choose full or first")

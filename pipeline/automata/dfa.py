@@ -11,7 +11,7 @@ bit). The JSON file format::
 
 Every state maps every valuation (complete; add a sink where needed). :func:`load_dfa` rejects
 incomplete maps, unknown states, keys of the wrong width and unreachable accepting sets with a
-one-line :class:`~pipeline.errors.LatmosDataError` naming the state and key.
+one-line :class:`~pipeline.core.errors.LatmosDataError` naming the state and key.
 """
 
 from __future__ import annotations
@@ -25,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.errors import LatmosConfigError, LatmosDataError
-from pipeline.io import atomic_write_json, atomic_write_text, read_json
+from pipeline.core.errors import LatmosConfigError, LatmosDataError
+from pipeline.core.io import atomic_write_json, atomic_write_text, read_json
 
 __all__ = ["DFA", "load_dfa", "load_task", "shipped_tasks", "random_dfa", "valuation_bits"]
 

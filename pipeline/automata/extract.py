@@ -25,7 +25,7 @@ import torch
 
 from pipeline.automata.dfa import DFA, valuation_bits
 from pipeline.automata.train import predict_proba, prefix_closed, sequence_metrics
-from pipeline.model import TaskModel
+from pipeline.core.model import TaskModel
 
 __all__ = ["ExtractionResult", "extract_dfa", "extract_dfa_signature", "extract_best", "label_dfa", "agreement",
            "generalise_guards", "merge_small_classes", "sample_prefixes"]
@@ -382,7 +382,7 @@ def generalise_guards(dfa: DFA, symbols: np.ndarray, how: str = "tree", max_dept
     Used on a DFA extracted from a model (with the model's training sequences as ``symbols``) it replaces
     the model's guess for a never-seen (state, valuation) pair with a Boolean guard; used on the
     true DFA it gives the oracle-state ceiling of the ``novel`` variant
-    (``benchmarks/automata_novel_ceiling.py``).
+    (``experiments/automata/novel_ceiling.py``).
 
     A DFA from a temporal formula has guards that are Boolean formulas over the atoms, so a
     valuation never seen in a state should go where a small guard consistent with the seen ones

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.automata.dfa import DFA
-from pipeline.errors import LatmosConfigError, LatmosDataError
+from pipeline.core.errors import LatmosConfigError, LatmosDataError
 
 __all__ = ["formula_to_dfa", "to_ltlf2dfa_syntax", "mona_available", "formula_atoms", "parse_mona_output",
            "PAPER_FORMULAS", "write_paper_tasks"]

@@ -1,4 +1,4 @@
-"""A small, seeded PyTorch training loop for :class:`pipeline.model.TaskModel` on symbol sequences.
+"""A small, seeded PyTorch training loop for :class:`pipeline.core.model.TaskModel` on symbol sequences.
 
 The benchmark's data are tiny (about 1000 sequences of ≤ a few dozen steps), so a plain loop over
 padded mini-batches beats a framework: per-step cross-entropy masked to real steps, AdamW with a
@@ -24,9 +24,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from pipeline.errors import LatmosConfigError, require_int, require_real
-from pipeline.model import TaskModel, TaskModelConfig
-from pipeline.optim import lr_factor
+from pipeline.core.errors import LatmosConfigError, require_int, require_real
+from pipeline.core.model import TaskModel, TaskModelConfig
+from pipeline.core.optim import lr_factor
 
 __all__ = ["OBJECTIVES", "TrainConfig", "model_config", "build_model", "train_model", "predict_proba", "next_posterior", "prefix_closed",
            "walk_prefixes", "support_targets", "support_loss",
@@ -180,7 +180,7 @@ def support_targets(symbols: np.ndarray, n_values: int, min_p: float,
     confidence 0: its distribution has no input and is fitted to the first valuations' frequencies.
     Returns ``absent [N, T, V]`` bool and ``conf [N, T]`` float32.
     """
-    from pipeline.augment import continuation_counts
+    from pipeline.core.negatives import continuation_counts
 
     require_real("min_p", min_p)
     require_real("power", power, low=1.0, strict=False)
@@ -275,7 +275,7 @@ def train_model(model: TaskModel, obs: np.ndarray, mask: np.ndarray, labels: np.
     model.train()
     epoch_loss = math.nan
     done = 0
-    from pipeline.progress import progress_bar
+    from pipeline.core.progress import progress_bar
 
     sup_absent = sup_conf = None
     if cfg.objective == "next" and cfg.support_weight > 0:  # targets from the training rows' walks only
@@ -443,9 +443,9 @@ def walk_prefixes(symbols: np.ndarray, train_symbols: np.ndarray) -> np.ndarray:
 def _walk_counts(caller: str, symbols: np.ndarray, train_symbols: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For 2-D ``symbols`` and ``train_symbols`` (``-1`` right-padded): the real-step mask of
     ``symbols``, and for each step t the training walks that continue ``symbols[i, :t]`` (``n``) and
-    those that continue it with ``symbols[i, t]`` (``c``; :func:`pipeline.augment.continuation_counts`).
+    those that continue it with ``symbols[i, t]`` (``c``; :func:`pipeline.job.augment.continuation_counts`).
     Padding errors name ``caller`` and its argument; all-padding ``symbols`` give zero counts."""
-    from pipeline.augment import continuation_counts
+    from pipeline.core.negatives import continuation_counts
 
     for name, sym in (("symbols", symbols), ("train_symbols", train_symbols)):
         if ((sym[:, 1:] >= 0) & (sym[:, :-1] < 0)).any():

@@ -39,8 +39,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from pipeline.errors import LatmosConfigError
-from pipeline.model import BackboneState, TaskModel
+from pipeline.core.errors import LatmosConfigError
+from pipeline.core.model import BackboneState, TaskModel
 from pipeline.planning.env import (
     DOOR_LOCKED,
     DOOR_OPEN,

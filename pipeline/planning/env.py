@@ -20,7 +20,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from pipeline.errors import LatmosConfigError, LatmosDataError
+from pipeline.core.errors import LatmosConfigError, LatmosDataError
 
 __all__ = [
     "LEFT", "RIGHT", "FORWARD", "PICKUP", "TOGGLE", "ACTIONS", "ACTION_NAMES", "DIR_TO_VEC",

@@ -15,13 +15,13 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.errors import LatmosConfigError, LatmosModelError
-from pipeline.model import TaskModel
+from pipeline.core.errors import LatmosConfigError, LatmosModelError
+from pipeline.core.model import TaskModel
+from pipeline.core.progress import progress_bar
 from pipeline.planning.astar import HEURISTICS, SearchResult, astar, make_heuristic
 from pipeline.planning.env import check_env_id, load_layout, make_env, optimal_length, replay_plan
 from pipeline.planning.observations import OBS_TYPES, ObservationFn, default_tile_size
 from pipeline.planning.train import PLANNER_KIND
-from pipeline.progress import progress_bar
 
 __all__ = ["SeedResult", "EvalReport", "load_planner_model", "parse_seeds", "evaluate", "summarize",
            "SeedOverlapWarning", "obs_fn_for"]

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.errors import LatmosConfigError
+from pipeline.core.errors import LatmosConfigError
 from pipeline.planning.env import DOOR_LOCKED, DOOR_OPEN, Layout, TaskState
 
 __all__ = ["OBS_TYPES", "VECTOR_DIM", "vector_obs", "ImageRenderer", "ObservationFn",

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.io import atomic_path
+from pipeline.core.io import atomic_path
 from pipeline.planning.astar import SearchResult
 from pipeline.planning.env import Layout, TaskState
 from pipeline.planning.observations import ImageRenderer

@@ -5,7 +5,7 @@ a cosine schedule, the paper's per-sequence mean cross-entropy (eq. 1/3), random
 index sequences. The image encoder (LATMOS-v) is trained jointly with the sequence model; it is
 run once per *distinct* frame in a batch (:func:`sequence_logits`), which equals
 ``TaskModel.forward`` on the padded batch at every real step (a test checks it); the tile encoder
-gets the frames as ids into their distinct tiles (:func:`pipeline.model.tile_vocabulary`), and
+gets the frames as ids into their distinct tiles (:func:`pipeline.core.encoders.tile_vocabulary`), and
 ``batching="tree"`` evaluates whole demonstrations on their prefix tree (:func:`tree_loss`). The model is saved
 with :meth:`TaskModel.save_pretrained`; ``config.meta`` records the observation type, env id,
 training seeds and image size so that ``plan eval`` can check them.
@@ -23,13 +23,14 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from pipeline.backbones import GRUBackbone
-from pipeline.errors import LatmosConfigError, is_int, require_int
-from pipeline.model import TaskModel, TaskModelConfig, tile_vocabulary
+from pipeline.core.backbones import GRUBackbone
+from pipeline.core.encoders import tile_vocabulary
+from pipeline.core.errors import LatmosConfigError, is_int, require_int
+from pipeline.core.model import TaskModel, TaskModelConfig
+from pipeline.core.progress import progress_bar
 from pipeline.planning.demos import DemoDataset, build_dataset, load_layouts
 from pipeline.planning.env import check_env_id
 from pipeline.planning.observations import OBS_TYPES, default_tile_size
-from pipeline.progress import progress_bar
 
 __all__ = ["PlannerTrainConfig", "TrainResult", "train_planner", "build_model", "sequence_logits", "PLANNER_KIND",
            "IMAGE_ENCODERS"]
@@ -185,7 +186,7 @@ def sequence_logits(model: TaskModel, table: torch.Tensor, idx: torch.Tensor, ma
     ``model(table[idx], mask).accept_logits`` at real steps in eval mode (padding is on the right,
     the backbone is causal). In training mode a BatchNorm encoder normalises over the batch's
     distinct frames here (over all real frames in ``forward``). ``tiles = (vocab, ids)`` (from
-    :func:`pipeline.model.tile_vocabulary` of the table) encodes the frames from their tile ids,
+    :func:`pipeline.core.encoders.tile_vocabulary` of the table) encodes the frames from their tile ids,
     each distinct tile once (patch encoders; the same function, several times faster).
     """
     (x,) = _embed_distinct(model, table, tiles, (idx, mask))
@@ -271,8 +272,8 @@ def tree_loss(model: TaskModel, table: torch.Tensor, data: DemoDataset, group_li
     # padded entries have weight 0
     ce_pos = F.cross_entropy(logit_pos.reshape(-1, 2), p_lab.reshape(-1), reduction="none")
     ce_tail = F.cross_entropy(logit_tail.reshape(-1, 2), t_lab.reshape(-1), reduction="none")
-    loss = ((ce_pos * w_pos.float().to(dev).reshape(-1)).sum()
-            + (ce_tail * w_tail.float().to(dev).reshape(-1)).sum()) / (len(group_list) + len(negs))
+    loss = ((ce_pos * w_pos.to(dev, ce_pos.dtype).reshape(-1)).sum()
+            + (ce_tail * w_tail.to(dev, ce_tail.dtype).reshape(-1)).sum()) / (len(group_list) + len(negs))
     ok_pos = (logit_pos.argmax(-1) == p_lab).cpu()
     ok_tail = ((logit_tail.argmax(-1) == t_lab) & t_mask).cpu()
     correct = int((ok_pos.long() * mult).sum() + ok_tail.sum())
@@ -305,7 +306,7 @@ def _bucketed_order(data: DemoDataset, rng: np.random.Generator, batch_size: int
 
 def _loss(logits: torch.Tensor, lab: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     ce = F.cross_entropy(logits.reshape(-1, 2), lab.reshape(-1), reduction="none").view_as(lab)
-    m = mask.float()
+    m = mask.to(ce.dtype)
     per_seq = (ce * m).sum(1) / m.sum(1).clamp(min=1)  # 1/K_j sum_k H(.), then the mean over sequences
     correct = ((logits.argmax(-1) == lab) & mask).sum()
     return per_seq.mean(), correct
@@ -353,7 +354,7 @@ def train_planner(cfg: PlannerTrainConfig, out_dir: str | Path | None = None, pr
     else:
         n_batches = math.ceil(len(data) / cfg.batch_size)
     total = cfg.epochs * n_batches
-    # the schedule of pipeline.optim.lr_factor(i, total), written with pi * i / total instead of
+    # the schedule of pipeline.core.optim.lr_factor(i, total), written with pi * i / total instead of
     # pi * (i / total): they differ in the last bit, and this form reproduces the documented models
     # (docs/planning.md) bit for bit
     sched = torch.optim.lr_scheduler.LambdaLR(

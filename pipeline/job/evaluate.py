@@ -1,0 +1,71 @@
+"""Acceptance evaluation: per-step accuracy (the paper's metric), per-sequence accuracy, AUROC.
+
+* ``step_accuracy`` — over every step of every sequence (positives and negatives) of the set,
+  prediction ``P(accept) > 0.5`` vs the label (1 before the deviation, 0 from it on).
+* ``sequence_accuracy`` — fraction of sequences whose every step is predicted correctly.
+* ``auroc`` — ROC AUC of ``P(accept)`` over all steps.
+* ``positive_step_accuracy`` / ``negative_step_accuracy`` — accuracy on label-1 / label-0 steps.
+* ``detection_delay`` — mean number of steps after the deviation until the first rejection
+  (over negatives that are rejected at all), and ``detected`` — the fraction rejected by the end.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from sklearn.metrics import roc_auc_score
+
+from pipeline.core.model import TaskModel
+from pipeline.core.negatives import step_labels
+from pipeline.job.augment import SequenceSet
+from pipeline.job.datamodule import as_tensor_readonly, collate_sequences
+
+__all__ = ["acceptance_scores", "acceptance_metrics"]
+
+
+@torch.no_grad()
+def acceptance_scores(model: TaskModel, embeddings: np.ndarray, seqs: SequenceSet, batch_size: int = 256) -> np.ndarray:
+    """``P(accept)`` at every step of ``seqs``, flat in the set's CSR order (``float64 [sum L]``)."""
+    model.eval()
+    collate = collate_sequences(as_tensor_readonly(embeddings))
+    out = np.zeros(int(seqs.lengths.sum()), dtype=np.float64)
+    order = np.argsort(seqs.lengths, kind="stable")
+    for i in range(0, len(order), batch_size):
+        idx = order[i: i + batch_size]
+        b = collate([(int(j), seqs.sequence(int(j)), int(seqs.deviation[j])) for j in idx])
+        p = model(b["obs"], b["mask"]).p_accept.numpy()
+        for r, j in enumerate(idx):
+            n = int(seqs.lengths[j])
+            out[seqs.offsets[j]: seqs.offsets[j] + n] = p[r, :n]
+    return out
+
+
+def acceptance_metrics(p: np.ndarray, seqs: SequenceSet) -> dict[str, float]:
+    """Metrics of flat scores ``p`` (from :func:`acceptance_scores`) on ``seqs``."""
+    lengths = seqs.lengths
+    y = step_labels(lengths, seqs.deviation)
+    pred = (p > 0.5).astype(np.int64)
+    correct = pred == y
+    seq_of = np.repeat(np.arange(len(seqs)), lengths)
+    seq_wrong = np.bincount(seq_of, weights=~correct, minlength=len(seqs))
+    m = {
+        "step_accuracy": float(correct.mean()),
+        "sequence_accuracy": float((seq_wrong == 0).mean()),
+        "auroc": float(roc_auc_score(y, p)) if 0 < y.sum() < len(y) else float("nan"),
+        "positive_step_accuracy": float(correct[y == 1].mean()) if (y == 1).any() else float("nan"),
+        "negative_step_accuracy": float(correct[y == 0].mean()) if (y == 0).any() else float("nan"),
+        "num_sequences": int(len(seqs)),
+        "num_steps": int(len(y)),
+    }
+    neg = np.flatnonzero(seqs.deviation >= 0)
+    if len(neg):
+        pos_in_seq = np.arange(len(y)) - np.repeat(seqs.offsets[:-1], lengths)
+        dev = np.repeat(seqs.deviation, lengths)
+        rejected_after = (pred == 0) & (pos_in_seq >= dev) & np.repeat(seqs.deviation >= 0, lengths)
+        first = np.full(len(seqs), -1)
+        idx = np.flatnonzero(rejected_after)[::-1]  # reversed so the earliest wins on assignment
+        first[seq_of[idx]] = pos_in_seq[idx]
+        det = first[neg] >= 0
+        m["detected"] = float(det.mean())
+        m["detection_delay"] = float((first[neg][det] - seqs.deviation[neg][det]).mean()) if det.any() else float("nan")
+    return m
