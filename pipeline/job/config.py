@@ -3,15 +3,11 @@ with dotted overrides (``{"data.root": ..., "seed": 1}``)."""
 
 from __future__ import annotations
 
-import copy
-from dataclasses import asdict, dataclass, field, fields
-from importlib import resources
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import yaml
-
-from pipeline.core.errors import LatmosConfigError
+from pipeline.core.config import load_typed
 from pipeline.job.keystep import KeystepConfig
 from pipeline.job.train import TrainConfig
 
@@ -66,62 +62,11 @@ class RunConfig:
         return asdict(self)
 
 
-_SECTIONS = {"data": DataConfig, "augment": AugmentConfig, "model": ModelSection, "train": TrainConfig,
-             "keystep": KeystepConfig}
-
-
-def _from_dict(d: dict[str, Any], origin: str) -> RunConfig:
-    cfg = RunConfig()
-    for key, value in d.items():
-        if key in _SECTIONS:
-            if not isinstance(value, dict):
-                raise LatmosConfigError(f"{origin}: section {key!r} must be a mapping")
-            cls = _SECTIONS[key]
-            names = {f.name for f in fields(cls)}
-            bad = set(value) - names
-            if bad:
-                raise LatmosConfigError(f"{origin}: unknown keys {sorted(bad)} in section {key!r}")
-            setattr(cfg, key, cls(**{**asdict(getattr(cfg, key)), **value}))
-        elif key in ("name", "seed"):
-            setattr(cfg, key, value)
-        else:
-            raise LatmosConfigError(f"{origin}: unknown top-level key {key!r}")
-    return cfg
-
-
-def load_config(name_or_path: str | Path | None = "demo", overrides: dict[str, Any] | None = None) -> RunConfig:
+def load_config(name_or_path: str | Path | None = "demo",
+                overrides: dict[str, Any] | list[str] | None = None) -> RunConfig:
     """Load a run config: a packaged name (``demo``, ``egoexo-omnivore``, ...) or a YAML path.
 
-    ``overrides`` are dotted keys, e.g. ``{"data.root": "/data/egoexo", "seed": 1}``.
+    ``overrides`` are dotted keys, e.g. ``{"data.root": "/data/egoexo", "seed": 1}`` (None values are
+    skipped), or ``--set`` strings ``["seed=1"]``; see :func:`pipeline.core.config.load_typed`.
     """
-    raw: dict[str, Any] = {}
-    origin = "defaults"
-    if name_or_path:
-        p = Path(name_or_path)
-        if p.suffix in (".yaml", ".yml") or p.exists():
-            if not p.is_file():
-                raise LatmosConfigError(f"{p}: config file not found")
-            text, origin = p.read_text(), str(p)
-        else:
-            res = resources.files("pipeline") / "configs" / f"{name_or_path}.yaml"
-            if not res.is_file():
-                avail = sorted(f.name[:-5] for f in (resources.files("pipeline") / "configs").iterdir()
-                               if f.name.endswith(".yaml"))
-                raise LatmosConfigError(f"unknown config {name_or_path!r}; packaged configs: {', '.join(avail)}")
-            text, origin = res.read_text(), f"configs/{name_or_path}.yaml"
-        try:
-            raw = yaml.safe_load(text) or {}
-        except yaml.YAMLError as e:
-            raise LatmosConfigError(f"{origin}: invalid YAML ({str(e).splitlines()[0]})") from None
-        if not isinstance(raw, dict):
-            raise LatmosConfigError(f"{origin}: expected a mapping at the top level")
-    raw = copy.deepcopy(raw)
-    for key, value in (overrides or {}).items():
-        if value is None:
-            continue
-        node = raw
-        *parents, leaf = key.split(".")
-        for part in parents:
-            node = node.setdefault(part, {})
-        node[leaf] = value
-    return _from_dict(raw, origin)
+    return load_typed(RunConfig, name_or_path, package="pipeline", folder="configs", overrides=overrides)

@@ -114,7 +114,7 @@ def test_bad_input_one_line_errors(tiny_world, tiny_table, tmp_path, capsys):
     bad = tmp_path / "bad.yaml"
     bad.write_text("train: {max_epoch: 3}\n")
     assert main(["run", "--config", str(bad), "--out", str(tmp_path / "r4")]) == 2
-    assert "unknown keys ['max_epoch']" in capsys.readouterr().err
+    assert "bad.yaml: train.max_epoch: Key 'max_epoch' not in 'TrainConfig'" in capsys.readouterr().err
 
 
 def test_train_stage_rejects_an_incomplete_augment_summary(tiny_table, tmp_path, capsys):
