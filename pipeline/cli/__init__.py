@@ -19,8 +19,16 @@ from pipeline.core.errors import LatmosError
 _GROUPS = ["pipeline.cli.job", "pipeline.cli.automata", "pipeline.cli.plan"]
 
 
+class _Parser(argparse.ArgumentParser):
+    """Usage errors as one line (``error: latmos train: argument --epochs: 0 is not >= 1``), exit 2."""
+
+    def error(self, message: str):
+        print(f"error: {self.prog}: {message}", file=sys.stderr)
+        sys.exit(2)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="latmos", description="LATMOS: latent automaton task models (main job, video extraction, automata benchmark, DoorKey planning).")
+    parser = _Parser(prog="latmos", description="LATMOS: latent automaton task models (main job, video extraction, automata benchmark, DoorKey planning).")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for mod in _GROUPS:
         try:

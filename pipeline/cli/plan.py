@@ -92,7 +92,7 @@ def _threads(n: int | None) -> None:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from pipeline.planning.evaluate import parse_seeds
+    from pipeline.core.config import parse_seeds
     from pipeline.planning.train import PlannerTrainConfig, train_planner
 
     cfg = PlannerTrainConfig(env_id=args.env, obs_type=args.obs, train_seeds=parse_seeds(args.train_seeds),
@@ -118,8 +118,9 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
+    from pipeline.core.config import parse_seeds
     from pipeline.core.io import atomic_write_json
-    from pipeline.planning.evaluate import SeedOverlapWarning, evaluate, load_planner_model, parse_seeds
+    from pipeline.planning.evaluate import SeedOverlapWarning, evaluate, load_planner_model
 
     _threads(args.threads)
     from pipeline.planning.env import check_env_id

@@ -29,7 +29,7 @@ from omegaconf.errors import OmegaConfBaseException
 from pipeline.core.errors import LatmosConfigError
 
 __all__ = ["load_typed", "packaged_names", "resolve_source", "to_dict", "to_yaml", "config_digest",
-           "parse_set"]
+           "parse_set", "parse_seeds"]
 
 T = TypeVar("T")
 
@@ -153,3 +153,28 @@ def config_digest(obj: Any) -> str:
     """sha256 of the canonical JSON of a resolved config (sorted keys, no whitespace)."""
     data = obj if isinstance(obj, dict) else to_dict(obj)
     return hashlib.sha256(json.dumps(data, sort_keys=True, separators=(",", ":"), default=str).encode()).hexdigest()
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"0-35"``, ``"1000-1199"``, ``"1,2,5-7"`` → a sorted list of distinct seeds."""
+    seeds: set[int] = set()
+    for part in str(text).split(","):
+        part = part.strip()
+        if not part:
+            continue
+        try:
+            if "-" in part[1:]:
+                a, b = part.split("-", 1) if not part.startswith("-") else (part, "")
+                lo, hi = int(a), int(b)
+                if hi < lo:
+                    raise ValueError
+                seeds.update(range(lo, hi + 1))
+            else:
+                seeds.add(int(part))
+        except ValueError:
+            raise LatmosConfigError(f"bad seed range {part!r}; use e.g. 0-35 or 1,2,5-7") from None
+    if not seeds:
+        raise LatmosConfigError(f"no seeds in {text!r}")
+    if min(seeds) < 0:
+        raise LatmosConfigError("seeds must be >= 0")
+    return sorted(seeds)

@@ -23,7 +23,7 @@ from pipeline.planning.env import check_env_id, load_layout, make_env, optimal_l
 from pipeline.planning.observations import OBS_TYPES, ObservationFn, default_tile_size
 from pipeline.planning.train import PLANNER_KIND
 
-__all__ = ["SeedResult", "EvalReport", "load_planner_model", "parse_seeds", "evaluate", "summarize",
+__all__ = ["SeedResult", "EvalReport", "load_planner_model", "evaluate", "summarize",
            "SeedOverlapWarning", "obs_fn_for"]
 
 
@@ -58,31 +58,6 @@ class EvalReport:
     def to_dict(self) -> dict[str, Any]:
         return {"env_id": self.env_id, "heuristic": self.heuristic, "obs_type": self.obs_type, "model": self.model,
                 "summary": self.summary, "per_seed": [asdict(r) for r in self.per_seed]}
-
-
-def parse_seeds(text: str) -> list[int]:
-    """``"0-35"``, ``"1000-1199"``, ``"1,2,5-7"`` → a sorted list of distinct seeds."""
-    seeds: set[int] = set()
-    for part in str(text).split(","):
-        part = part.strip()
-        if not part:
-            continue
-        try:
-            if "-" in part[1:]:
-                a, b = part.split("-", 1) if not part.startswith("-") else (part, "")
-                lo, hi = int(a), int(b)
-                if hi < lo:
-                    raise ValueError
-                seeds.update(range(lo, hi + 1))
-            else:
-                seeds.add(int(part))
-        except ValueError:
-            raise LatmosConfigError(f"bad seed range {part!r}; use e.g. 0-35 or 1,2,5-7") from None
-    if not seeds:
-        raise LatmosConfigError(f"no seeds in {text!r}")
-    if min(seeds) < 0:
-        raise LatmosConfigError("seeds must be >= 0")
-    return sorted(seeds)
 
 
 def load_planner_model(path: str | Path, obs_type: str | None = None) -> TaskModel:

@@ -18,10 +18,11 @@ from pathlib import Path
 
 import torch
 
+from pipeline.core.config import parse_seeds
 from pipeline.core.io import atomic_write_json
 from pipeline.planning.astar import ModelEvaluator, ZeroHeuristic, astar, make_heuristic
 from pipeline.planning.env import load_layout
-from pipeline.planning.evaluate import evaluate, load_planner_model, obs_fn_for, parse_seeds
+from pipeline.planning.evaluate import evaluate, load_planner_model, obs_fn_for
 from pipeline.planning.plots import plot_latent_tree, plot_search_efficiency
 
 

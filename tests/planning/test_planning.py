@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from pipeline.core.config import parse_seeds
 from pipeline.core.errors import LatmosConfigError
 from pipeline.planning.astar import astar, make_heuristic
 from pipeline.planning.demos import build_dataset, demo_paths
@@ -25,7 +26,6 @@ from pipeline.planning.env import (
     successors,
     write_state,
 )
-from pipeline.planning.evaluate import parse_seeds
 from pipeline.planning.observations import VECTOR_DIM, ImageRenderer, ObservationFn, vector_obs
 
 ENV8 = "MiniGrid-DoorKey-8x8-v0"

@@ -1,0 +1,112 @@
+"""The flags every part of the command line shares, added alike so that one flag means one thing:
+
+* ``--out DIR`` an output directory; ``--seed N`` one seed; ``--seeds RANGE`` always a range
+  (``0-35``, ``1,2,5-7``); ``--epochs N`` (>= 1); ``--no-progress``; ``--json`` machine output on
+  stdout; ``--config NAME|PATH`` and ``--set KEY=VALUE`` (repeatable) for the typed configs.
+* Old spellings stay as aliases for one release (:func:`add_deprecated_alias`): they work and print
+  one ``warning: ... is deprecated`` line to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+from pipeline.core.config import parse_seeds
+
+__all__ = ["positive_int", "non_negative_int", "seed_range", "add_out", "add_seed", "add_seeds", "add_epochs",
+           "add_progress", "add_json", "add_config", "add_deprecated_alias", "progress_enabled"]
+
+
+def _typed(name: str, check, what: str):
+    def conv(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if not check(value):
+            raise argparse.ArgumentTypeError(f"{value} is not {what}")
+        return value
+
+    conv.__name__ = name
+    return conv
+
+
+positive_int = _typed("positive_int", lambda v: v >= 1, ">= 1")
+non_negative_int = _typed("non_negative_int", lambda v: v >= 0, ">= 0")
+
+
+def seed_range(text: str) -> list[int]:
+    """argparse type of ``--seeds``: a range such as ``0-35`` or ``1,2,5-7`` → sorted seeds."""
+    from pipeline.core.errors import LatmosConfigError
+
+    try:
+        return parse_seeds(text)
+    except LatmosConfigError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+class _Deprecated(argparse.Action):
+    """An old spelling: stores like the new flag, and says once that it is deprecated."""
+
+    def __init__(self, option_strings, dest, new: str, store_const: Any = None, **kw) -> None:
+        self.new, self.store_const = new, store_const
+        if store_const is not None:
+            kw["nargs"] = 0
+        super().__init__(option_strings, dest, **kw)
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        print(f"warning: {option_string} is deprecated; use {self.new}", file=sys.stderr)
+        setattr(namespace, self.dest, self.store_const if self.store_const is not None else values)
+
+
+def add_deprecated_alias(p: argparse.ArgumentParser, old: str, new: str, dest: str, *, type=None,
+                         store_const: Any = None) -> None:
+    """``old`` works like ``new`` (same ``dest``) and prints a deprecation line; hidden from --help."""
+    kw: dict[str, Any] = {"dest": dest, "new": new, "help": argparse.SUPPRESS, "default": argparse.SUPPRESS}
+    if type is not None:
+        kw["type"] = type
+    p.add_argument(old, action=_Deprecated, store_const=store_const, **kw)
+
+
+def add_out(p: argparse.ArgumentParser, help: str = "output directory", required: bool = True) -> None:
+    p.add_argument("--out", type=Path, required=required, default=None, help=help)
+
+
+def add_seed(p: argparse.ArgumentParser, default: int | None = 0, help: str = "random seed") -> None:
+    p.add_argument("--seed", type=non_negative_int, default=default, help=help)
+
+
+def add_seeds(p: argparse.ArgumentParser, default: str | None, help: str = "seeds, a range: 0-35 or 1,2,5-7",
+              dest: str = "seeds") -> None:
+    p.add_argument("--seeds", dest=dest, type=seed_range, default=seed_range(default) if default else None,
+                   help=help)
+
+
+def add_epochs(p: argparse.ArgumentParser, default: int | None = None, help: str = "training epochs (>= 1)",
+               old: str | None = "--max-epochs") -> None:
+    p.add_argument("--epochs", type=positive_int, default=default, help=help)
+    if old:
+        add_deprecated_alias(p, old, "--epochs", "epochs", type=positive_int)
+
+
+def add_progress(p: argparse.ArgumentParser, old: str | None = None) -> None:
+    p.add_argument("--no-progress", action="store_true", default=False, help="no progress bar")
+    if old:
+        add_deprecated_alias(p, old, "--no-progress", "no_progress", store_const=True)
+
+
+def progress_enabled(args: argparse.Namespace) -> bool:
+    return not getattr(args, "no_progress", False)
+
+
+def add_json(p: argparse.ArgumentParser, help: str = "print one JSON object on stdout") -> None:
+    p.add_argument("--json", action="store_true", default=False, help=help)
+
+
+def add_config(p: argparse.ArgumentParser, default: str | None, help: str = "packaged config name or YAML path") -> None:
+    p.add_argument("--config", default=default, help=help)
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config value, e.g. --set train.lr=3e-4 (repeatable)")
