@@ -5,19 +5,33 @@
   stdout; ``--config NAME|PATH`` and ``--set KEY=VALUE`` (repeatable) for the typed configs.
 * Old spellings stay as aliases for one release (:func:`add_deprecated_alias`): they work and print
   one ``warning: ... is deprecated`` line to stderr.
+
+The output rule, the same for every command (use :func:`emit`):
+
+* stdout carries the result only. By default a short human summary: a few ``key: value`` lines
+  (:func:`summary_lines` of the result, or the command's own short text).
+* With ``--json``: exactly one JSON object on stdout (the whole result, keys stable), nothing else
+  on stdout, so ``latmos ... --json | jq`` always works.
+* Progress bars, warnings, deprecation lines and logs go to stderr; a user error is one
+  ``error: <file or flag>: <problem>`` line on stderr and exit status 2.
+* Files the command writes (the output directory, with ``config.yaml`` of the resolved config
+  where the command takes ``--config``) are the same with or without ``--json``.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 from pipeline.core.config import parse_seeds
 
 __all__ = ["positive_int", "non_negative_int", "seed_range", "add_out", "add_seed", "add_seeds", "add_epochs",
-           "add_progress", "add_json", "add_config", "add_deprecated_alias", "progress_enabled"]
+           "add_progress", "add_json", "add_config", "add_deprecated_alias", "progress_enabled", "emit",
+           "summary_lines"]
 
 
 def _typed(name: str, check, what: str):
@@ -110,3 +124,36 @@ def add_config(p: argparse.ArgumentParser, default: str | None, help: str = "pac
     p.add_argument("--config", default=default, help=help)
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. --set train.lr=3e-4 (repeatable)")
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return str(value)
+
+
+def summary_lines(data: Mapping[str, Any], prefix: str = "") -> list[str]:
+    """``key: value`` lines of a result's scalar leaves (nested keys dotted; lists shown by length)."""
+    lines: list[str] = []
+    for key, value in data.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            lines.extend(summary_lines(value, name + "."))
+        elif isinstance(value, (list, tuple)):
+            lines.append(f"{name}: {len(value)} items")
+        else:
+            lines.append(f"{name}: {_fmt(value)}")
+    return lines
+
+
+def emit(args: argparse.Namespace, result: Mapping[str, Any] | list, human: str | None = None) -> None:
+    """Print a command's result by the output rule above: one JSON object with ``--json``; else
+    ``human`` (the command's short text) or :func:`summary_lines` of ``result``."""
+    if getattr(args, "json", False):
+        print(json.dumps(result, indent=2, default=str))
+    elif human is not None:
+        print(human)
+    elif isinstance(result, Mapping):
+        print("\n".join(summary_lines(result)))
+    else:
+        print("\n".join(str(r) for r in result))
