@@ -9,7 +9,8 @@ This is the seam shared by the trainer, the key-step head, the planner and the a
     out.accept_logits                      # [B, T, 2]  logits of (reject, accept) per prefix
     state = model.init_state(B)
     out_t, state = model.step(obs[:, t], state)   # incremental; equals forward on the prefix
-    model.save_pretrained(dir); TaskModel.from_pretrained(dir)   # config.json + model.safetensors
+    model.save_pretrained(dir); TaskModel.from_pretrained(dir or repo_id)   # config.json + model.safetensors
+    model.push_to_hub("user/repo")         # huggingface_hub's PyTorchModelHubMixin
     model.obs_likelihood(obs, mask)        # [B, T]  P(obs_t | obs_<t), models with a next-observation head
     model.fit_next_start(obs, mask)        # its start distribution = first observations' frequencies
 
@@ -36,6 +37,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import torch
+from huggingface_hub import PyTorchModelHubMixin
 from torch import nn
 
 from pipeline.core.backbones import BackboneState, build_backbone
@@ -101,6 +103,22 @@ class TaskModelConfig:
         return {"model_type": MODEL_TYPE, **asdict(self)}
 
     @classmethod
+    def from_json_file(cls, path: str | Path) -> TaskModelConfig:
+        """Read a ``config.json`` written by :meth:`TaskModel.save_pretrained` (``model_type`` checked)."""
+        try:
+            raw = json.loads(Path(path).read_text())
+        except (OSError, UnicodeDecodeError) as e:
+            raise LatmosModelError(f"{path}: cannot read ({e.__class__.__name__})") from None
+        except json.JSONDecodeError as e:
+            raise LatmosModelError(f"{path}: invalid JSON ({e.msg} at line {e.lineno})") from None
+        if not isinstance(raw, dict) or raw.get("model_type") != MODEL_TYPE:
+            raise LatmosModelError(f"{path}: not a LATMOS TaskModel config (model_type != {MODEL_TYPE!r})")
+        try:
+            return cls.from_dict(raw)
+        except LatmosModelError as e:
+            raise LatmosModelError(f"{path}: {e}") from None
+
+    @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TaskModelConfig:
         d = dict(d)
         d.pop("model_type", None)
@@ -123,8 +141,10 @@ class TaskOutput(NamedTuple):
         return self.accept_logits.softmax(-1)[..., 1]
 
 
-class TaskModel(nn.Module):
-    """Latent automaton task model (see the module docstring for the API)."""
+class TaskModel(nn.Module, PyTorchModelHubMixin, library_name="latmos", tags=["latmos", "task-model"]):
+    """Latent automaton task model (see the module docstring for the API). Persistence is
+    huggingface_hub's :class:`~huggingface_hub.PyTorchModelHubMixin`: ``save_pretrained``,
+    ``from_pretrained`` (a directory or a Hub repo id) and ``push_to_hub``."""
 
     def __init__(self, config: TaskModelConfig) -> None:
         super().__init__()
@@ -288,46 +308,73 @@ class TaskModel(nn.Module):
         y, new_state = self.backbone.step(self.embed_obs(obs_t), state)
         return TaskOutput(y, self.accept_head(y)), new_state
 
-    # -- persistence ---------------------------------------------------------------------------
-    def save_pretrained(self, directory: str | Path) -> Path:
-        """Write ``config.json`` and ``model.safetensors`` to ``directory`` (atomically per file)."""
+    # -- persistence (huggingface_hub's PyTorchModelHubMixin) ---------------------------------
+    def save_pretrained(self, save_directory: str | Path, **hub_kwargs: Any) -> Path | str:
+        """Write ``config.json`` (with ``model_type``), ``model.safetensors`` and a model card
+        ``README.md`` to ``save_directory`` (each file atomically); returns the directory, or the
+        commit URL with ``push_to_hub=True, repo_id=...`` (the mixin's keywords)."""
+        url = super().save_pretrained(save_directory, **hub_kwargs)
+        return url if hub_kwargs.get("push_to_hub") else Path(save_directory)
+
+    def _save_pretrained(self, save_directory: Path) -> None:
         from safetensors.torch import save_file
 
         from pipeline.core.io import atomic_path, atomic_write_text
 
-        d = Path(directory)
-        d.mkdir(parents=True, exist_ok=True)
         state = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
-        with atomic_path(d / WEIGHTS_NAME) as tmp:
+        with atomic_path(Path(save_directory) / WEIGHTS_NAME) as tmp:
             save_file(state, str(tmp))
-        atomic_write_text(d / CONFIG_NAME, json.dumps(self.config.to_dict(), indent=2))
-        return d
+        # written here, so the mixin keeps it (its own config.json would lack model_type)
+        atomic_write_text(Path(save_directory) / CONFIG_NAME, json.dumps(self.config.to_dict(), indent=2))
 
     @classmethod
-    def from_pretrained(cls, directory: str | Path, map_location: str | torch.device = "cpu") -> TaskModel:
-        """Load a model written by :meth:`save_pretrained` (no unpickling)."""
+    def from_pretrained(cls, pretrained_model_name_or_path: str | Path, *, map_location: str | torch.device = "cpu",
+                        **hub_kwargs: Any) -> TaskModel:
+        """Load a model from a directory written by :meth:`save_pretrained` or a Hub repo id
+        (``hub_kwargs``: the mixin's ``revision``, ``cache_dir``, ``local_files_only``, ``token``...).
+        Safetensors only (no unpickling); the config's keys and the weights' names must match exactly."""
+        name = str(pretrained_model_name_or_path)
+        config = TaskModelConfig.from_json_file(cls._fetch(name, CONFIG_NAME, hub_kwargs))
+        return super().from_pretrained(name, config=config, map_location=map_location, **hub_kwargs)
+
+    @classmethod
+    def _fetch(cls, name: str, filename: str, hub_kwargs: dict[str, Any]) -> Path:
+        """The local path of ``filename`` of a model directory or a Hub repo (downloaded to the cache)."""
+        d = Path(name)
+        if d.is_dir():
+            if not (d / CONFIG_NAME).is_file() or not (d / WEIGHTS_NAME).is_file():
+                raise LatmosModelError(f"{d}: not a TaskModel directory (needs {CONFIG_NAME} and {WEIGHTS_NAME})")
+            return d / filename
+        from huggingface_hub import hf_hub_download
+
+        keys = ("revision", "cache_dir", "force_download", "token", "local_files_only")
+        try:
+            return Path(hf_hub_download(repo_id=name, filename=filename,
+                                        **{k: hub_kwargs[k] for k in keys if k in hub_kwargs}))
+        except Exception as e:  # the Hub client's validation, network and cache errors
+            reason = str(e).splitlines()[0] if str(e) else e.__class__.__name__
+            raise LatmosModelError(f"{name}: not a TaskModel directory, and no {filename} in a Hub repo of that "
+                                   f"name ({reason})") from None
+
+    @classmethod
+    def _from_pretrained(cls, *, model_id: str, config: TaskModelConfig, map_location: str | torch.device = "cpu",
+                         **hub_kwargs: Any) -> TaskModel:
         from safetensors.torch import load_file
 
-        d = Path(directory)
-        cfg_path = d / CONFIG_NAME
-        if not cfg_path.is_file() or not (d / WEIGHTS_NAME).is_file():
-            raise LatmosModelError(f"{d}: not a TaskModel directory (needs {CONFIG_NAME} and {WEIGHTS_NAME})")
+        weights_path = cls._fetch(model_id, WEIGHTS_NAME, hub_kwargs)
+        model = cls(config)
         try:
-            raw = json.loads(cfg_path.read_text())
-        except json.JSONDecodeError as e:
-            raise LatmosModelError(f"{cfg_path}: invalid JSON ({e.msg} at line {e.lineno})") from None
-        if not isinstance(raw, dict) or raw.get("model_type") != MODEL_TYPE:
-            raise LatmosModelError(f"{cfg_path}: not a LATMOS TaskModel config (model_type != {MODEL_TYPE!r})")
-        model = cls(TaskModelConfig.from_dict(raw))
-        try:
-            weights = load_file(str(d / WEIGHTS_NAME), device=str(map_location))
+            weights = load_file(str(weights_path), device=str(map_location))
         except Exception as e:  # safetensors raises its own error types
-            raise LatmosModelError(f"{d / WEIGHTS_NAME}: unreadable weights ({e})") from None
-        missing, unexpected = model.load_state_dict(weights, strict=False)
-        if missing or unexpected:
-            raise LatmosModelError(
-                f"{d / WEIGHTS_NAME}: weights do not fit the config (missing {missing[:3]}, unexpected {unexpected[:3]})"
-            )
+            raise LatmosModelError(f"{weights_path}: unreadable weights ({e})") from None
+        state = model.state_dict()
+        missing = [k for k in state if k not in weights]
+        unexpected = [k for k in weights if k not in state]
+        reshaped = [k for k in state if k in weights and weights[k].shape != state[k].shape]
+        if missing or unexpected or reshaped:
+            raise LatmosModelError(f"{weights_path}: weights do not fit the config (missing {missing[:3]}, "
+                                   f"unexpected {unexpected[:3]}, other shape {reshaped[:3]})")
+        model.load_state_dict(weights, strict=True)
         return model.eval()
 
     def num_parameters(self) -> int:

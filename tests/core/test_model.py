@@ -70,7 +70,7 @@ def test_image_encoder_and_roundtrip(tmp_path):
     m = TaskModel(cfg).eval()
     x = torch.randint(0, 256, (2, 3, 3, 16, 16), dtype=torch.uint8)
     m.save_pretrained(tmp_path / "m")
-    assert {p.name for p in (tmp_path / "m").iterdir()} == {"config.json", "model.safetensors"}
+    assert {p.name for p in (tmp_path / "m").iterdir()} == {"config.json", "model.safetensors", "README.md"}
     m2 = TaskModel.from_pretrained(tmp_path / "m")
     assert m2.config.meta == {"obs": "image"}
     with torch.no_grad():
