@@ -10,8 +10,9 @@ The output rule, the same for every command (use :func:`emit`):
 
 * stdout carries the result only. By default a short human summary: a few ``key: value`` lines
   (:func:`summary_lines` of the result, or the command's own short text).
-* With ``--json``: exactly one JSON object on stdout (the whole result, keys stable), nothing else
-  on stdout, so ``latmos ... --json | jq`` always works.
+* With ``--json``: exactly one JSON value on stdout (the command's whole result object; a list
+  only for commands that list things), nothing else on stdout, so ``latmos ... --json | jq``
+  always works.
 * Progress bars, warnings, deprecation lines and logs go to stderr; a user error is one
   ``error: <file or flag>: <problem>`` line on stderr and exit status 2.
 * Files the command writes (the output directory, with ``config.yaml`` of the resolved config
@@ -23,7 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -146,14 +147,17 @@ def summary_lines(data: Mapping[str, Any], prefix: str = "") -> list[str]:
     return lines
 
 
-def emit(args: argparse.Namespace, result: Mapping[str, Any] | list, human: str | None = None) -> None:
-    """Print a command's result by the output rule above: one JSON object with ``--json``; else
-    ``human`` (the command's short text) or :func:`summary_lines` of ``result``."""
+def emit(args: argparse.Namespace, result: Mapping[str, Any] | list, human: str | None = None,
+         keys: Sequence[str] | None = None) -> None:
+    """Print a command's result by the output rule above: the whole ``result`` as one JSON object
+    with ``--json``; else ``human`` (the command's own short text) or :func:`summary_lines` of
+    ``result`` (of its top-level ``keys`` only, when given)."""
     if getattr(args, "json", False):
         print(json.dumps(result, indent=2, default=str))
     elif human is not None:
         print(human)
     elif isinstance(result, Mapping):
-        print("\n".join(summary_lines(result)))
+        shown = result if keys is None else {k: result[k] for k in keys if k in result}
+        print("\n".join(summary_lines(shown)))
     else:
         print("\n".join(str(r) for r in result))

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from feature_extractors.job import ExtractSummary, extract_features
+from pipeline.cli.common import add_out, add_progress, progress_enabled
 
 __all__ = ["add_extract_arguments", "extract_kwargs", "run_extract_from_args"]
 
@@ -21,11 +22,10 @@ def add_extract_arguments(parser: argparse.ArgumentParser, common: bool = False)
     namespace into keyword arguments of :func:`extract_features`.
     """
     if common:
-        parser.add_argument("--source", required=True, help="omnivore, egovlpv2, xclip or open_clip")
-        parser.add_argument("--root", required=True, type=Path, help="Ego-Exo4D download root")
-        parser.add_argument("--out", required=True, type=Path,
-                            help="output directory of part files (or one .parquet file, unsharded)")
-        parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+        parser.add_argument("--source", help="omnivore, egovlpv2, xclip or open_clip (key data.source)")
+        parser.add_argument("--root", type=Path, help="Ego-Exo4D download root (key data.root)")
+        add_out(parser, help="output directory of part files (or one .parquet file, unsharded)")
+        add_progress(parser)
         parser.add_argument("--split", dest="splits", nargs="+", action="extend", default=None,
                             help="raw key-step splits to read (--split train val, or repeated; default train and val)")
     g = parser.add_argument_group("video-model sources (xclip, open_clip)")
@@ -45,7 +45,8 @@ def add_extract_arguments(parser: argparse.ArgumentParser, common: bool = False)
     g.add_argument("--frames", type=int, default=None,
                    help="frames per segment (open_clip, default 8; xclip: must equal the model's num_frames)")
     g.add_argument("--text-conditioned-on-video", action="store_true", default=False,
-                   help="xclip: the reference's video-prompted text embedding (leaks the label into the feature)")
+                   help="xclip: a text embedding prompted by the video, as the paper's original code made it "
+                        "(leaks the label into the feature)")
     g.add_argument("--video-source", default=None, choices=["auto", "take", "clips"],
                    help="take videos (downscaled/448), benchmark clips (clips_448p), or auto (take, else clips)")
     s = parser.add_argument_group("sharding and resume")
@@ -79,6 +80,6 @@ def run_extract_from_args(args: argparse.Namespace) -> ExtractSummary:
     kw = extract_kwargs(args)
     splits = kw.pop("splits", None) or ("train", "val")
     summary = extract_features(kw.pop("source"), kw.pop("root"), kw.pop("out"), tuple(splits),
-                               progress=not getattr(args, "no_progress", False), **kw)
+                               progress=progress_enabled(args), **kw)
     print(summary.report(), file=sys.stderr)
     return summary

@@ -1,88 +1,142 @@
-"""The main-job subcommands of ``latmos``: synth, extract, augment, train, keystep, evaluate, run."""
+"""The main-job subcommands of ``latmos``: synth, extract, augment, train, keystep, evaluate, run.
+
+Each takes ``--config NAME|PATH`` and ``--set KEY=VALUE`` (the run config, :mod:`pipeline.job.config`);
+a flag that duplicates a config key (``--seed``, ``--epochs``, ``--k-train``, ``--features``, ...) is a
+shortcut for it. Layers, a later one winning: the config file, the shortcut flags, ``--set``. The
+resolved config is written as ``config.yaml`` beside the command's output. Output on stdout follows
+:mod:`pipeline.cli.common` (a short summary, or one JSON object with ``--json``).
+"""
 
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
+from typing import Any
 
-__all__ = ["add_subparser"]
+from pipeline.cli.common import add_config, add_epochs, add_json, add_out, add_progress, add_seed, emit, progress_enabled
+from pipeline.core.errors import LatmosConfigError
+
+__all__ = ["add_subparser", "resolve_config", "save_config"]
 
 
-def _print(obj) -> None:
-    print(json.dumps(obj, indent=2, default=str))
+def resolve_config(args: argparse.Namespace, flags: dict[str, Any] | None = None):
+    """The run config of a command: ``--config``, then the shortcut ``flags`` (dotted keys, None =
+    not given), then ``--set``."""
+    from pipeline.job.config import load_config
+
+    return load_config(args.config, list(args.overrides), flags=flags)
+
+
+def save_config(cfg, directory: str | Path) -> Path:
+    """Write the resolved config to ``directory/config.yaml`` (atomically)."""
+    from pipeline.core.config import to_yaml
+    from pipeline.core.io import atomic_write_text
+
+    path = Path(directory) / "config.yaml"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, to_yaml(cfg))
+    return path
+
+
+def _required(value: Any, what: str) -> Any:
+    if value is None:
+        raise LatmosConfigError(f"{what} is required (the flag, or its key in --config/--set)")
+    return value
 
 
 def _cmd_synth(args: argparse.Namespace) -> int:
     from pipeline.egoexo.synthetic import generate_world
 
-    summary = generate_world(args.out, seed=args.seed)
-    _print(summary.as_dict() if hasattr(summary, "as_dict") else summary.__dict__)
+    cfg = resolve_config(args, {"data.synth_seed": args.seed})  # --seed is the world's seed here
+    summary = generate_world(args.out, seed=cfg.data.synth_seed)
+    save_config(cfg, args.out)
+    emit(args, summary.as_dict(), keys=("root", "seed", "num_takes", "annotated_takes", "segments_by_split",
+                                        "num_steps", "seconds"))
     return 0
 
 
 def _cmd_extract(args: argparse.Namespace) -> int:
     from pipeline.cli import extract
 
+    cfg = resolve_config(args, {"seed": args.seed, "data.source": args.source, "data.root": args.root})
+    args.source = cfg.data.source
+    args.root = Path(_required(cfg.data.root, "--root"))
     summary = extract.run_extract_from_args(args)
-    _print(summary.as_dict())
+    out = Path(args.out)
+    if out.suffix == ".parquet":  # one file: its config beside it
+        from pipeline.core.config import to_yaml
+        from pipeline.core.io import atomic_write_text
+
+        atomic_write_text(out.with_name(out.stem + ".config.yaml"), to_yaml(cfg))
+    else:
+        save_config(cfg, out)
+    emit(args, summary.as_dict(), keys=("out", "takes", "done", "failed", "segments", "parts", "seconds"))
     return 0
+
+
+def _features(args: argparse.Namespace, cfg) -> str:
+    return _required(cfg.data.features, "--features")
 
 
 def _cmd_augment(args: argparse.Namespace) -> int:
     from pipeline.job.run import augment_stage
 
-    _print(augment_stage(args.features, args.out, args.k_train, args.k_val, args.mode, args.seed, args.swap_prob))
+    cfg = resolve_config(args, {"seed": args.seed, "data.features": args.features, "augment.k_train": args.k_train,
+                                "augment.k_val": args.k_val, "augment.mode": args.mode,
+                                "augment.swap_prob": args.swap_prob})
+    a = cfg.augment
+    res = augment_stage(_features(args, cfg), args.out, a.k_train, a.k_val, a.mode, cfg.seed, a.swap_prob)
+    save_config(cfg, args.out)
+    emit(args, res)
     return 0
 
 
-def _load(args: argparse.Namespace):
-    from pipeline.job.run import load_config
-
-    return load_config(args.config, {"seed": getattr(args, "seed", None)})
+def _devices(text: str | None) -> int | str | None:
+    return int(text) if text is not None and text.isdigit() else text
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
     from pipeline.job.run import train_stage
 
-    cfg = _load(args)
-    if args.max_epochs is not None:
-        cfg.train.max_epochs = args.max_epochs
-    for key in ("accelerator", "strategy", "precision"):
-        if getattr(args, key) is not None:
-            setattr(cfg.train, key, getattr(args, key))
-    if args.devices is not None:
-        cfg.train.devices = int(args.devices) if str(args.devices).isdigit() else args.devices
-    res = train_stage(args.features, args.augment, args.out, cfg.model, cfg.train, cfg.seed, ckpt_path=args.ckpt_path,
-                      progress=not args.no_progress)
-    _print(res)
+    cfg = resolve_config(args, {"seed": args.seed, "data.features": args.features, "train.max_epochs": args.epochs,
+                                "train.accelerator": args.accelerator, "train.devices": _devices(args.devices),
+                                "train.strategy": args.strategy, "train.precision": args.precision})
+    res = train_stage(_features(args, cfg), args.augment, args.out, cfg.model, cfg.train, cfg.seed,
+                      ckpt_path=args.ckpt_path, progress=progress_enabled(args))
+    save_config(cfg, args.out)
+    emit(args, res)
     return 0
 
 
 def _cmd_keystep(args: argparse.Namespace) -> int:
     from pipeline.job.run import keystep_stage
 
-    cfg = _load(args)
-    res = keystep_stage(args.features, args.model, args.out, cfg.keystep, cfg.seed, root=args.root)
-    _print({k: v for k, v in res.items() if k in ("keystep", "keystep_benchmark", "keystep_benchmark_info")})
+    cfg = resolve_config(args, {"seed": args.seed, "data.features": args.features, "data.root": args.root})
+    res = keystep_stage(_features(args, cfg), args.model, args.out, cfg.keystep, cfg.seed, root=cfg.data.root,
+                        progress=progress_enabled(args))
+    save_config(cfg, args.out)
+    emit(args, {k: v for k, v in res.items() if k in ("keystep", "keystep_benchmark", "keystep_benchmark_info")})
     return 0
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from pipeline.job.run import evaluate_stage
 
-    m = evaluate_stage(args.features, args.model, args.augment, args.out, train_dir=args.train_dir)
-    _print({"acceptance": m["acceptance"], **{k: m[k] for k in ("keystep", "keystep_benchmark") if k in m}})
+    cfg = resolve_config(args, {"data.features": args.features})
+    m = evaluate_stage(_features(args, cfg), args.model, args.augment, args.out, train_dir=args.train_dir)
+    save_config(cfg, args.out)
+    emit(args, {"acceptance": m["acceptance"], **{k: m[k] for k in ("keystep", "keystep_benchmark") if k in m}})
     return 0
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from pipeline.job.run import load_config, run_pipeline
+    from pipeline.job.run import run_pipeline
 
-    cfg = load_config(args.config, {"seed": args.seed, "data.root": args.root, "data.source": args.source,
-                                    "data.features": args.features, "train.max_epochs": args.max_epochs})
-    m = run_pipeline(cfg, args.out, progress=not args.no_progress,
-                     expect_source=args.source if args.features else None)
+    cfg = resolve_config(args, {"seed": args.seed, "data.root": args.root, "data.source": args.source,
+                                "data.features": args.features,
+                                "train.max_epochs": args.epochs})
+    m = run_pipeline(cfg, args.out, progress=progress_enabled(args),
+                     expect_source=args.source if cfg.data.features else None)  # writes OUT/config.yaml
     acc = m["acceptance"]["val"]
     short = {"acceptance.val.step_accuracy": acc["step_accuracy"], "acceptance.val.auroc": acc["auroc"],
              "acceptance.val.sequence_accuracy": acc["sequence_accuracy"]}
@@ -92,67 +146,80 @@ def _cmd_run(args: argparse.Namespace) -> int:
             short[f"{key}.val.top1_single"] = m[key]["val"]["top1_single"]
     short["report"] = str(Path(args.out) / "report.md")
     short["seconds"] = m["timings_seconds"]["total"]
-    _print(short)
+    emit(args, short)
     return 0
+
+
+def _common(p: argparse.ArgumentParser, out_help: str, progress: bool = True, seed: bool = True) -> None:
+    """The flags every main-job command has."""
+    add_out(p, help=out_help)
+    add_config(p, default="demo", help="packaged run config name or YAML path (default demo)")
+    if seed:
+        add_seed(p, default=None, help="random seed (key seed)")
+    if progress:
+        add_progress(p)
+    add_json(p)
 
 
 def add_subparser(sub) -> None:
     p = sub.add_parser("synth", help="write the embedded default world in the Ego-Exo4D layout")
-    p.add_argument("--out", required=True, help="output root directory")
-    p.add_argument("--seed", type=int, default=0)
+    _common(p, "output root directory", progress=False, seed=False)
+    add_seed(p, default=None, help="the world's seed (key data.synth_seed)")
     p.set_defaults(func=_cmd_synth)
 
     from pipeline.cli.extract import add_extract_arguments
 
     p = sub.add_parser("extract", help="segment features from an Ego-Exo4D root → Parquet segment table")
     add_extract_arguments(p, common=True)  # --source --root --out --split --no-progress + source/shard options
+    add_config(p, default="demo", help="packaged run config name or YAML path (keys data.source, data.root)")
+    add_seed(p, default=None, help="random seed (key seed)")
+    add_json(p)
     p.set_defaults(func=_cmd_extract)
 
     p = sub.add_parser("augment", help="synthesize negatives → sequence tables (train/val)")
-    p.add_argument("--features", required=True, help="segment table")
-    p.add_argument("--out", required=True, help="output directory (train.parquet, val.parquet)")
-    p.add_argument("--k-train", type=int, default=2, help="negatives per take and step (train)")
-    p.add_argument("--k-val", type=int, default=1, help="negatives per take and step (val, fixed)")
-    p.add_argument("--mode", default="uniform", choices=["uniform", "scenario"])
-    p.add_argument("--swap-prob", type=float, default=0.5,
-                   help="training only: probability of swapping a real segment for another of the same step")
-    p.add_argument("--seed", type=int, default=0)
+    _common(p, "output directory (train.parquet, val.parquet)", progress=False)
+    p.add_argument("--features", help="segment table (key data.features)")
+    p.add_argument("--k-train", type=int, help="negatives per take and step, train (key augment.k_train)")
+    p.add_argument("--k-val", type=int, help="negatives per take and step, val, fixed (key augment.k_val)")
+    p.add_argument("--mode", choices=["uniform", "scenario"], help="negative draw (key augment.mode)")
+    p.add_argument("--swap-prob", type=float,
+                   help="training only: probability of swapping a real segment for another of the same step "
+                        "(key augment.swap_prob)")
     p.set_defaults(func=_cmd_augment)
 
     p = sub.add_parser("train", help="train the acceptance model (Lightning)")
-    p.add_argument("--features", required=True)
+    _common(p, "stage directory (checkpoints, logs, model/)")
+    p.add_argument("--features", help="segment table (key data.features)")
     p.add_argument("--augment", required=True, help="directory of the augment stage")
-    p.add_argument("--out", required=True, help="stage directory (checkpoints, logs, model/)")
-    p.add_argument("--config", default="demo", help="packaged config name or YAML path (model/train sections)")
-    p.add_argument("--seed", type=int)
-    p.add_argument("--max-epochs", type=int)
-    p.add_argument("--accelerator"), p.add_argument("--devices"), p.add_argument("--strategy")
-    p.add_argument("--precision")
+    add_epochs(p, help="training epochs, >= 1 (key train.max_epochs)")
+    p.add_argument("--accelerator", help="Lightning accelerator (key train.accelerator)")
+    p.add_argument("--devices", help="Lightning devices, a count or 'auto' (key train.devices)")
+    p.add_argument("--strategy", help="Lightning strategy, e.g. ddp (key train.strategy)")
+    p.add_argument("--precision", help="Lightning precision, e.g. bf16-mixed (key train.precision)")
     p.add_argument("--ckpt-path", help="resume from this Lightning checkpoint (e.g. OUT/checkpoints/last.ckpt)")
-    p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("keystep", help="frozen-backbone key-step head + single-segment baseline")
-    p.add_argument("--features", required=True)
+    _common(p, "output directory (heads, label_mapping.csv, predictions)")
+    p.add_argument("--features", help="segment table (key data.features)")
     p.add_argument("--model", required=True, help="TaskModel directory (train stage's model/)")
-    p.add_argument("--out", required=True)
-    p.add_argument("--root", help="Ego-Exo4D root with annotations/keystep_benchmark (278-class benchmark)")
-    p.add_argument("--config", default="demo"), p.add_argument("--seed", type=int)
+    p.add_argument("--root", help="Ego-Exo4D root with annotations/keystep_benchmark, for the 278-class "
+                                  "benchmark (key data.root)")
     p.set_defaults(func=_cmd_keystep)
 
     p = sub.add_parser("evaluate", help="acceptance metrics + report (merges keystep results in OUT/keystep)")
-    p.add_argument("--features", required=True), p.add_argument("--model", required=True)
-    p.add_argument("--augment", required=True), p.add_argument("--out", required=True, help="run directory")
+    _common(p, "run directory (metrics.json, report.md, plots/)", progress=False, seed=False)
+    p.add_argument("--features", help="segment table (key data.features)")
+    p.add_argument("--model", required=True, help="TaskModel directory (train stage's model/)")
+    p.add_argument("--augment", required=True, help="directory of the augment stage")
     p.add_argument("--train-dir", help="train stage directory (for curves); default OUT/train")
     p.set_defaults(func=_cmd_evaluate)
 
     p = sub.add_parser("run", help="every stage end to end (embedded default when --root/--features are absent)")
-    p.add_argument("--config", default="demo", help="packaged config name or YAML path")
-    p.add_argument("--root", help="Ego-Exo4D root (real layout); omitted: generate the embedded default")
-    p.add_argument("--source", help="omnivore | egovlpv2 (precomputed features under ROOT/features)")
-    p.add_argument("--features", help="start from an existing segment table (e.g. from `latmos extract`)")
-    p.add_argument("--out", required=True, help="run directory")
-    p.add_argument("--seed", type=int)
-    p.add_argument("--max-epochs", type=int)
-    p.add_argument("--no-progress", action="store_true")
+    _common(p, "run directory")
+    p.add_argument("--root", help="Ego-Exo4D root, real layout; omitted: generate the embedded default (key data.root)")
+    p.add_argument("--source", help="omnivore | egovlpv2, precomputed features under ROOT/features (key data.source)")
+    p.add_argument("--features", help="start from an existing segment table, e.g. from `latmos extract` "
+                                      "(key data.features)")
+    add_epochs(p, help="training epochs, >= 1 (key train.max_epochs)")
     p.set_defaults(func=_cmd_run)

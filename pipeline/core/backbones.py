@@ -25,7 +25,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["BackboneState", "AttentionBackbone", "GRUBackbone", "SSMBackbone", "build_backbone"]
+from pipeline.core.errors import LatmosConfigError
+
+__all__ = ["BACKBONES", "POSITIONS", "BackboneState", "AttentionBackbone", "GRUBackbone", "SSMBackbone",
+           "build_backbone"]
+
+BACKBONES = ("attention", "gru", "ssm")  # the names build_backbone knows (CLI choices import this)
+POSITIONS = ("sinusoidal", "none")  # attention position encodings
 
 
 @dataclass
@@ -129,8 +135,8 @@ class AttentionBackbone(nn.Module):
     def __init__(self, dim: int, num_layers: int = 4, num_heads: int = 4, ff_dim: int | None = None,
                  dropout: float = 0.1, max_len: int = 1024, positions: str = "sinusoidal") -> None:
         super().__init__()
-        if positions not in ("sinusoidal", "none"):
-            raise ValueError(f"positions must be 'sinusoidal' or 'none', got {positions!r}")
+        if positions not in POSITIONS:
+            raise LatmosConfigError(f"positions must be one of {', '.join(POSITIONS)}, got {positions!r}")
         self.dim, self.max_len = dim, max_len
         pe = sinusoidal_positions(max_len, dim) if positions == "sinusoidal" else torch.zeros(max_len, dim)
         self.register_buffer("pos", pe, persistent=False)
@@ -299,11 +305,11 @@ class SSMBackbone(nn.Module):
 
 def build_backbone(name: str, dim: int, num_layers: int, num_heads: int, ff_dim: int | None,
                    dropout: float, max_len: int, ssm_state: int = 16, positions: str = "sinusoidal") -> nn.Module:
-    """Build a backbone by name (``attention`` | ``gru`` | ``ssm``)."""
+    """Build a backbone by name (one of :data:`BACKBONES`)."""
     if name == "attention":
         return AttentionBackbone(dim, num_layers, num_heads, ff_dim, dropout, max_len, positions)
     if name == "gru":
         return GRUBackbone(dim, num_layers, dropout)
     if name == "ssm":
         return SSMBackbone(dim, num_layers, d_state=ssm_state)
-    raise ValueError(f"unknown backbone {name!r}; choose attention, gru or ssm")
+    raise LatmosConfigError(f"unknown backbone {name!r}; choose {', '.join(BACKBONES)}")

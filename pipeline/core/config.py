@@ -5,8 +5,9 @@ place.
 Loading and merging are OmegaConf's structured configs: the dataclass is the schema, so a value of
 the wrong type or an unknown key is refused on merge. After the merge, every dataclass in the tree
 that defines ``validate(self)`` is asked for its cross-field rules (e.g. heads dividing the hidden
-size); it raises :class:`~pipeline.core.errors.LatmosConfigError`. Every failure is one line naming
-the file (or ``--set``) and the key::
+size); it raises :class:`~pipeline.core.errors.LatmosConfigError` with a message that starts with the
+field's name (``num_heads: 3 does not divide hidden_dim 128``), and the loader puts the section's
+path and the origin in front. Every failure is one line naming the file (or ``--set``) and the key::
 
     cfg = load_typed(RunConfig, "demo", package="pipeline", folder="configs", overrides=["seed=1"])
     to_yaml(cfg); config_digest(cfg)
@@ -91,24 +92,29 @@ def _one_line(e: OmegaConfBaseException) -> str:
     return f"{key}: {msg}" if key else msg
 
 
-def _validate(obj: Any, origin: str) -> None:
+def _validate(obj: Any, origin: str, path: str = "") -> None:
+    """Ask every dataclass in the tree (children first) for its ``validate()`` rules; a message is
+    prefixed with the section's dotted path (``model.num_heads: ...``) and the origin."""
     if not dataclasses.is_dataclass(obj):
         return
     for f in dataclasses.fields(obj):
-        _validate(getattr(obj, f.name), origin)
+        _validate(getattr(obj, f.name), origin, f"{path}{f.name}.")
     check = getattr(obj, "validate", None)
     if callable(check):
         try:
             check()
         except LatmosConfigError as e:
-            raise LatmosConfigError(f"{origin}: {e}") from None
+            msg = str(e) if str(e).startswith(path) else f"{path}{e}"
+            raise LatmosConfigError(f"{origin}: {msg}") from None
 
 
 def load_typed(schema: type[T], source: str | Path | None = None, *, package: str = "pipeline",
-               folder: str = "configs", overrides: Sequence[str] | Mapping[str, Any] | None = None) -> T:
-    """Build a ``schema`` instance: its defaults, then the YAML of ``source`` (a packaged name or a
-    path; None = defaults only), then ``overrides`` (``--set`` strings, or a mapping of dotted keys;
-    None values in a mapping are skipped)."""
+               folder: str = "configs", overrides: Sequence[str] | Mapping[str, Any] | None = None,
+               flags: Mapping[str, Any] | None = None) -> T:
+    """Build a ``schema`` instance. Layers, a later one winning: the schema's defaults; the YAML of
+    ``source`` (a packaged name or a path; None = defaults only); ``flags``, the values of a
+    command's shortcut flags as dotted keys (None = flag not given); ``overrides`` (``--set``
+    strings, or a mapping of dotted keys whose None values are skipped)."""
     base = OmegaConf.structured(schema)
     layers: list[tuple[Any, str]] = []
     if source:
@@ -120,6 +126,9 @@ def load_typed(schema: type[T], source: str | Path | None = None, *, package: st
         if not isinstance(raw, dict):
             raise LatmosConfigError(f"{origin}: expected a mapping at the top level")
         layers.append((raw, origin))
+    given = {k: v for k, v in (flags or {}).items() if v is not None}
+    if given:
+        layers.append((_nested(given), "flags"))
     if overrides:
         dotted = parse_set(overrides) if not isinstance(overrides, Mapping) else dict(overrides)
         dotted = {k: v for k, v in dotted.items() if v is not None} if isinstance(overrides, Mapping) else dotted
@@ -131,11 +140,12 @@ def load_typed(schema: type[T], source: str | Path | None = None, *, package: st
             cfg = OmegaConf.merge(cfg, OmegaConf.create(raw))
         except OmegaConfBaseException as e:
             raise LatmosConfigError(f"{origin}: {_one_line(e)}") from None
+    merged = " + ".join(origin for _, origin in layers) or "defaults"  # a rule may span several layers
     try:
         obj = OmegaConf.to_object(cfg)
     except OmegaConfBaseException as e:
-        raise LatmosConfigError(f"{layers[-1][1] if layers else 'defaults'}: {_one_line(e)}") from None
-    _validate(obj, layers[-1][1] if layers else "defaults")
+        raise LatmosConfigError(f"{merged}: {_one_line(e)}") from None
+    _validate(obj, merged)
     return obj  # type: ignore[return-value]
 
 

@@ -40,9 +40,9 @@ import torch
 from huggingface_hub import PyTorchModelHubMixin
 from torch import nn
 
-from pipeline.core.backbones import BackboneState, build_backbone
+from pipeline.core.backbones import BACKBONES, POSITIONS, BackboneState, build_backbone
 from pipeline.core.encoders import CNNEncoder, build_encoder
-from pipeline.core.errors import LatmosModelError
+from pipeline.core.errors import LatmosConfigError, LatmosModelError, require_int, require_real
 
 __all__ = ["TaskModelConfig", "TaskModel", "TaskOutput", "BackboneState"]
 
@@ -102,6 +102,22 @@ class TaskModelConfig:
     def to_dict(self) -> dict[str, Any]:
         return {"model_type": MODEL_TYPE, **asdict(self)}
 
+    def validate(self) -> None:
+        """The architecture's rules, one :class:`LatmosConfigError` naming the field (checked when a
+        :class:`TaskModel` is built and when a config file is loaded)."""
+        if self.backbone not in BACKBONES:
+            raise LatmosConfigError(f"backbone: unknown {self.backbone!r}; choose {', '.join(BACKBONES)}")
+        for name in ("hidden_dim", "num_layers", "num_heads", "max_len", "ssm_state"):
+            require_int(name, getattr(self, name))
+        require_int("ff_dim", self.ff_dim, none_ok=True)
+        if self.backbone == "attention" and self.hidden_dim % self.num_heads:
+            raise LatmosConfigError(f"num_heads: {self.num_heads} does not divide hidden_dim {self.hidden_dim}")
+        require_real("dropout", self.dropout, 0.0, strict=False)
+        if self.dropout >= 1:
+            raise LatmosConfigError(f"dropout must be in [0, 1), got {self.dropout!r}")
+        if self.positions not in POSITIONS:
+            raise LatmosConfigError(f"positions: unknown {self.positions!r}; choose {', '.join(POSITIONS)}")
+
     @classmethod
     def from_json_file(cls, path: str | Path) -> TaskModelConfig:
         """Read a ``config.json`` written by :meth:`TaskModel.save_pretrained` (``model_type`` checked)."""
@@ -114,9 +130,11 @@ class TaskModelConfig:
         if not isinstance(raw, dict) or raw.get("model_type") != MODEL_TYPE:
             raise LatmosModelError(f"{path}: not a LATMOS TaskModel config (model_type != {MODEL_TYPE!r})")
         try:
-            return cls.from_dict(raw)
-        except LatmosModelError as e:
+            config = cls.from_dict(raw)
+            config.validate()
+        except (LatmosModelError, LatmosConfigError) as e:
             raise LatmosModelError(f"{path}: {e}") from None
+        return config
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TaskModelConfig:
@@ -148,6 +166,7 @@ class TaskModel(nn.Module, PyTorchModelHubMixin, library_name="latmos", tags=["l
 
     def __init__(self, config: TaskModelConfig) -> None:
         super().__init__()
+        config.validate()
         self.config = config
         c = config
         self.obs_shape = [int(s) for s in c.obs_shape]

@@ -3,11 +3,13 @@ with dotted overrides (``{"data.root": ..., "seed": 1}``)."""
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import MISSING, asdict, dataclass, field, fields, make_dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, get_type_hints
 
 from pipeline.core.config import load_typed
+from pipeline.core.errors import LatmosConfigError, require_int, require_real
+from pipeline.core.model import TaskModelConfig
 from pipeline.job.keystep import KeystepConfig
 from pipeline.job.train import TrainConfig
 
@@ -31,19 +33,31 @@ class AugmentConfig:
     swap_prob: float = 0.5  # training only: same-step instance swapping (see pipeline.job.augment.synthesize)
 
 
-@dataclass
-class ModelSection:
-    """The ``model`` section: a subset of :class:`pipeline.core.model.TaskModelConfig`'s fields."""
+# Set from the data (observation shape, feature provenance, a discrete vocabulary), not from a config.
+_FROM_DATA = ("obs_shape", "meta", "next_vocab")
 
-    hidden_dim: int = 256
-    backbone: str = "attention"
-    num_layers: int = 4
-    num_heads: int = 4
-    ff_dim: int | None = None
-    dropout: float = 0.1
-    max_len: int = 512
-    positions: str = "sinusoidal"
-    encoder: dict[str, Any] | None = None
+
+def _model_section() -> type:
+    """ModelSection: :class:`TaskModelConfig`'s fields (types and defaults) minus :data:`_FROM_DATA`,
+    derived so that the two cannot drift; validated by TaskModelConfig's own rules."""
+    hints = get_type_hints(TaskModelConfig)
+    specs = []
+    for f in fields(TaskModelConfig):
+        if f.name in _FROM_DATA:
+            continue
+        kw = {"default": f.default} if f.default is not MISSING else {"default_factory": f.default_factory}
+        specs.append((f.name, hints[f.name], field(**kw)))
+
+    def validate(self) -> None:
+        TaskModelConfig(obs_shape=[1], **asdict(self)).validate()
+
+    doc = "The ``model`` section: every field of :class:`pipeline.core.model.TaskModelConfig` but " + \
+          ", ".join(_FROM_DATA) + " (those come from the data)."
+    return make_dataclass("ModelSection", specs, namespace={"validate": validate, "__doc__": doc,
+                                                            "__module__": __name__})
+
+
+ModelSection = _model_section()
 
 
 @dataclass
@@ -61,12 +75,53 @@ class RunConfig:
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
+    def validate(self) -> None:
+        """The rules of the sections defined elsewhere (train, keystep) and of augment, by their keys."""
+        _check_train(self.train)
+        _check_keystep(self.keystep)
+        a = self.augment
+        require_int("augment.k_train", a.k_train, low=0)  # 0: positives only
+        require_int("augment.k_val", a.k_val, low=0)
+        _check_fraction("augment.swap_prob", a.swap_prob, closed=True)
+        if a.mode not in ("uniform", "scenario"):
+            raise LatmosConfigError(f"augment.mode: unknown {a.mode!r}; choose uniform or scenario")
+
+
+def _check_fraction(name: str, value: object, closed: bool = False) -> None:
+    """A share in [0, 1) (``closed``: [0, 1])."""
+    require_real(name, value, 0.0, strict=False)
+    if value > 1 or (value == 1 and not closed):  # type: ignore[operator]
+        raise LatmosConfigError(f"{name} must be in [0, {'1]' if closed else '1)'}, got {value!r}")
+
+
+def _check_train(t: TrainConfig) -> None:
+    for name in ("max_epochs", "batch_size", "log_every_n_steps"):
+        require_int(f"train.{name}", getattr(t, name))
+    for name in ("warmup_steps", "patience", "num_workers"):
+        require_int(f"train.{name}", getattr(t, name), low=0)
+    require_real("train.lr", t.lr)
+    for name in ("weight_decay", "gradient_clip", "feature_noise"):
+        require_real(f"train.{name}", getattr(t, name), 0.0, strict=False)
+
+
+def _check_keystep(k: KeystepConfig) -> None:
+    for name in ("hidden", "batch_size", "max_epochs"):
+        require_int(f"keystep.{name}", getattr(k, name))
+    require_int("keystep.patience", k.patience, low=0)
+    require_real("keystep.lr", k.lr)
+    require_real("keystep.weight_decay", k.weight_decay, 0.0, strict=False)
+    _check_fraction("keystep.dropout", k.dropout)
+    _check_fraction("keystep.holdout_fraction", k.holdout_fraction)
+
 
 def load_config(name_or_path: str | Path | None = "demo",
-                overrides: dict[str, Any] | list[str] | None = None) -> RunConfig:
+                overrides: dict[str, Any] | list[str] | None = None,
+                flags: dict[str, Any] | None = None) -> RunConfig:
     """Load a run config: a packaged name (``demo``, ``egoexo-omnivore``, ...) or a YAML path.
 
     ``overrides`` are dotted keys, e.g. ``{"data.root": "/data/egoexo", "seed": 1}`` (None values are
-    skipped), or ``--set`` strings ``["seed=1"]``; see :func:`pipeline.core.config.load_typed`.
+    skipped), or ``--set`` strings ``["seed=1"]``; ``flags`` the values of shortcut flags, applied
+    before ``overrides`` (see :func:`pipeline.core.config.load_typed`).
     """
-    return load_typed(RunConfig, name_or_path, package="pipeline", folder="configs", overrides=overrides)
+    return load_typed(RunConfig, name_or_path, package="pipeline", folder="configs", overrides=overrides,
+                      flags=flags)

@@ -27,7 +27,7 @@ def _get(d, path):
 def test_run_end_to_end(tiny_world, tiny_config_yaml, tmp_path, capsys):
     run = tmp_path / "run"
     assert main(["run", "--config", str(tiny_config_yaml), "--root", str(tiny_world), "--out", str(run),
-                 "--no-progress"]) == 0
+                 "--no-progress", "--json"]) == 0
     printed = json.loads(capsys.readouterr().out)
     m = json.loads((run / "metrics.json").read_text())
     for path in REQUIRED:
@@ -57,10 +57,10 @@ def test_stages_alone_and_resume(tiny_world, tiny_table, tiny_config_yaml, tmp_p
     assert main(["augment", "--features", str(tiny_table), "--out", str(aug), "--k-train", "1"]) == 0
     base = ["train", "--features", str(tiny_table), "--augment", str(aug), "--out", str(tr), "--config",
             str(tiny_config_yaml), "--no-progress"]
-    assert main(base + ["--max-epochs", "1"]) == 0
+    assert main(base + ["--epochs", "1"]) == 0
     first = json.loads((tr / "train_summary.json").read_text())
     assert first["epochs"] == 1
-    assert main(base + ["--max-epochs", "2", "--ckpt-path", str(tr / "checkpoints" / "last.ckpt")]) == 0
+    assert main(base + ["--epochs", "2", "--ckpt-path", str(tr / "checkpoints" / "last.ckpt")]) == 0
     second = json.loads((tr / "train_summary.json").read_text())
     assert second["epochs"] == 2  # resumed: one more epoch, not two from scratch
     import pandas as pd
@@ -74,6 +74,12 @@ def test_stages_alone_and_resume(tiny_world, tiny_table, tiny_config_yaml, tmp_p
                  "--out", str(tmp_path / "run"), "--train-dir", str(tr)]) == 0
     m = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert "keystep" in m and "acceptance" in m
+    # each stage's directory holds the resolved config it ran with
+    import yaml
+
+    assert yaml.safe_load((aug / "config.yaml").read_text())["augment"]["k_train"] == 1
+    assert yaml.safe_load((tr / "config.yaml").read_text())["train"]["max_epochs"] == 2
+    assert yaml.safe_load((tmp_path / "run" / "keystep" / "config.yaml").read_text())["name"] == "tiny"
 
 
 @pytest.mark.slow
@@ -91,7 +97,7 @@ def test_ddp_two_processes_metrics_exact(tiny_table, tiny_config_yaml, tmp_path)
     latmos = str(Path(sys.executable).with_name("latmos"))
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     r = subprocess.run([latmos, "train", "--features", str(tiny_table), "--augment", str(aug), "--out", str(tr),
-                        "--config", str(tiny_config_yaml), "--max-epochs", "1", "--devices", "2", "--strategy", "ddp",
+                        "--config", str(tiny_config_yaml), "--epochs", "1", "--devices", "2", "--strategy", "ddp",
                         "--accelerator", "cpu", "--no-progress"], capture_output=True, text=True, env=env, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     summary = json.loads((tr / "train_summary.json").read_text())
