@@ -13,7 +13,16 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from pipeline.cli.common import add_config, add_epochs, add_json, add_out, add_progress, add_seed, emit, progress_enabled
+from pipeline.cli.common import (
+    add_config,
+    add_epochs,
+    add_json,
+    add_out,
+    add_progress,
+    add_seed,
+    emit,
+    progress_enabled,
+)
 from pipeline.core.errors import LatmosConfigError
 
 __all__ = ["add_subparser", "resolve_config", "save_config"]

@@ -174,7 +174,7 @@ class AttentionBackbone(nn.Module):
 
 
 class GRUBackbone(nn.Module):
-    """Multi-layer GRU (the reference's 4 layers by default); state = hidden ``[B, layers, H]``."""
+    """Multi-layer GRU (4 layers by default, as in the paper's original code); state = hidden ``[B, layers, H]``."""
 
     def __init__(self, dim: int, num_layers: int = 4, dropout: float = 0.0) -> None:
         super().__init__()

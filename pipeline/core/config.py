@@ -3,7 +3,9 @@ configs as YAML files, overrides as ``key=value`` (``--set``) or a dotted mappin
 place.
 
 Loading and merging are OmegaConf's structured configs: the dataclass is the schema, so a value of
-the wrong type or an unknown key is refused on merge. After the merge, every dataclass in the tree
+the wrong type or an unknown key is refused on merge. (OmegaConf rather than jsonargparse: the
+configs stay plain dataclasses that library functions take, independent of argparse; it is what
+Hydra and lightning-hydra-template build on.) After the merge, every dataclass in the tree
 that defines ``validate(self)`` is asked for its cross-field rules (e.g. heads dividing the hidden
 size); it raises :class:`~pipeline.core.errors.LatmosConfigError` with a message that starts with the
 field's name (``num_heads: 3 does not divide hidden_dim 128``), and the loader puts the section's
