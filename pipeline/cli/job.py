@@ -3,7 +3,8 @@
 Each takes ``--config NAME|PATH`` and ``--set KEY=VALUE`` (the run config, :mod:`pipeline.job.config`);
 a flag that duplicates a config key (``--seed``, ``--epochs``, ``--k-train``, ``--features``, ...) is a
 shortcut for it. Layers, a later one winning: the config file, the shortcut flags, ``--set``. The
-resolved config is written as ``config.yaml`` beside the command's output. Output on stdout follows
+resolved config is written as ``config.yaml`` beside the command's output (``evaluate``, whose output
+is the run directory, adds it only where the run left none). Output on stdout follows
 :mod:`pipeline.cli.common` (a short summary, or one JSON object with ``--json``).
 """
 
@@ -133,7 +134,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     cfg = resolve_config(args, {"data.features": args.features})
     m = evaluate_stage(_features(args, cfg), args.model, args.augment, args.out, train_dir=args.train_dir)
-    save_config(cfg, args.out)
+    if not (Path(args.out) / "config.yaml").is_file():  # a run directory keeps the config of its run
+        save_config(cfg, args.out)
     emit(args, {"acceptance": m["acceptance"], **{k: m[k] for k in ("keystep", "keystep_benchmark") if k in m}})
     return 0
 

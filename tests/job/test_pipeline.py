@@ -80,6 +80,11 @@ def test_stages_alone_and_resume(tiny_world, tiny_table, tiny_config_yaml, tmp_p
     assert yaml.safe_load((aug / "config.yaml").read_text())["augment"]["k_train"] == 1
     assert yaml.safe_load((tr / "config.yaml").read_text())["train"]["max_epochs"] == 2
     assert yaml.safe_load((tmp_path / "run" / "keystep" / "config.yaml").read_text())["name"] == "tiny"
+    run_config = (tmp_path / "run" / "config.yaml").read_text()  # evaluate's, the run directory had none
+    assert yaml.safe_load(run_config)["data"]["features"] == str(tiny_table)
+    assert main(["evaluate", "--features", str(tiny_table), "--model", str(tr / "model"), "--augment", str(aug),
+                 "--out", str(tmp_path / "run"), "--train-dir", str(tr), "--set", "seed=7"]) == 0
+    assert (tmp_path / "run" / "config.yaml").read_text() == run_config  # a run directory keeps its config
 
 
 @pytest.mark.slow
