@@ -1,8 +1,9 @@
 """The ``latmos`` command line: a thin layer over the stage functions.
 
-Every subcommand parses its arguments, calls one library function and prints its result. Errors
-that a user can cause (:class:`pipeline.core.errors.LatmosError`) print as one line, ``error: ...``, and
-exit with status 2.
+Every subcommand parses its arguments, calls one library function and prints its result by the
+output rule of :mod:`pipeline.cli.common` (a short summary on stdout, one JSON object with
+``--json``). Errors that a user can cause (:class:`pipeline.core.errors.LatmosError`, and usage
+errors) print as one line, ``error: ...``, and exit with status 2.
 """
 
 from __future__ import annotations
