@@ -159,7 +159,18 @@ class TaskOutput(NamedTuple):
         return self.accept_logits.softmax(-1)[..., 1]
 
 
-class TaskModel(nn.Module, PyTorchModelHubMixin, library_name="latmos", tags=["latmos", "task-model"]):
+MODEL_CARD = """---
+{{ card_data }}
+---
+
+A LATMOS task model (latent automaton task model): `config.json` holds its `TaskModelConfig`
+(`model_type: latmos-task-model`), `model.safetensors` its weights. Load it with the `latmos`
+package: `from pipeline.core.model import TaskModel; TaskModel.from_pretrained(DIR_OR_REPO_ID)`.
+"""
+
+
+class TaskModel(nn.Module, PyTorchModelHubMixin, library_name="latmos", tags=["latmos", "task-model"],
+                model_card_template=MODEL_CARD):
     """Latent automaton task model (see the module docstring for the API). Persistence is
     huggingface_hub's :class:`~huggingface_hub.PyTorchModelHubMixin`: ``save_pretrained``,
     ``from_pretrained`` (a directory or a Hub repo id) and ``push_to_hub``."""
