@@ -32,7 +32,7 @@ from pipeline.core.config import parse_seeds
 
 __all__ = ["positive_int", "non_negative_int", "seed_range", "add_out", "add_seed", "add_seeds", "add_epochs",
            "add_progress", "add_json", "add_config", "add_deprecated_alias", "progress_enabled", "emit",
-           "summary_lines"]
+           "summary_lines", "config_from_args", "save_config"]
 
 
 def _typed(name: str, check, what: str):
@@ -125,6 +125,30 @@ def add_config(p: argparse.ArgumentParser, default: str | None, help: str = "pac
     p.add_argument("--config", default=default, help=help)
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. --set train.lr=3e-4 (repeatable)")
+
+
+def config_from_args(schema: type, args: argparse.Namespace, flags: Mapping[str, Any] | None = None, *,
+                     package: str = "pipeline", folder: str = "configs") -> Any:
+    """The typed config of a command that has :func:`add_config`: ``--config``, then the values of
+    its shortcut ``flags`` (dotted keys, None = not given), then ``--set``
+    (:func:`pipeline.core.config.load_typed`)."""
+    from pipeline.core.config import load_typed
+
+    return load_typed(schema, args.config, package=package, folder=folder, overrides=list(args.overrides),
+                      flags=flags)
+
+
+def save_config(cfg: Any, path: str | Path) -> Path:
+    """Write a resolved config as YAML (atomically): to ``path/config.yaml`` for a directory, or to
+    ``path`` itself when it ends in ``.yaml``."""
+    from pipeline.core.config import to_yaml
+    from pipeline.core.io import atomic_write_text
+
+    p = Path(path)
+    target = p if p.suffix == ".yaml" else p / "config.yaml"
+    target.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(target, to_yaml(cfg))
+    return target
 
 
 def _fmt(value: Any) -> str:

@@ -21,31 +21,22 @@ from pipeline.cli.common import (
     add_out,
     add_progress,
     add_seed,
+    config_from_args,
     emit,
     progress_enabled,
+    save_config,
 )
 from pipeline.core.errors import LatmosConfigError
 
-__all__ = ["add_subparser", "resolve_config", "save_config"]
+__all__ = ["add_subparser", "resolve_config"]
 
 
 def resolve_config(args: argparse.Namespace, flags: dict[str, Any] | None = None):
     """The run config of a command: ``--config``, then the shortcut ``flags`` (dotted keys, None =
     not given), then ``--set``."""
-    from pipeline.job.config import load_config
+    from pipeline.job.config import RunConfig
 
-    return load_config(args.config, list(args.overrides), flags=flags)
-
-
-def save_config(cfg, directory: str | Path) -> Path:
-    """Write the resolved config to ``directory/config.yaml`` (atomically)."""
-    from pipeline.core.config import to_yaml
-    from pipeline.core.io import atomic_write_text
-
-    path = Path(directory) / "config.yaml"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(path, to_yaml(cfg))
-    return path
+    return config_from_args(RunConfig, args, flags)
 
 
 def _required(value: Any, what: str) -> Any:
@@ -73,13 +64,7 @@ def _cmd_extract(args: argparse.Namespace) -> int:
     args.root = Path(_required(cfg.data.root, "--root"))
     summary = extract.run_extract_from_args(args)
     out = Path(args.out)
-    if out.suffix == ".parquet":  # one file: its config beside it
-        from pipeline.core.config import to_yaml
-        from pipeline.core.io import atomic_write_text
-
-        atomic_write_text(out.with_name(out.stem + ".config.yaml"), to_yaml(cfg))
-    else:
-        save_config(cfg, out)
+    save_config(cfg, out.with_name(out.stem + ".config.yaml") if out.suffix == ".parquet" else out)
     emit(args, summary.as_dict(), keys=("out", "takes", "done", "failed", "segments", "parts", "seconds"))
     return 0
 

@@ -110,3 +110,26 @@ def test_usage_errors_are_one_line(capsys):
         main(["train", "--out", "o", "--augment", "a", "--epochs", "0"])
     assert e.value.code == 2
     assert capsys.readouterr().err.strip() == "error: latmos train: argument --epochs: 0 is not >= 1"
+
+
+def test_extract_takes_source_and_root_from_the_config(tiny_world, tmp_path, capsys):
+    cfg = tmp_path / "x.yaml"
+    cfg.write_text(f"data: {{source: omnivore, root: {tiny_world}}}\n")
+    out = tmp_path / "s.parquet"
+    assert main(["extract", "--config", str(cfg), "--out", str(out), "--no-progress", "--json"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["segments"] > 0 and out.is_file()
+    saved = yaml.safe_load((tmp_path / "s.config.yaml").read_text())  # beside a single-file table
+    assert saved["data"]["root"] == str(tiny_world) and saved["data"]["source"] == "omnivore"
+    assert main(["extract", "--source", "omnivore", "--out", str(tmp_path / "d")]) == 2
+    assert capsys.readouterr().err.strip() == "error: --root is required (the flag, or its key in --config/--set)"
+
+
+def test_python_m_pipeline_cli(tmp_path):
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "augment", "--out", str(tmp_path), "--k-train", "-1",
+                        "--features", "F"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and r.stdout == ""
+    assert r.stderr.strip().endswith("augment.k_train must be an integer >= 0, got -1")
