@@ -59,7 +59,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 def _cmd_extract(args: argparse.Namespace) -> int:
     from pipeline.cli import extract
 
-    cfg = resolve_config(args, {"seed": args.seed, "data.source": args.source, "data.root": args.root})
+    cfg = resolve_config(args, {"data.source": args.source, "data.root": args.root})
     args.source = cfg.data.source
     args.root = Path(_required(cfg.data.root, "--root"))
     summary = extract.run_extract_from_args(args)
@@ -168,8 +168,7 @@ def add_subparser(sub) -> None:
     p = sub.add_parser("extract", help="segment features from an Ego-Exo4D root → Parquet segment table")
     add_extract_arguments(p, common=True)  # --source --root --out --split --no-progress + source/shard options
     add_config(p, default="demo", help="packaged run config name or YAML path (keys data.source, data.root)")
-    add_seed(p, default=None, help="random seed (key seed)")
-    add_json(p)
+    add_json(p)  # no --seed: extraction draws nothing at random
     p.set_defaults(func=_cmd_extract)
 
     p = sub.add_parser("augment", help="synthesize negatives → sequence tables (train/val)")
