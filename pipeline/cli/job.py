@@ -129,8 +129,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from pipeline.job.run import run_pipeline
 
     cfg = resolve_config(args, {"seed": args.seed, "data.root": args.root, "data.source": args.source,
-                                "data.features": args.features,
-                                "train.max_epochs": args.epochs})
+                                "data.features": args.features, "train.max_epochs": args.epochs})
     m = run_pipeline(cfg, args.out, progress=progress_enabled(args),
                      expect_source=args.source if cfg.data.features else None)  # writes OUT/config.yaml
     acc = m["acceptance"]["val"]
@@ -197,7 +196,7 @@ def add_subparser(sub) -> None:
     p = sub.add_parser("keystep", help="frozen-backbone key-step head + single-segment baseline")
     _common(p, "output directory (heads, label_mapping.csv, predictions)")
     p.add_argument("--features", help="segment table (key data.features)")
-    p.add_argument("--model", required=True, help="TaskModel directory (train stage's model/)")
+    p.add_argument("--model", required=True, help="TaskModel directory (train stage's model/) or Hub repo id")
     p.add_argument("--root", help="Ego-Exo4D root with annotations/keystep_benchmark, for the 278-class "
                                   "benchmark (key data.root)")
     p.set_defaults(func=_cmd_keystep)
@@ -205,7 +204,7 @@ def add_subparser(sub) -> None:
     p = sub.add_parser("evaluate", help="acceptance metrics + report (merges keystep results in OUT/keystep)")
     _common(p, "run directory (metrics.json, report.md, plots/)", progress=False, seed=False)
     p.add_argument("--features", help="segment table (key data.features)")
-    p.add_argument("--model", required=True, help="TaskModel directory (train stage's model/)")
+    p.add_argument("--model", required=True, help="TaskModel directory (train stage's model/) or Hub repo id")
     p.add_argument("--augment", required=True, help="directory of the augment stage")
     p.add_argument("--train-dir", help="train stage directory (for curves); default OUT/train")
     p.set_defaults(func=_cmd_evaluate)
