@@ -21,31 +21,22 @@ from pipeline.cli.common import (
     add_out,
     add_progress,
     add_seed,
+    config_from_args,
     emit,
     progress_enabled,
+    save_config,
 )
 from pipeline.core.errors import LatmosConfigError
 
-__all__ = ["add_subparser", "resolve_config", "save_config"]
+__all__ = ["add_subparser", "resolve_config"]
 
 
 def resolve_config(args: argparse.Namespace, flags: dict[str, Any] | None = None):
     """The run config of a command: ``--config``, then the shortcut ``flags`` (dotted keys, None =
     not given), then ``--set``."""
-    from pipeline.job.config import load_config
+    from pipeline.job.config import RunConfig
 
-    return load_config(args.config, list(args.overrides), flags=flags)
-
-
-def save_config(cfg, directory: str | Path) -> Path:
-    """Write the resolved config to ``directory/config.yaml`` (atomically)."""
-    from pipeline.core.config import to_yaml
-    from pipeline.core.io import atomic_write_text
-
-    path = Path(directory) / "config.yaml"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(path, to_yaml(cfg))
-    return path
+    return config_from_args(RunConfig, args, flags)
 
 
 def _required(value: Any, what: str) -> Any:
@@ -68,18 +59,12 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 def _cmd_extract(args: argparse.Namespace) -> int:
     from pipeline.cli import extract
 
-    cfg = resolve_config(args, {"seed": args.seed, "data.source": args.source, "data.root": args.root})
+    cfg = resolve_config(args, {"data.source": args.source, "data.root": args.root})
     args.source = cfg.data.source
     args.root = Path(_required(cfg.data.root, "--root"))
     summary = extract.run_extract_from_args(args)
     out = Path(args.out)
-    if out.suffix == ".parquet":  # one file: its config beside it
-        from pipeline.core.config import to_yaml
-        from pipeline.core.io import atomic_write_text
-
-        atomic_write_text(out.with_name(out.stem + ".config.yaml"), to_yaml(cfg))
-    else:
-        save_config(cfg, out)
+    save_config(cfg, out.with_name(out.stem + ".config.yaml") if out.suffix == ".parquet" else out)
     emit(args, summary.as_dict(), keys=("out", "takes", "done", "failed", "segments", "parts", "seconds"))
     return 0
 
@@ -144,8 +129,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from pipeline.job.run import run_pipeline
 
     cfg = resolve_config(args, {"seed": args.seed, "data.root": args.root, "data.source": args.source,
-                                "data.features": args.features,
-                                "train.max_epochs": args.epochs})
+                                "data.features": args.features, "train.max_epochs": args.epochs})
     m = run_pipeline(cfg, args.out, progress=progress_enabled(args),
                      expect_source=args.source if cfg.data.features else None)  # writes OUT/config.yaml
     acc = m["acceptance"]["val"]
@@ -183,8 +167,7 @@ def add_subparser(sub) -> None:
     p = sub.add_parser("extract", help="segment features from an Ego-Exo4D root → Parquet segment table")
     add_extract_arguments(p, common=True)  # --source --root --out --split --no-progress + source/shard options
     add_config(p, default="demo", help="packaged run config name or YAML path (keys data.source, data.root)")
-    add_seed(p, default=None, help="random seed (key seed)")
-    add_json(p)
+    add_json(p)  # no --seed: extraction draws nothing at random
     p.set_defaults(func=_cmd_extract)
 
     p = sub.add_parser("augment", help="synthesize negatives → sequence tables (train/val)")
@@ -213,7 +196,7 @@ def add_subparser(sub) -> None:
     p = sub.add_parser("keystep", help="frozen-backbone key-step head + single-segment baseline")
     _common(p, "output directory (heads, label_mapping.csv, predictions)")
     p.add_argument("--features", help="segment table (key data.features)")
-    p.add_argument("--model", required=True, help="TaskModel directory (train stage's model/)")
+    p.add_argument("--model", required=True, help="TaskModel directory (train stage's model/) or Hub repo id")
     p.add_argument("--root", help="Ego-Exo4D root with annotations/keystep_benchmark, for the 278-class "
                                   "benchmark (key data.root)")
     p.set_defaults(func=_cmd_keystep)
@@ -221,7 +204,7 @@ def add_subparser(sub) -> None:
     p = sub.add_parser("evaluate", help="acceptance metrics + report (merges keystep results in OUT/keystep)")
     _common(p, "run directory (metrics.json, report.md, plots/)", progress=False, seed=False)
     p.add_argument("--features", help="segment table (key data.features)")
-    p.add_argument("--model", required=True, help="TaskModel directory (train stage's model/)")
+    p.add_argument("--model", required=True, help="TaskModel directory (train stage's model/) or Hub repo id")
     p.add_argument("--augment", required=True, help="directory of the augment stage")
     p.add_argument("--train-dir", help="train stage directory (for curves); default OUT/train")
     p.set_defaults(func=_cmd_evaluate)
