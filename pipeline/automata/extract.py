@@ -23,8 +23,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from pipeline.automata.decision import prefix_closed, sequence_metrics
 from pipeline.automata.dfa import DFA, valuation_bits
-from pipeline.automata.train import predict_proba, prefix_closed, sequence_metrics
+from pipeline.automata.train import predict_proba
 from pipeline.core.model import TaskModel
 
 __all__ = ["ExtractionResult", "extract_dfa", "extract_dfa_signature", "extract_best", "label_dfa", "agreement",

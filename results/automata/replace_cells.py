@@ -1,12 +1,12 @@
 """Replace one LATMOS learner's rows of a committed ``results.json`` with rerun cells, and rebuild the tables.
 
-How the automata results are kept current when one learner is rerun (issue 4): the cells are run
-with ``latmos automata --preset paper --seeds 3 --out DIR --only cell_,objective=next`` (several
+How the automata results are kept current when one learner is rerun: the cells are run
+with ``latmos automata run --config paper --seeds 0-2 --out DIR --only cell_,objective=next`` (several
 folders may split the work), and this script puts them in place of the rows they rerun — matched
 by task, variant, protocol, seed and hidden factor; every old row must be replaced exactly once and
 every new cell used — then rewrites ``results.json`` (atomically) and the tables with the
 benchmark's own :func:`write_tables` into ``--tables`` (the Markdown and the plot; pasting them into
-``results/automata/results.md`` stays a hand step). It prints the positive-only table (with ``--variant``, which
+``results/automata/README.md`` stays a hand step). It prints the positive-only table (with ``--variant``, which
 replaces only that variant's rows of the learner, Table II).
 
     python results/automata/replace_cells.py --model latmos-gru-next --tables /tmp/tables DIR1 DIR2
@@ -58,8 +58,9 @@ def main() -> None:
     fresh = [c for out in args.outs for f in sorted((out / "cells").glob("cell_*.json"))
              if (c := read_json(f)).get("model") == args.model and args.variant in (None, c.get("variant"))]
     res = replace_cells(read_json(args.results), args.model, fresh, args.variant)
-    if res.get("preset") in PRESETS:  # the spec the new cells were run with (a new preset key reaches the file)
-        res["spec"] = {**res["spec"], **PRESETS[res["preset"]]}
+    if res.get("preset") in PRESETS:  # the grid the new cells were run with: new or changed preset keys reach the file
+        grid = PRESETS[res["preset"]]
+        res["spec"] = {**res["spec"], **{k: v for k, v in grid.items() if res["spec"].get(k) != v}}
     args.tables.mkdir(parents=True, exist_ok=True)
     res["tables"] = write_tables(res["cells"], res["spec"], args.tables)
     atomic_write_json(args.results, res)

@@ -1,0 +1,531 @@
+"""One benchmark cell: its resolved specification (:class:`CellSpec`), its data, the LATMOS run
+(:func:`run_cell`, with extraction and guard distillation) and the baselines on the same data
+(:func:`run_baselines`).
+
+A cell is resolved before it runs: every setting it uses — data sizes, the training config after
+all overrides, dropout, decision rule, extraction and distillation settings, the baselines'
+parameters — goes into one frozen :class:`CellSpec`, whose canonical JSON hash
+(:func:`pipeline.core.config.config_digest`) is stored in the result and names the cached file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.automata import settings as S
+from pipeline.automata.baselines import run_alergia, run_rpni, run_spectral, symbolize
+from pipeline.automata.data import (
+    BenchmarkData,
+    Split,
+    make_dataset,
+    not_in,
+    observations,
+    random_sequences,
+    sequence_keys,
+    walks_off_seen,
+)
+from pipeline.automata.decision import decision_threshold, next_decision_p, prefix_closed, sequence_metrics
+from pipeline.automata.dfa import DFA, load_dfa, load_task
+from pipeline.automata.extract import agreement, extract_best, generalise_guards, label_dfa
+from pipeline.automata.train import TrainConfig, build_model, model_config, predict_proba, train_model
+from pipeline.core.config import config_digest
+from pipeline.core.errors import LatmosConfigError
+
+__all__ = ["CellSpec", "SPEC_VERSION", "resolve_task", "task_digest", "cell_data_kw", "resolved_data", "cell_data",
+           "decision_rule", "resolve_cell", "resolve_baselines", "run_cell", "run_spec", "run_baselines",
+           "run_baselines_spec", "distil_guards", "positives", "extraction_probes", "extract", "reference_sequences"]
+
+#: the format of :class:`CellSpec`; a new field or meaning is a new version (and new cell ids)
+SPEC_VERSION = 1
+
+
+@dataclass(frozen=True)
+class CellSpec:
+    """Everything one cell runs with, resolved (no default left to look up).
+
+    ``learner`` ``latmos`` uses the fields from ``backbone`` to ``distil_walks``; ``baselines`` the
+    fields from ``rank_factors`` on. Fields a learner does not use are None. ``data`` holds every
+    argument of :func:`~pipeline.automata.data.make_dataset` but the task, variant, protocol and seed
+    (None when the data were passed in); ``train`` is :meth:`TrainConfig.to_dict`.
+    """
+
+    learner: str
+    task: str
+    task_digest: str
+    variant: str
+    protocol: str
+    objective: str
+    seed: int
+    data: dict[str, Any] | None
+    backbone: str | None = None
+    hidden_factor: float | None = None
+    dropout: float | None = None
+    train: dict[str, Any] | None = None
+    threshold: float | None = None
+    decision: str | None = None
+    prior_strength: float | None = None
+    extract: bool = False
+    extract_probes: int | None = None
+    guard_max_depth: int | None = None
+    distil: bool = False
+    distil_walks: float | None = None
+    rank_factors: tuple[float, ...] | None = None
+    methods: tuple[str, ...] | None = None
+    symbolize_modes: tuple[str, ...] | None = None
+    alergia_eps: float | None = None
+    spectral_basis: int | None = None
+    version: int = SPEC_VERSION
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def digest(self) -> str:
+        """sha256 of the canonical JSON of :meth:`to_dict` (what a cached cell is checked against)."""
+        return config_digest(self.to_dict())
+
+    def train_config(self) -> TrainConfig:
+        if self.train is None:
+            raise LatmosConfigError(f"cell spec of learner {self.learner!r} has no training config")
+        return TrainConfig.from_dict(self.train)
+
+
+def resolve_task(task: str | DFA | None = None, task_file: str | Path | None = None) -> DFA:
+    """A DFA from a shipped/random task name, a task file, or a DFA object."""
+    if isinstance(task, DFA):
+        return task
+    if task_file is not None:
+        return load_dfa(task_file)
+    if task is None:
+        raise LatmosConfigError("give a task name or a task file")
+    return load_task(task)
+
+
+def task_digest(dfa: DFA) -> str:
+    """Hash of the automaton itself (atoms, initial state, accepting states, transitions), so an
+    edited task file is another task whatever its name."""
+    obj = dfa.to_json_obj()
+    return config_digest({k: obj[k] for k in ("atoms", "initial", "accepting", "transitions")})[:16]
+
+
+def cell_data_kw(protocol: str, data: dict[str, Any] | None = None, objective: str = "accept",
+                 settings: S.Settings | None = None) -> dict[str, Any]:
+    """The data settings a cell runs with: :data:`~pipeline.automata.settings.DEFAULTS`, then the
+    overrides ``data``; on the positive protocol ``train_max_len`` defaults to
+    ``positive_train_len_factor`` × ``max_len`` (learner ``next``: ``next_train_len_factor``)."""
+    st = settings or S.Settings()
+    kw = {**S.DEFAULTS, **S.overrides(data)}
+    if protocol == "positive" and kw.get("train_max_len") is None:
+        factor = st.next_train_len_factor if objective == "next" else st.positive_train_len_factor
+        kw["train_max_len"] = factor * int(kw["max_len"])
+    return kw
+
+
+_DATA_ARGS = {k: p.default for k, p in inspect.signature(make_dataset).parameters.items()
+              if k not in ("dfa", "variant", "protocol", "seed")}
+
+
+def resolved_data(kw: dict[str, Any]) -> dict[str, Any]:
+    """``kw`` (:func:`cell_data_kw`) completed with :func:`make_dataset`'s own defaults, so the spec
+    names every data setting; an unknown key is refused."""
+    unknown = set(kw) - set(_DATA_ARGS)
+    if unknown:
+        raise LatmosConfigError(f"data settings {sorted(unknown)}: choose from {', '.join(_DATA_ARGS)}")
+    out = {**_DATA_ARGS, **kw}
+    if out["train_max_len"] is None:
+        out["train_max_len"] = out["max_len"]
+    return out
+
+
+def cell_data(dfa: DFA, variant: str, protocol: str, seed: int, data_kw: dict[str, Any] | None = None,
+              objective: str = "accept", settings: S.Settings | None = None) -> BenchmarkData:
+    """The cell's train/test data (seeded by ``seed``)."""
+    return make_dataset(dfa, variant, protocol, seed=seed, **cell_data_kw(protocol, data_kw, objective, settings))
+
+
+def decision_rule(protocol: str, objective: str, settings: S.Settings | None = None) -> str | None:
+    """A positive-protocol cell's decision, as written into the cell (None on the paper protocol)."""
+    st = settings or S.Settings()
+    if protocol != "positive":
+        return None
+    if objective != "next":
+        return f"running min of P(accept) > {st.positive_threshold}"
+    k = st.next_prior_strength
+    return (f"running min of |valuations| x P(valuation | prefix) > {st.next_ratio}, P = (training walks continuing "
+            f"the prefix with it + {k:g} x model P) / (training walks continuing the prefix + {k:g}); "
+            f"{S.POSITIVE_WALK_PREFIXES_LIVE}")
+
+
+def resolve_cell(task: str | DFA | None = None, variant: str = "base", backbone: str = "attention",
+                 hidden_factor: float = 12, seed: int = 0, protocol: str = "paper",
+                 task_file: str | Path | None = None, data: dict[str, Any] | None = None,
+                 train: dict[str, Any] | None = None, extract: bool = False, objective: str = "accept",
+                 distil: bool = False, settings: S.Settings | None = None,
+                 splits: BenchmarkData | None = None) -> tuple[CellSpec, DFA]:
+    """The :class:`CellSpec` of a LATMOS cell (arguments as :func:`run_cell`) and its DFA."""
+    st = settings or S.Settings()
+    dfa = resolve_task(task, task_file)
+    S.check_objective(objective, protocol)
+    if distil and protocol != "paper":
+        raise LatmosConfigError("distil trains on the extracted automaton with Boolean guards, which only the "
+                                "paper protocol has (on the positive protocol an untaken transition is evidence of a dead step)")
+    extract = extract or distil
+    nxt = objective == "next"
+    threshold = decision_threshold(protocol, objective, dfa.n_symbols, st)
+    tcfg = TrainConfig(seed=seed)
+    if protocol == "positive":
+        tcfg = replace(tcfg, **S.overrides(st.next_train if nxt else st.positive_train))
+    if nxt:  # the support term calls a valuation dead below the decision's line
+        tcfg = replace(tcfg, support_min_p=threshold)
+    if variant == "novel":
+        tcfg = replace(tcfg, input_noise=st.novel_input_noise)
+    tcfg = replace(tcfg, **S.overrides(train))
+    # noisy training observations get dropout (noise-free variants fit to zero loss without it)
+    dropout = st.next_dropout if nxt else (st.noisy_dropout if variant.startswith("noisy") else 0.0)
+    spec = CellSpec(
+        learner="latmos", task=dfa.name, task_digest=task_digest(dfa), variant=variant, protocol=protocol,
+        objective=objective, seed=int(seed),
+        data=None if splits is not None else resolved_data(cell_data_kw(protocol, data, objective, st)),
+        backbone=backbone, hidden_factor=float(hidden_factor), dropout=dropout, train=tcfg.to_dict(),
+        threshold=threshold, decision=decision_rule(protocol, objective, st),
+        prior_strength=st.next_prior_strength if nxt else None, extract=bool(extract),
+        extract_probes=st.extract_probes if extract and protocol == "positive" else None,
+        guard_max_depth=st.guard_max_depth if extract and protocol == "paper" else None,
+        distil=bool(distil), distil_walks=st.distil_walks if distil else None)
+    return spec, dfa
+
+
+def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str = "attention",
+             hidden_factor: float = 12, seed: int = 0, protocol: str = "paper", task_file: str | Path | None = None,
+             data: dict[str, Any] | None = None, train: dict[str, Any] | None = None, extract: bool = False,
+             out_dir: str | Path | None = None, progress: bool = False,
+             splits: BenchmarkData | None = None, objective: str = "accept", distil: bool = False,
+             settings: S.Settings | None = None) -> dict[str, Any]:
+    """Train and test LATMOS on one cell.
+
+    Args:
+        task: shipped task name (``ltl0``..), ``random-<states>-<atoms>-s<seed>``, or a :class:`DFA`.
+        variant: ``base``, ``noisy-<var>``, ``novel``.
+        backbone: ``attention``, ``gru``, ``ssm``.
+        hidden_factor: hidden size / number of DFA states.
+        seed: seeds data, initialisation and training.
+        protocol: ``paper`` or ``positive``.
+        task_file: a task JSON instead of ``task``.
+        data: overrides of ``n_train``, ``n_test``, ``max_len``, ``train_max_len``, ``novel_frac``,
+            ``neg_per_step``, ``neg_tail`` (see :func:`cell_data_kw`).
+        train: overrides of :class:`TrainConfig` fields (applied last).
+        extract: also extract a DFA from the trained model and compare it with the ground truth.
+        out_dir: where to write the model and the extracted DFA (DOT + JSON); nothing written if None.
+        splits: train/test data to use instead of generating them (e.g. the cell's own data with
+            other training labels); made on the same task, variant and protocol, and not together
+            with ``data``. The result's ``data`` then says ``"splits passed in"``.
+        objective: positive protocol: ``accept`` (the acceptance head on the positives and the
+            synthesized negatives) or ``next`` (the next-observation head on the positives alone;
+            model ``latmos-<backbone>-next``).
+        distil: paper protocol, implies ``extract``: then train the model further on its own
+            extracted automaton with Boolean guards (:func:`distil_guards`; the result's ``distilled``,
+            the model saved as ``out_dir/model_distilled``). ``accuracy`` stays the model's before it.
+        settings: the tuned settings (default :class:`~pipeline.automata.settings.Settings` ()).
+
+    Returns:
+        The cell's result: ``accuracy`` (sequence-level accuracy on the test set), ``step_accuracy``,
+        ``n_train``, ``n_test``, ``train_seconds``, ..., ``spec`` (the :class:`CellSpec`) and
+        ``spec_digest``.
+    """
+    if splits is not None and data:
+        raise LatmosConfigError("give data overrides or prepared splits, not both")
+    spec, dfa = resolve_cell(task, variant, backbone, hidden_factor, seed, protocol, task_file, data, train,
+                             extract, objective, distil, settings, splits)
+    return run_spec(spec, dfa, out_dir=out_dir, progress=progress, splits=splits)
+
+
+def _check_splits(splits: BenchmarkData, spec: CellSpec, dfa: DFA) -> None:
+    if splits.protocol != spec.protocol or splits.variant != spec.variant:
+        raise LatmosConfigError(f"splits are {splits.protocol}/{splits.variant}, the cell is {spec.protocol}/{spec.variant}")
+    sd = splits.dfa
+    if not (sd.initial == dfa.initial and np.array_equal(sd.delta, dfa.delta)
+            and np.array_equal(sd.accepting, dfa.accepting)):
+        raise LatmosConfigError(f"splits were made on task {sd.name!r}, the cell's task is {dfa.name!r}")
+
+
+def run_spec(spec: CellSpec, dfa: DFA, out_dir: str | Path | None = None, progress: bool = False,
+             splits: BenchmarkData | None = None) -> dict[str, Any]:
+    """Run the LATMOS cell ``spec`` on ``dfa`` (its data regenerated from the spec, or ``splits``)."""
+    if spec.learner != "latmos":
+        raise LatmosConfigError(f"run_spec runs LATMOS cells, not {spec.learner!r}")
+    if task_digest(dfa) != spec.task_digest:
+        raise LatmosConfigError(f"task {dfa.name!r} is not the automaton the cell spec was resolved on")
+    t0 = time.perf_counter()
+    nxt = spec.objective == "next"
+    if splits is not None:
+        _check_splits(splits, spec, dfa)
+        bd = splits
+    else:
+        bd = make_dataset(dfa, spec.variant, spec.protocol, seed=spec.seed, **spec.data)
+    tcfg = spec.train_config()
+    mcfg = model_config(dfa.n_atoms, dfa.n_states, spec.backbone, spec.hidden_factor, bd.train.symbols.shape[1],
+                        spec.dropout, next_vocab=dfa.symbol_vectors() if nxt else None)
+    model = build_model(mcfg, spec.seed)
+    # the ``next`` learner sees the accepted walks only (the rows before the synthesized negatives)
+    train_split = positives(bd) if nxt else bd.train
+    fit = train_model(model, train_split.obs, train_split.mask, None if nxt else train_split.labels, tcfg,
+                      progress=progress)
+    p = predict_proba(model, bd.test.obs, bd.test.mask)
+    model_only: dict[str, float] = {}
+    walk_info: dict[str, float] = {}
+    if nxt:  # the model's prediction alone, then with the training walks' evidence (the decision)
+        model_only = sequence_metrics(prefix_closed(p, bd.test.mask) > spec.threshold, bd.test.labels, bd.test.mask)
+        p, seen = next_decision_p(p, bd.test.symbols, train_split.symbols, spec.prior_strength)
+        walk_info = {"test_walk_prefix_share": float(seen.sum() / max(1, int(bd.test.mask.sum())))}
+    pred = prefix_closed(p, bd.test.mask) > spec.threshold if spec.protocol == "positive" else p > spec.threshold
+    metrics = sequence_metrics(pred, bd.test.labels, bd.test.mask)
+    data_field = "splits passed in" if spec.data is None else {
+        k: spec.data[k] for k in ("n_train", "n_test", "max_len")} | (
+        {"train_max_len": spec.data["train_max_len"]}
+        if spec.protocol == "positive" or spec.data["train_max_len"] != spec.data["max_len"] else {}) | {
+        k: spec.data[k] for k in ("novel_frac", "neg_per_step", "neg_tail", "random_test_frac")
+        if spec.data[k] != _DATA_ARGS[k]}
+    result: dict[str, Any] = {
+        "task": dfa.name, "variant": spec.variant, "protocol": spec.protocol,
+        "model": f"latmos-{spec.backbone}" + ("-next" if nxt else ""), **({"objective": spec.objective} if nxt else {}),
+        "backbone": spec.backbone, "hidden_factor": spec.hidden_factor, "hidden_dim": mcfg.hidden_dim,
+        "dropout": spec.dropout, "n_params": model.num_parameters(), "seed": spec.seed, **metrics,
+        "n_train": len(train_split), "n_test": len(bd.test), "n_states": dfa.n_states,
+        "train_seconds": fit["train_seconds"], "epochs": fit["epochs"], "stopped": fit["stopped"],
+        "final_loss": fit["final_loss"], **{k: fit[k] for k in ("best_epoch", "val_loss", "n_val") if k in fit},
+        **({"decision": spec.decision} if spec.decision is not None else {}),
+        **({"model_only": model_only, **walk_info} if nxt else {}),
+        **{k: v for k, v in bd.info.items()},
+        "train_config": tcfg.to_dict(), "data": data_field,
+    }
+    if out_dir is not None:
+        model.save_pretrained(Path(out_dir) / "model")
+    if spec.extract:
+        result["extraction"], guarded = extract(model, dfa, bd, spec, out_dir)
+        if spec.distil:
+            result["distilled"] = distil_guards(model, guarded, bd, tcfg, spec.seed, out_dir, spec.distil_walks)
+    result["cell_seconds"] = time.perf_counter() - t0
+    result["spec"], result["spec_digest"] = spec.to_dict(), spec.digest()
+    return result
+
+
+def distil_guards(model, guarded: DFA, bd: BenchmarkData, cfg: TrainConfig, seed: int,
+                  out_dir: str | Path | None = None, walks_per_train: float = S.DISTIL_WALKS) -> dict[str, Any]:
+    """Guard distillation: train ``model`` (in place) on its own extracted automaton with Boolean
+    guards, so that the network itself reads a never-seen (state, valuation) pair as the guard does.
+
+    The model, already trained on ``bd.train``, trains again with ``cfg`` on the training sequences
+    with their own labels plus ``walks_per_train`` × as many walks on ``guarded`` that each take a
+    pair no training sequence takes, labelled by ``guarded`` (the teacher, made from the training
+    data alone) and noise-free (``cfg.input_noise`` still applies to every batch). Walks that are test
+    sequences are left out (as the extraction probes leave them out), so the network is scored on
+    inputs it never trained on. Scored on the test set like the cell; written to
+    ``out_dir/model_distilled`` if given. Returns ``accuracy``, ``step_accuracy``, ``n_walks``
+    (teacher walks) and the fit's figures.
+    """
+    rng = np.random.default_rng([seed, 11])
+    n = int(round(walks_per_train * len(bd.train)))
+    max_len = bd.train.symbols.shape[1]
+    walks = walks_off_seen(guarded, bd.train.symbols, n, max_len, rng, exclude=set(sequence_keys(bd.test.symbols)))
+    res: dict[str, Any] = {"n_walks": int(len(walks))}
+    if len(walks):
+        obs = np.concatenate([bd.train.obs, observations(guarded, walks)])
+        mask = np.concatenate([bd.train.mask, walks >= 0])
+        labels = np.concatenate([bd.train.labels, guarded.prefix_labels(walks, "accept").astype(np.float32)])
+        fit = train_model(model, obs, mask, labels, cfg)
+        res.update({k: fit[k] for k in ("train_seconds", "epochs", "stopped", "final_loss")})
+    else:  # the guards decide no reachable pair that the model did not see: nothing to teach
+        res.update({"train_seconds": 0.0, "epochs": 0, "stopped": "nothing to distil"})
+    p = predict_proba(model, bd.test.obs, bd.test.mask)
+    res.update(sequence_metrics(p > decision_threshold(bd.protocol), bd.test.labels, bd.test.mask))
+    if out_dir is not None:
+        model.save_pretrained(Path(out_dir) / "model_distilled")
+    return res
+
+
+def positives(bd: BenchmarkData) -> Split:
+    """The accepted training walks of a positive-protocol cell (``make_dataset`` puts them first)."""
+    n = int(bd.info["n_train_positive"])
+    tr = bd.train
+    return Split(tr.symbols[:n], tr.labels[:n], tr.obs[:n])
+
+
+def extraction_probes(bd: BenchmarkData, seed: int, n: int = S.EXTRACT_PROBES) -> np.ndarray:
+    """Positive protocol: the sequences on which extracted candidates are scored against the model
+    (its verdicts, no labels). The training set itself misleads there: its walks are up to
+    ``train_max_len`` long and almost every prefix is live, so an automaton that accepts nearly
+    everything agrees with the model on ~98 % of its steps. The probes look like the test inputs
+    instead, without being them: up to ``n`` distinct training sequences cut to ``max_len`` and ``n``
+    uniformly random sequences of length 1..``max_len`` (seeded), less any that is also a test
+    sequence. No label is read."""
+    max_len = int(bd.info.get("max_len", bd.test.symbols.shape[1]))
+    rng = np.random.default_rng([seed, 7])
+    cut = bd.train.symbols[:, :max_len]
+    cut = np.pad(cut, ((0, 0), (0, max_len - cut.shape[1])), constant_values=-1)  # training walks may be shorter
+    first: dict[bytes, int] = {}  # row of each distinct sequence's first copy (np.unique would strip the keys' NULs)
+    for i, key in enumerate(sequence_keys(cut)):
+        first.setdefault(key, i)
+    rows = np.fromiter(first.values(), dtype=np.int64, count=len(first))
+    cut = cut[np.sort(rng.choice(rows, size=min(n, len(rows)), replace=False))]
+    probes = np.concatenate([cut, random_sequences(bd.dfa.n_symbols, n, max_len, rng)])
+    return probes[not_in(probes, set(sequence_keys(bd.test.symbols)))]
+
+
+def extract(model, dfa: DFA, bd: BenchmarkData, spec: CellSpec,
+            out_dir: str | Path | None) -> tuple[dict[str, Any], DFA | None]:
+    """Extract a DFA from ``model`` (on the training sequences), compare it with the ground truth on
+    the test set, and write it (DOT + JSON) to ``out_dir`` if given. On the paper protocol also the
+    same DFA with Boolean guards (depth ``spec.guard_max_depth``) for never-seen (state, valuation)
+    pairs (``guards``; ``extracted_guards.json``). Returns the report and the guarded DFA (``None``
+    on the positive protocol)."""
+    positive = bd.protocol == "positive"
+    ex, scores = extract_best(model, dfa.atoms, bd.train.symbols, seed=spec.seed, name=f"{dfa.name}-extracted",
+                              threshold=spec.threshold, closed=positive,
+                              score_symbols=extraction_probes(bd, spec.seed, spec.extract_probes) if positive else None)
+    # positive protocol: ``closed`` makes the extracted automaton prefix-closed, the model's decision rule
+    truth = label_dfa(dfa, "live" if positive else "accept")
+    res = {"n_states": ex.dfa.n_states, "n_states_true": truth.n_states, "n_clusters": ex.n_clusters,
+           # agreement with the model's own verdicts, on what the candidates were scored on
+           "model_agreement_train": ex.model_agreement,
+           "model_agreement_on": "probe sequences (extraction_probes)" if positive else "training sequences",
+           # signature extraction: the class-size candidate kept and every candidate's agreement by class count
+           **({"signature_min_class": ex.min_class_size, "signature_candidates": ex.candidates}
+              if ex.min_class_size is not None else {}),
+           "method": max(scores, key=lambda k: (scores[k], k == "latent")), "model_agreement_by_method": scores,
+           "equivalent": bool(ex.dfa.equivalent(truth)), **agreement(ex.dfa, bd.test.labels, bd.test.symbols)}
+    guarded = None
+    if not positive:
+        # (state, valuation) pairs the training data never took: decided by a Boolean guard over the
+        # valuations the state was seen with, instead of the model's guess (helps on ``novel``). Not in
+        # the positive protocol, where a transition no positive takes is the evidence of a dead step.
+        depth = spec.guard_max_depth
+        guarded = generalise_guards(ex.dfa, bd.train.symbols, "tree", max_depth=depth).minimize()
+        g = agreement(guarded, bd.test.labels, bd.test.symbols)
+        res["guards"] = {"agreement": g["agreement"], "step_agreement": g["step_agreement"],
+                         "n_states": guarded.n_states, "learner": f"tree, depth <= {depth}"}
+    if out_dir is not None:
+        ex.dfa.save_dot(Path(out_dir) / "extracted.dot")
+        ex.dfa.save_json(Path(out_dir) / "extracted.json")
+        res["dot"] = str(Path(out_dir) / "extracted.dot")
+        if guarded is not None:
+            guarded.save_json(Path(out_dir) / "extracted_guards.json")
+    return res, guarded
+
+
+def reference_sequences(bd: BenchmarkData, seed: int, data: dict[str, Any] | None = None) -> tuple[Split, int]:
+    """The positive protocol's upper reference (RPNI) trains on a richer sequence set than LATMOS:
+    the same positives and deviations with the paper's full random tails. Sequences that are also
+    test sequences are dropped (the test set was deduplicated against LATMOS's training set only).
+    Labels are left as synthesized; a caller that wants the true ones takes
+    ``bd.dfa.prefix_labels(split.symbols, "live")``.
+
+    Returns:
+        (the split, how many test copies were dropped).
+    """
+    lengths = {k: bd.info[k] for k in ("max_len", "train_max_len") if k in bd.info}  # the cell's walks
+    full = cell_data(bd.dfa, bd.variant, bd.protocol, seed, {**(data or {}), **lengths, "neg_tail": "full"}).train
+    keep = not_in(full.symbols, set(sequence_keys(bd.test.symbols)))
+    return Split(full.symbols[keep], full.labels[keep], full.obs[keep]), int((~keep).sum())
+
+
+def resolve_baselines(task: str | DFA | None = None, variant: str = "base", seed: int = 0, protocol: str = "paper",
+                      rank_factors: list[float] | tuple[float, ...] = (1,), task_file: str | Path | None = None,
+                      data: dict[str, Any] | None = None, symbolize_modes: tuple[str, ...] = ("exact", "threshold"),
+                      methods: tuple[str, ...] = S.BASELINE_METHODS, objective: str = "accept",
+                      settings: S.Settings | None = None) -> tuple[CellSpec, DFA]:
+    """The :class:`CellSpec` of a baselines cell (arguments as :func:`run_baselines`) and its DFA."""
+    st = settings or S.Settings()
+    unknown = set(methods) - set(S.BASELINE_METHODS)
+    if unknown:
+        raise LatmosConfigError(f"baseline methods {sorted(unknown)}: choose from {', '.join(S.BASELINE_METHODS)}")
+    S.check_objective(objective, protocol)
+    dfa = resolve_task(task, task_file)
+    spec = CellSpec(learner="baselines", task=dfa.name, task_digest=task_digest(dfa), variant=variant,
+                    protocol=protocol, objective=objective, seed=int(seed),
+                    data=resolved_data(cell_data_kw(protocol, data, objective, st)),
+                    rank_factors=tuple(float(r) for r in rank_factors), methods=tuple(methods),
+                    symbolize_modes=tuple(symbolize_modes), alergia_eps=st.alergia_eps,
+                    spectral_basis=st.spectral_basis)
+    return spec, dfa
+
+
+def run_baselines(task: str | DFA | None = None, variant: str = "base", seed: int = 0, protocol: str = "paper",
+                  rank_factors: list[float] | tuple[float, ...] = (1,), task_file: str | Path | None = None,
+                  data: dict[str, Any] | None = None, symbolize_modes: tuple[str, ...] = ("exact", "threshold"),
+                  methods: tuple[str, ...] = S.BASELINE_METHODS, objective: str = "accept",
+                  settings: S.Settings | None = None) -> list[dict[str, Any]]:
+    """ALERGIA, spectral learning (one row per rank factor) and RPNI on the same data as :func:`run_cell`.
+
+    ``symbolize_modes``: ``exact`` (symbols = exact observation vectors, the paper's setting) and/or
+    ``threshold`` (bits = obs > 0.5; only differs on noisy data, so skipped elsewhere). On the
+    ``positive`` protocol ``rpni`` is the upper reference (true liveness labels, full random tails)
+    and ``rpni-synthesized`` RPNI on LATMOS's own training set and labels (slow there: RPNI has to
+    stay consistent with every noisy 0-label); the paper protocol has no ``rpni-synthesized`` row.
+    ``objective``: on the data of which LATMOS learner (``next``: its longer walks; such rows carry
+    ``"objective": "next"``). Every row carries the cell's ``spec_digest``.
+    """
+    spec, dfa = resolve_baselines(task, variant, seed, protocol, rank_factors, task_file, data, symbolize_modes,
+                                  methods, objective, settings)
+    return run_baselines_spec(spec, dfa)
+
+
+def run_baselines_spec(spec: CellSpec, dfa: DFA) -> list[dict[str, Any]]:
+    """Run the baselines cell ``spec`` on ``dfa`` (its data regenerated from the spec)."""
+    if spec.learner != "baselines":
+        raise LatmosConfigError(f"run_baselines_spec runs baselines cells, not {spec.learner!r}")
+    protocol, seed, methods = spec.protocol, spec.seed, spec.methods
+    bd = make_dataset(dfa, spec.variant, protocol, seed=seed, **spec.data)
+    label_kind = "accept" if protocol == "paper" else "live"
+    if protocol == "positive" and "rpni" in methods:
+        full, n_dropped = reference_sequences(bd, seed, {k: v for k, v in spec.data.items() if k != "neg_tail"})
+    rows = []
+    digest = spec.digest()
+    for mode in spec.symbolize_modes:
+        if mode == "threshold" and bd.info.get("noise_var", 0) == 0:
+            continue
+        tr, te, vocab = symbolize(bd.train.obs, bd.train.mask, bd.test.obs, bd.test.mask, mode)
+        base = {"task": dfa.name, "variant": spec.variant, "protocol": protocol, "seed": seed, "symbolize": mode,
+                "n_train": len(bd.train), "n_test": len(bd.test), "vocab": vocab,
+                "test_overlap_raw": bd.info.get("test_overlap_raw"),
+                **{k: bd.info[k] for k in ("novel_frac", "heldout_transitions", "train_max_len") if k in bd.info},
+                **({"objective": spec.objective} if spec.objective != "accept" else {})}
+        runs: list[tuple[str, dict[str, Any], dict[str, Any]]] = []
+        if "alergia" in methods:
+            runs.append(("alergia", {}, run_alergia(tr, bd.train.labels, te, vocab, protocol, eps=spec.alergia_eps)))
+        if "spectral" in methods:
+            for rf in spec.rank_factors:
+                rank = max(1, int(round(rf * dfa.n_states)))
+                runs.append(("spectral", {"rank_factor": rf, "rank": rank},
+                             run_spectral(tr, bd.train.labels, te, vocab, rank, lrows=spec.spectral_basis,
+                                          lcolumns=spec.spectral_basis)))
+        if "rpni" in methods:
+            if protocol == "positive":  # the upper reference
+                tr_r, te_r, vocab_r = symbolize(full.obs, full.mask, bd.test.obs, bd.test.mask, mode)
+                true_r = dfa.prefix_labels(full.symbols, label_kind).astype(np.float32)
+                runs.append(("rpni", {"labels": f"true {label_kind}", "train_negatives": "full random tails",
+                                      "n_train": len(full), "dropped_test_copies": n_dropped},
+                             run_rpni(tr_r, true_r, te_r, vocab_r)))
+            else:
+                true_train = dfa.prefix_labels(bd.train.symbols, label_kind).astype(np.float32)
+                runs.append(("rpni", {"labels": f"true {label_kind}"}, run_rpni(tr, true_train, te, vocab)))
+        if "rpni-synthesized" in methods and protocol == "positive":
+            # like for like: RPNI on exactly what LATMOS trains on (positives + synthesized
+            # negatives, their synthesized labels), with LATMOS's prefix-closed decision
+            r = run_rpni(tr, bd.train.labels, te, vocab)
+            r["pred"] = prefix_closed(r["pred"].astype(np.float32), bd.test.mask) > 0.5
+            runs.append(("rpni-synthesized", {"labels": "synthesized", "train_negatives": "as LATMOS",
+                                              "decision": "prefix-closed"}, r))
+        for name, extra, r in runs:
+            m = sequence_metrics(r["pred"], bd.test.labels, bd.test.mask)
+            row = {**base, "model": name, **extra, **m, "train_seconds": r["fit_seconds"], "spec_digest": digest}
+            for k in ("n_states", "note", "threshold"):
+                if r.get(k) is not None:
+                    row[k] = r[k]
+            rows.append(row)
+    return rows
