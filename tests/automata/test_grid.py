@@ -1,0 +1,143 @@
+"""The grid: cell ids, the benchmark run and its cache, re-extraction, tables."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from pipeline.core.errors import LatmosConfigError
+
+
+def test_long_cell_ids_stay_distinct():
+    """A cell id too long for a file name is cut with a digest: the fields at its end still count."""
+    from pipeline.automata.benchmark import MAX_CELL_ID, cell_id, short_id
+
+    kw = dict(backbone="gru", protocol="positive", seed=0, task="t" * 200)
+    a, b = (short_id(cell_id("cell", variant=v, **kw)) for v in ("noisy-0.1", "noisy-0.2"))  # at the end
+    assert a != b and len(a) == len(b) == MAX_CELL_ID and a.startswith("cell_backbone=gru")
+    short = cell_id("cell", seed=0, task="ltl0")
+    assert short_id(short) == short
+
+
+@pytest.mark.slow
+def test_benchmark_writes_tables(tmp_path):
+    from pipeline.automata.benchmark import run_benchmark
+
+    spec = {"tasks": ["ltl1"], "backbones": ["attention"], "hidden_factors": [1], "rank_factors": [1],
+            "table2_variants": ["noisy-0.1", "novel"], "table2_hidden_factor": 1, "table2_rank_factor": 1,
+            "table2_extract": {"novel": ["attention"]}, "table2_distil": {"novel": ["attention"]},
+            "positive_tasks": ["ltl1"], "positive_backbones": ["gru"], "positive_hidden_factor": 1,
+            "positive_objectives": ["accept", "next"],
+            "extract": True, "data": {"n_train": 40, "n_test": 30, "max_len": 5}, "train": {"epochs": 1}}
+    res = run_benchmark(spec, 1, tmp_path, progress=False)
+    for f in ("results.json", "table1.md", "table2.md", "table_positive.md", "table_extraction.md",
+              "accuracy_vs_hidden.png"):
+        assert (tmp_path / f).is_file(), f
+    assert "LATMOS (attention)" in res["tables"]["table1"]
+    # novel attention cells extract too, with and without Boolean guards for never-seen pairs
+    assert "LATMOS (attention) → extracted DFA, Boolean guards" in res["tables"]["table2"]
+    assert "paper, novel" in res["tables"]["table_extraction"]
+    assert "thresholded obs" in res["tables"]["table2"]  # noisy: the baselines with the bit denoiser too
+    ex_cells = [c for c in res["cells"] if "extraction" in c]
+    assert {c["variant"] for c in ex_cells if c["protocol"] == "paper"} == {"base", "novel"}
+    for c in ex_cells:  # the positive protocol keeps "never taken = dead", so no guards there
+        assert ("guards" in c["extraction"]) == (c["protocol"] == "paper")
+        if c["protocol"] == "paper":
+            assert 0.0 <= c["extraction"]["guards"]["agreement"] <= 1.0
+        # the novel cell also trains its network on the guarded DFA (guard distillation), a row of its own
+        assert ("distilled" in c) == (c["variant"] == "novel")
+    novel_cell = next(c for c in ex_cells if c["variant"] == "novel")
+    dist = novel_cell["distilled"]
+    # (this tiny cell's guarded DFA may take every reachable pair in training: then nothing is taught)
+    assert 0.0 <= dist["accuracy"] <= 1.0 and (dist["n_walks"] > 0) == (dist["epochs"] > 0)
+    assert "LATMOS (attention), guard-distilled" in res["tables"]["table2"]
+    novel_id = next(f.stem for f in (tmp_path / "cells").glob("cell_*distil=True*.json"))
+    assert (tmp_path / "models" / novel_id / "model_distilled").is_dir()
+    assert json.loads((tmp_path / "results.json").read_text())["cells"]
+    n_cells = len(list((tmp_path / "cells").iterdir()))
+    run_benchmark(spec, 1, tmp_path, progress=False)  # cached: nothing recomputed
+    assert len(list((tmp_path / "cells").iterdir())) == n_cells
+    from pipeline.automata.benchmark import reextract
+
+    before = [c["extraction"] for c in res["cells"] if "extraction" in c]
+    distilled_dir = tmp_path / "models" / novel_id / "model_distilled"
+    stamp_distilled = max(f.stat().st_mtime_ns for f in distilled_dir.iterdir())
+    assert reextract(tmp_path) == len(before) >= 1  # same models, same data -> same extraction
+    assert max(f.stat().st_mtime_ns for f in distilled_dir.iterdir()) > stamp_distilled  # distilled again
+    again = run_benchmark(spec, 1, tmp_path, progress=False, cached_only=True)
+    assert [c["extraction"]["agreement"] for c in again["cells"] if "extraction" in c] == \
+        [e["agreement"] for e in before]
+    # ... and the same distillation, redone from the saved model on that extraction
+    assert [c["distilled"]["accuracy"] for c in again["cells"] if "distilled" in c] == [novel_cell["distilled"]["accuracy"]]
+    assert again["missing_cells"] == 0
+    # a positive cell decided by another threshold is left alone (its accuracy would not match), said so
+    # both positive learners are cells of their own (the 'next' one under its own decision rule), with rows
+    from pipeline.automata.benchmark import NEXT_DECISION, NEXT_PRIOR_STRENGTH, NEXT_RATIO
+
+    nxt = [c for c in res["cells"] if c.get("objective") == "next" and c["model"].startswith("latmos")]
+    assert len(nxt) == 1 and nxt[0]["decision"] == NEXT_DECISION and "extraction" in nxt[0]
+    # it calls a prefix of a training walk live (the rule itself: test_next_decision_p), and says so
+    assert "a prefix of an accepted training walk is live" in nxt[0]["decision"]
+    assert 0 < nxt[0]["test_walk_prefix_share"] < 1
+    assert "prefixes of training walks live" in res["tables"]["table_positive"]
+    # the cell id carries its decision (past 200 characters the file name ends in a digest, so match
+    # on the full id: --only raises when no cell matches)
+    run_benchmark(spec, 1, tmp_path, progress=False, cached_only=True,
+                  only=[f"objective=next,threshold={NEXT_RATIO},walk_prefixes=live,support=10.0,support_power=4.0,"
+                        "val=ce+support"])
+    assert "next-valuation head on the positives alone" in res["tables"]["table_positive"]
+    assert "support term weight 10 (confidence ^ 4)" in res["tables"]["table_positive"]
+    next_file = next((tmp_path / "cells").glob("cell_*objective=next*.json"))
+    assert f"prior={NEXT_PRIOR_STRENGTH}" in next_file.name
+    assert "P updated with the training walks" in res["tables"]["table_positive"]
+    assert "the same model's P alone" in res["tables"]["table_positive"]
+    # its longer walks (NEXT_TRAIN_LEN_FACTOR x max_len), and the RPNI reference on the same data
+    from pipeline.automata.benchmark import NEXT_TRAIN_LEN_FACTOR
+
+    assert nxt[0]["train_max_len"] == NEXT_TRAIN_LEN_FACTOR * 5 and f"train_max_len{NEXT_TRAIN_LEN_FACTOR * 5}" in next_file.name
+    ref = [c for c in res["cells"] if c["model"] == "rpni" and c.get("objective") == "next"]
+    assert len(ref) == 1 and ref[0]["train_max_len"] == nxt[0]["train_max_len"] and ref[0]["n_test"] == nxt[0]["n_test"]
+    assert "RPNI, true liveness labels, on the `next` cells' data" in res["tables"]["table_positive"]
+    rpni_rows = [line for line in res["tables"]["table_positive"].splitlines() if line.startswith("| RPNI, true")]
+    assert len(rpni_rows) == 2 and not any("±" in line for line in rpni_rows)  # 1 seed: one cell each, not the two mixed
+    ref_accept = [c for c in res["cells"] if c["model"] == "rpni" and c["protocol"] == "positive" and "objective" not in c]
+    assert [c["train_max_len"] for c in ref_accept] == [15] and ref[0]["train_max_len"] == 30
+    pos_ex = next(f for f in (tmp_path / "cells").glob("cell_*extract=True*protocol=positive*.json")
+                  if "objective" not in f.name)
+    old_rule = {**json.loads(pos_ex.read_text()), "decision": "running min of P(accept) > 0.2"}
+    pos_ex.write_text(json.dumps(old_rule))
+    with pytest.warns(UserWarning, match="1 positive-protocol cell.*another rule"):
+        assert reextract(tmp_path) == len(before) - 1
+    assert json.loads(pos_ex.read_text()) == old_rule
+    # --only runs a subset (forced: recomputed) and still tables the whole preset from the cache
+    pos_cell = next(f for f in (tmp_path / "cells").glob("cell_*protocol=positive*.json") if "objective" not in f.name)
+    # cell ids carry the data a cell runs with: the positive protocol's longer training walks too
+    assert "train_max_len15" in pos_cell.name
+    from pipeline.automata.benchmark import POSITIVE_THRESHOLD
+
+    # ... and the positive protocol's decision threshold (a cell decided by another is not reused)
+    assert f"threshold={POSITIVE_THRESHOLD}" in pos_cell.name
+    assert not any("threshold" in f.name for f in (tmp_path / "cells").glob("baselines_*"))
+    assert not any("threshold" in f.name for f in (tmp_path / "cells").glob("*protocol=paper*"))
+    assert not any("train_max_len" in f.name for f in (tmp_path / "cells").glob("*protocol=paper*"))
+    stamp = pos_cell.stat().st_mtime_ns
+    other = {f: f.stat().st_mtime_ns for f in (tmp_path / "cells").iterdir() if "protocol=positive" not in f.name}
+    sub = run_benchmark(spec, 1, tmp_path, progress=False, only="protocol=positive", force=True)
+    assert pos_cell.stat().st_mtime_ns != stamp
+    assert {f: f.stat().st_mtime_ns for f in other} == other  # nothing else recomputed
+    assert len(sub["cells"]) == len(again["cells"]) and sub["missing_cells"] == 0
+    assert sub["tables"]["table1"] == again["tables"]["table1"]
+    (tmp_path / "cells" / pos_cell.name).unlink()
+    part = run_benchmark(spec, 1, tmp_path, progress=False, only="protocol=paper")
+    assert part["missing_cells"] == 1 and not pos_cell.exists()  # the unselected, uncached cell: missing
+    with pytest.raises(LatmosConfigError, match="--only protocol=postive: no cell of the custom preset matches"):
+        run_benchmark(spec, 1, tmp_path, progress=False, only="protocol=postive")
+    # Table II footnotes only where their rows are: thresholded baselines (noisy), extracted DFAs (novel)
+    from pipeline.automata.benchmark import write_tables
+
+    noisy = write_tables(res["cells"], {**spec, "table2_variants": ["noisy-0.1"]}, tmp_path / "t_noisy")["table2"]
+    novel = write_tables(res["cells"], {**spec, "table2_variants": ["novel"]}, tmp_path / "t_novel")["table2"]
+    assert "Thresholded rows" in noisy and "Extracted rows" not in noisy
+    assert "Extracted rows" in novel and "Thresholded rows" not in novel
+    assert "Guard-distilled rows" in novel and "Guard-distilled rows" not in noisy
