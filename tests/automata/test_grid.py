@@ -71,7 +71,6 @@ def test_benchmark_writes_tables(tmp_path):
     # ... and the same distillation, redone from the saved model on that extraction
     assert [c["distilled"]["accuracy"] for c in again["cells"] if "distilled" in c] == [novel_cell["distilled"]["accuracy"]]
     assert again["missing_cells"] == 0
-    # a positive cell decided by another threshold is left alone (its accuracy would not match), said so
     # both positive learners are cells of their own (the 'next' one under its own decision rule), with rows
     from pipeline.automata.benchmark import NEXT_DECISION, NEXT_PRIOR_STRENGTH, NEXT_RATIO
 
@@ -81,21 +80,21 @@ def test_benchmark_writes_tables(tmp_path):
     assert "a prefix of an accepted training walk is live" in nxt[0]["decision"]
     assert 0 < nxt[0]["test_walk_prefix_share"] < 1
     assert "prefixes of training walks live" in res["tables"]["table_positive"]
-    # the cell id carries its decision (past 200 characters the file name ends in a digest, so match
-    # on the full id: --only raises when no cell matches)
-    run_benchmark(spec, 1, tmp_path, progress=False, cached_only=True,
-                  only=[f"objective=next,threshold={NEXT_RATIO},walk_prefixes=live,support=10.0,support_power=4.0,"
-                        "val=ce+support"])
+    # the cell's spec carries its decision: threshold (ratio / |valuations|), prior, support settings
+    ns = nxt[0]["spec"]
+    assert ns["threshold"] == NEXT_RATIO / 4 and ns["prior_strength"] == NEXT_PRIOR_STRENGTH
+    assert ns["decision"] == NEXT_DECISION and ns["train"]["support_weight"] == 10.0 and ns["train"]["support_in_val"]
+    run_benchmark(spec, 1, tmp_path, progress=False, cached_only=True, only=["objective=next,protocol=positive"])
     assert "next-valuation head on the positives alone" in res["tables"]["table_positive"]
     assert "support term weight 10 (confidence ^ 4)" in res["tables"]["table_positive"]
     next_file = next((tmp_path / "cells").glob("cell_*objective=next*.json"))
-    assert f"prior={NEXT_PRIOR_STRENGTH}" in next_file.name
+    assert f"spec={nxt[0]['spec_digest'][:16]}" in next_file.name
     assert "P updated with the training walks" in res["tables"]["table_positive"]
     assert "the same model's P alone" in res["tables"]["table_positive"]
     # its longer walks (NEXT_TRAIN_LEN_FACTOR x max_len), and the RPNI reference on the same data
     from pipeline.automata.benchmark import NEXT_TRAIN_LEN_FACTOR
 
-    assert nxt[0]["train_max_len"] == NEXT_TRAIN_LEN_FACTOR * 5 and f"train_max_len{NEXT_TRAIN_LEN_FACTOR * 5}" in next_file.name
+    assert nxt[0]["train_max_len"] == NEXT_TRAIN_LEN_FACTOR * 5 == ns["data"]["train_max_len"]
     ref = [c for c in res["cells"] if c["model"] == "rpni" and c.get("objective") == "next"]
     assert len(ref) == 1 and ref[0]["train_max_len"] == nxt[0]["train_max_len"] and ref[0]["n_test"] == nxt[0]["n_test"]
     assert "RPNI, true liveness labels, on the `next` cells' data" in res["tables"]["table_positive"]
@@ -103,24 +102,20 @@ def test_benchmark_writes_tables(tmp_path):
     assert len(rpni_rows) == 2 and not any("±" in line for line in rpni_rows)  # 1 seed: one cell each, not the two mixed
     ref_accept = [c for c in res["cells"] if c["model"] == "rpni" and c["protocol"] == "positive" and "objective" not in c]
     assert [c["train_max_len"] for c in ref_accept] == [15] and ref[0]["train_max_len"] == 30
-    pos_ex = next(f for f in (tmp_path / "cells").glob("cell_*extract=True*protocol=positive*.json")
-                  if "objective" not in f.name)
-    old_rule = {**json.loads(pos_ex.read_text()), "decision": "running min of P(accept) > 0.2"}
-    pos_ex.write_text(json.dumps(old_rule))
-    with pytest.warns(UserWarning, match="1 positive-protocol cell.*another rule"):
+    # a cell without a spec (made before cell specs) is left alone by reextract, said so
+    pos_ex = next((tmp_path / "cells").glob("cell_*extract=True*objective=accept_protocol=positive*.json"))
+    no_spec = {k: v for k, v in json.loads(pos_ex.read_text()).items() if k != "spec"}
+    pos_ex.write_text(json.dumps(no_spec))
+    with pytest.warns(UserWarning, match="1 cell.*no cell spec"):
         assert reextract(tmp_path) == len(before) - 1
-    assert json.loads(pos_ex.read_text()) == old_rule
+    assert json.loads(pos_ex.read_text()) == no_spec
     # --only runs a subset (forced: recomputed) and still tables the whole preset from the cache
-    pos_cell = next(f for f in (tmp_path / "cells").glob("cell_*protocol=positive*.json") if "objective" not in f.name)
-    # cell ids carry the data a cell runs with: the positive protocol's longer training walks too
-    assert "train_max_len15" in pos_cell.name
+    pos_cell = pos_ex
+    # the spec holds the data a cell runs with (the positive protocol's longer training walks) and its threshold
     from pipeline.automata.benchmark import POSITIVE_THRESHOLD
 
-    # ... and the positive protocol's decision threshold (a cell decided by another is not reused)
-    assert f"threshold={POSITIVE_THRESHOLD}" in pos_cell.name
-    assert not any("threshold" in f.name for f in (tmp_path / "cells").glob("baselines_*"))
-    assert not any("threshold" in f.name for f in (tmp_path / "cells").glob("*protocol=paper*"))
-    assert not any("train_max_len" in f.name for f in (tmp_path / "cells").glob("*protocol=paper*"))
+    pos_spec = next(c for c in res["cells"] if c["model"] == "latmos-gru" and c["protocol"] == "positive")["spec"]
+    assert pos_spec["data"]["train_max_len"] == 15 and pos_spec["threshold"] == POSITIVE_THRESHOLD
     stamp = pos_cell.stat().st_mtime_ns
     other = {f: f.stat().st_mtime_ns for f in (tmp_path / "cells").iterdir() if "protocol=positive" not in f.name}
     sub = run_benchmark(spec, 1, tmp_path, progress=False, only="protocol=positive", force=True)
@@ -141,3 +136,77 @@ def test_benchmark_writes_tables(tmp_path):
     assert "Thresholded rows" in noisy and "Extracted rows" not in noisy
     assert "Extracted rows" in novel and "Thresholded rows" not in novel
     assert "Guard-distilled rows" in novel and "Guard-distilled rows" not in noisy
+
+
+TINY_GRID = {"tasks": ["ltl1"], "backbones": ["gru"], "hidden_factors": [1], "rank_factors": [1],
+             "table2_variants": [], "table2_hidden_factor": 1, "table2_rank_factor": 1, "positive_tasks": [],
+             "positive_backbones": [], "positive_hidden_factor": 1, "extract": False,
+             "data": {"n_train": 30, "n_test": 20, "max_len": 4}, "train": {"epochs": 1}}
+
+
+def test_cached_cell_is_reused_only_under_its_own_spec(tmp_path):
+    """A changed training override is a new cell; a cached file whose stored spec differs from the
+    cell's is recomputed; a file of the old id scheme (no spec) is never matched."""
+    from pipeline.automata.benchmark import run_benchmark
+
+    cells = tmp_path / "cells"
+    first = run_benchmark(TINY_GRID, 1, tmp_path, progress=False)
+    files = {f.name: f.stat().st_mtime_ns for f in cells.iterdir()}
+    assert len(files) == 2 and all("_spec=" in f for f in files)
+    assert run_benchmark(TINY_GRID, 1, tmp_path, progress=False)["cells"] == first["cells"]  # reused
+    assert {f.name: f.stat().st_mtime_ns for f in cells.iterdir()} == files
+    # --epochs 2 (a training override): the LATMOS cell is new, the baselines are reused
+    two = run_benchmark(TINY_GRID, 1, tmp_path, progress=False, train={"epochs": 2})
+    new = {f.name for f in cells.iterdir()} - set(files)
+    assert len(new) == 1 and next(iter(new)).startswith("cell_")
+    lat = next(c for c in two["cells"] if c["model"] == "latmos-gru")
+    assert lat["spec"]["train"]["epochs"] == 2 and lat["spec_digest"] != first["cells"][-1]["spec_digest"]
+    # a stored spec that differs from the cell's (same file name): recomputed, never silently reused
+    cell_file = next(cells / f for f in files if f.startswith("cell_"))
+    stale = json.loads(cell_file.read_text())
+    stale["spec"] = {**stale["spec"], "dropout": 0.3}
+    stale["accuracy"] = -1.0
+    cell_file.write_text(json.dumps(stale))
+    again = run_benchmark(TINY_GRID, 1, tmp_path, progress=False)
+    lat = next(c for c in again["cells"] if c["model"] == "latmos-gru")
+    assert lat["accuracy"] >= 0.0 and lat["spec"]["dropout"] == 0.0
+    # ... and with nothing to compute it is missing, not read
+    cell_file.write_text(json.dumps(stale))
+    assert run_benchmark(TINY_GRID, 1, tmp_path, progress=False, cached_only=True)["missing_cells"] == 1
+    # a cell of the old id scheme (no spec in the name or the file) is never a cache hit
+    old = {k: v for k, v in stale.items() if k not in ("spec", "spec_digest")}
+    cell_file.unlink()
+    (cells / "cell_backbone=gru_extract=False_hidden_factor=1_protocol=paper_seed=0_task=ltl1_variant=base.json"
+     ).write_text(json.dumps(old))
+    assert run_benchmark(TINY_GRID, 1, tmp_path, progress=False, cached_only=True)["missing_cells"] == 1
+
+
+def test_every_setting_reaches_some_cell_spec():
+    """Each tuned setting, data size and training override changes the spec (so the id) of the cells
+    that use it, and of no cell that does not."""
+    import dataclasses
+
+    from pipeline.automata.grid import plan, resolve_job
+    from pipeline.automata.settings import Settings, TrainOverrides, load_preset
+
+    grid = load_preset("paper").grid()
+    jobs = [j for j in plan(grid, [0]) if j[1]["task"] in ("ltl0", "random-10-2-s0")]
+    base = Settings()
+
+    def digests(settings=base, data=None, train=None):
+        return [resolve_job(k, kw, data or grid["data"], train or {}, settings).digest() for k, kw in jobs]
+
+    ref = digests()
+    assert len(set(ref)) == len(ref)  # every job its own spec
+    changed = {"positive_train": TrainOverrides(epochs=21), "next_train": TrainOverrides(epochs=201)}
+    for f in dataclasses.fields(Settings):
+        value = getattr(base, f.name)
+        new = changed[f.name] if f.name in changed else (value * 1.5 + 0.01 if isinstance(value, float) else value + 1)
+        got = digests(dataclasses.replace(base, **{f.name: new}))
+        assert got != ref, f"settings.{f.name} reaches no cell spec"
+        if f.name in ("positive_threshold", "next_ratio", "extract_probes"):  # positive protocol only
+            assert all(g == r for g, r, (_, kw) in zip(got, ref, jobs) if kw["protocol"] == "paper"), f.name
+    assert digests(data={**grid["data"], "n_train": 999}) != ref
+    lat = [i for i, (k, _) in enumerate(jobs) if k == "cell"]
+    got = digests(train={"epochs": 5})
+    assert all(got[i] != ref[i] for i in lat) and all(got[i] == ref[i] for i in range(len(jobs)) if i not in lat)
