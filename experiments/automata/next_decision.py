@@ -1,6 +1,6 @@
 """Positive protocol, learner ``next``: its decision on tuning cells, with and without the walk-prefix rule.
 
-The experiment behind ``POSITIVE_WALK_PREFIXES_LIVE`` (issue 4; docs/automata.md
+The experiment behind ``POSITIVE_WALK_PREFIXES_LIVE`` (docs/automata.md
 "Positive protocol: how the settings were chosen"). Each cell is a benchmark cell (:func:`run_cell`, GRU, hidden factor 4,
 ``objective="next"``, the preset's data and training), trained once with its model saved under
 ``--models``; the decisions are then scored on the cell's test set from the saved model. None of
@@ -43,12 +43,13 @@ import time
 from pathlib import Path
 
 import numpy as np
-from automata_next_support import CELLS, FORMULAS  # the same tuning cells (this script's folder is on sys.path)
+from next_support import CELLS, FORMULAS  # the same tuning cells (this script's folder is on sys.path)
 
 from pipeline.automata import benchmark as B
+from pipeline.automata.decision import next_posterior, prefix_closed, sequence_metrics
 from pipeline.automata.dfa import DFA, load_task
 from pipeline.automata.ltlf import formula_to_dfa
-from pipeline.automata.train import next_posterior, predict_proba, prefix_closed, sequence_metrics
+from pipeline.automata.train import predict_proba
 from pipeline.core.io import atomic_write_json, read_json
 from pipeline.core.model import TaskModel
 from pipeline.core.negatives import continuation_counts
@@ -58,8 +59,8 @@ ALPHAS = (0.01, 0.02, 0.05, 0.1, 0.2)
 
 def score(dfa: DFA, seed: int, model: TaskModel) -> dict[str, float]:
     """Sequence accuracy of each decision on the cell's own test set (same data as :func:`run_cell`)."""
-    bd = B._cell_data(dfa, "base", "positive", seed, {}, "next")
-    walks = B._positives(bd).symbols
+    bd = B.cell_data(dfa, "base", "positive", seed, {}, "next")
+    walks = B.positives(bd).symbols
     p = predict_proba(model, bd.test.obs, bd.test.mask)
     m = bd.test.mask
     line = B.decision_threshold("positive", "next", dfa.n_symbols)
@@ -67,7 +68,7 @@ def score(dfa: DFA, seed: int, model: TaskModel) -> dict[str, float]:
     def acc(q: np.ndarray) -> float:
         return sequence_metrics(prefix_closed(q, m) > line, bd.test.labels, m)["accuracy"]
 
-    decided, seen = B._next_decision_p(p, bd.test.symbols, walks)  # the cells' own decision
+    decided, seen = B.next_decision_p(p, bd.test.symbols, walks)  # the cells' own decision
     n, _ = continuation_counts(bd.test.symbols, dfa.n_symbols, within=walks, values=bd.test.symbols)
     post = next_posterior(p, bd.test.symbols, walks, B.NEXT_PRIOR_STRENGTH)
     out = {"model": acc(p), "model+walk": acc(np.where(seen, 1.0, p)), "post40": acc(post), "post40+walk": acc(decided)}

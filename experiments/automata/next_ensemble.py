@@ -1,6 +1,6 @@
 """Positive protocol, learner ``next``: an ensemble of K next-valuation models on one cell.
 
-An experiment (issue 4, positive-only on random DFAs), not part of the benchmark. One ``next`` model
+An experiment (positive-only on random DFAs), not part of the benchmark. One ``next`` model
 varies a lot with its held-out split and initialisation (random-10-2-s100 seed 0: 0.905 in the library
 against 0.964 in the tuning script). This script trains K of them on the cell's accepted walks as the
 benchmark's own cell does (:func:`run_cell` with ``objective="next"`` on the cell's data; model k has
@@ -30,7 +30,8 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.automata import benchmark as B
-from pipeline.automata.train import predict_proba, prefix_closed, sequence_metrics
+from pipeline.automata.decision import prefix_closed, sequence_metrics
+from pipeline.automata.train import predict_proba
 from pipeline.core.model import TaskModel
 
 RATIOS = (0.16, 0.24, 0.32, 0.4)
@@ -38,7 +39,7 @@ RATIOS = (0.16, 0.24, 0.32, 0.4)
 
 def run(task: str, seed: int, k: int, train_max_len: int | None = None) -> dict:
     dfa = B.resolve_task(task)
-    bd = B._cell_data(dfa, "base", "positive", seed, {"train_max_len": train_max_len}, "next")
+    bd = B.cell_data(dfa, "base", "positive", seed, {"train_max_len": train_max_len}, "next")
     ps: list[np.ndarray] = []
     out: dict = {"task": task, "seed": seed, "K": k, "train_max_len": bd.info["train_max_len"]}
     t0 = time.perf_counter()

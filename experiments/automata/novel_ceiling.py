@@ -1,4 +1,4 @@
-"""How much of the ``novel`` variant can any learner get right? (issue 4, Table II "novel")
+"""How much of the ``novel`` variant can any learner get right? (Table II "novel")
 
 The novel variant holds out (state, valuation) transitions that training never shows; a learner
 must guess where an unseen valuation goes from the valuations it did see on that state. This
@@ -16,7 +16,7 @@ import argparse
 
 import numpy as np
 
-from pipeline.automata.benchmark import _cell_data, resolve_task
+from pipeline.automata.benchmark import cell_data, resolve_task
 from pipeline.automata.extract import agreement, generalise_guards
 
 
@@ -32,7 +32,7 @@ def main() -> None:
         dfa = resolve_task(None, task) if task.endswith(".json") else resolve_task(task)
         acc = {"tree": [], "linear": [], "nn": []}
         for seed in range(args.seeds):
-            bd = _cell_data(dfa, "novel", "paper", seed, {})
+            bd = cell_data(dfa, "novel", "paper", seed, {})
             for k in acc:
                 guessed = generalise_guards(dfa, bd.train.symbols, k)
                 acc[k].append(agreement(guessed, bd.test.labels, bd.test.symbols)["agreement"])

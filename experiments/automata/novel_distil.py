@@ -1,4 +1,4 @@
-"""Guard distillation on the novel tuning formulas (issue 4, Table II "novel").
+"""Guard distillation on the novel tuning formulas (Table II "novel").
 
 The record behind ``benchmark.DISTIL_WALKS``: each cell (attention, hidden factor 12, paper
 protocol, novel) trains LATMOS, extracts its DFA with Boolean guards and then trains the network
@@ -20,7 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from pipeline.automata.benchmark import GUARD_MAX_DEPTH, _cell_data, run_cell
+from pipeline.automata.benchmark import GUARD_MAX_DEPTH, cell_data, run_cell
 from pipeline.automata.extract import agreement, generalise_guards
 from pipeline.automata.ltlf import formula_to_dfa
 
@@ -39,7 +39,7 @@ def main() -> None:
         for name in args.formulas:
             dfa = formula_to_dfa(TUNING_FORMULAS[name], name=name)
             if args.oracle:
-                bd = _cell_data(dfa, "novel", "paper", seed, {})
+                bd = cell_data(dfa, "novel", "paper", seed, {})
                 acc = {f"oracle_guards_depth{d or '_unlimited'}": agreement(
                     generalise_guards(dfa, bd.train.symbols, "tree", max_depth=d), bd.test.labels, bd.test.symbols)["agreement"]
                     for d in (GUARD_MAX_DEPTH, None)}

@@ -1,4 +1,4 @@
-"""How does the ``novel`` variant's difficulty depend on how many transitions it holds out? (issue 4)
+"""How does the ``novel`` variant's difficulty depend on how many transitions it holds out?
 
 The benchmark's ``novel`` holds out a seeded 25 % of the reachable (state, valuation) transitions
 (``novel_frac``). This script runs the Table II novel cell (LATMOS attention, hidden factor 12, with
@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.automata.benchmark import _cached, _cell_data, resolve_task, run_cell
+from pipeline.automata.benchmark import cached, cell_data, resolve_task, run_cell
 from pipeline.automata.extract import agreement, generalise_guards
 
 TASKS = ("ltl0", "ltl1", "ltl2")
@@ -26,7 +26,7 @@ TASKS = ("ltl0", "ltl1", "ltl2")
 def cell(task: str, seed: int, frac: float, out: Path) -> dict:
     def run() -> dict:
         dfa = resolve_task(task)
-        bd = _cell_data(dfa, "novel", "paper", seed, {"novel_frac": frac})  # one data set for the cell and the ceiling
+        bd = cell_data(dfa, "novel", "paper", seed, {"novel_frac": frac})  # one data set for the cell and the ceiling
         r = run_cell(dfa, "novel", "attention", 12, seed, extract=True, splits=bd)
         ceiling = agreement(generalise_guards(dfa, bd.train.symbols, "tree"), bd.test.labels,
                             bd.test.symbols)["agreement"]
@@ -35,7 +35,7 @@ def cell(task: str, seed: int, frac: float, out: Path) -> dict:
                 "oracle_ceiling": ceiling, "heldout_transitions": r["heldout_transitions"],
                 "train_seconds": r["train_seconds"]}
 
-    return _cached(out, f"{task}_s{seed}_frac{frac:g}", run)
+    return cached(out, f"{task}_s{seed}_frac{frac:g}", run)
 
 
 def main() -> None:

@@ -1,4 +1,4 @@
-"""Where does positive-only LATMOS lose against RPNI on random DFAs? (issue 4, positive protocol)
+"""Where does positive-only LATMOS lose against RPNI on random DFAs? (positive protocol)
 
 RPNI is trained on the *true* liveness labels of its sequences; LATMOS sees positives only and
 labels its synthesized negatives itself. This script trains the same LATMOS cell (task, backbone,
@@ -33,13 +33,13 @@ import numpy as np
 from pipeline.automata.benchmark import (
     POSITIVE_THRESHOLD,
     POSITIVE_TRAIN,
-    _cell_data,
+    cell_data,
     reference_sequences,
     resolve_task,
     run_cell,
 )
 from pipeline.automata.data import BenchmarkData, Split
-from pipeline.automata.train import sequence_metrics
+from pipeline.automata.decision import sequence_metrics
 
 LABELS = ("protocol", "clean", "true-same", "true", "states")
 
@@ -88,7 +88,7 @@ def main() -> None:
                          "before 2026-12-14 used 12)")
     args = ap.parse_args()
     dfa = resolve_task(args.task)
-    bd = _cell_data(dfa, "base", "positive", args.seed,
+    bd = cell_data(dfa, "base", "positive", args.seed,
                     {} if args.train_max_len is None else {"train_max_len": args.train_max_len})
     train = {"epochs": args.epochs, "weight_decay": args.weight_decay, "max_seconds": args.max_seconds}
     for how in args.labels:

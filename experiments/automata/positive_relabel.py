@@ -1,6 +1,6 @@
 """Positive protocol: relabel the synthesized negatives by the model's own state signatures, retrain.
 
-An experiment (issue 4, positive-only on random DFAs), not yet part of the benchmark. Trained on
+An experiment (positive-only on random DFAs), not yet part of the benchmark. Trained on
 its own sequences with the *true* liveness labels, the benchmark's GRU cell comes within 0.02 of
 RPNI on the random DFAs (``experiments/automata/positive_ceiling.py --labels true-same``); what it lacks is a
 right label for each synthesized negative ``u·a`` (a real prefix ``u``, then a valuation ``a`` that
@@ -40,10 +40,11 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.automata.benchmark import POSITIVE_THRESHOLD, _cell_data, resolve_task, run_cell
+from pipeline.automata.benchmark import POSITIVE_THRESHOLD, cell_data, resolve_task, run_cell
 from pipeline.automata.data import Split
-from pipeline.automata.extract import _batch_accept
-from pipeline.automata.train import predict_proba, prefix_closed, sequence_metrics
+from pipeline.automata.decision import prefix_closed, sequence_metrics
+from pipeline.automata.extract import batch_accept
+from pipeline.automata.train import predict_proba
 from pipeline.core.model import TaskModel
 
 THRESHOLDS = (0.02, 0.05, 0.1, 0.2, 0.5)
@@ -74,7 +75,7 @@ def relabel(model, bd, k: int, max_depth: int, suffix_len: int, min_votes: float
     suffixes = [np.array(s) for n in range(1, suffix_len + 1) for s in itertools.product(range(n_sym), repeat=n)]
     first = np.array([s[0] for s in suffixes])
     seqs = [np.concatenate([prefixes[kk], s]) for kk in keys for s in suffixes]
-    sig = _batch_accept(model, dfa.symbol_vectors(), seqs, threshold, closed=True).reshape(len(keys), len(suffixes))
+    sig = batch_accept(model, dfa.symbol_vectors(), seqs, threshold, closed=True).reshape(len(keys), len(suffixes))
     labels = tr.labels.copy()
     lengths = tr.mask.sum(1)
     live = dfa.prefix_labels(tr.symbols, "live") > 0  # the truth, for the report only
@@ -125,7 +126,7 @@ def main() -> None:
     ap.add_argument("--suffix-len", type=int, default=3, help="signature suffixes: every word of 1..this length")
     args = ap.parse_args()
     dfa = resolve_task(args.task)
-    bd = _cell_data(dfa, "base", "positive", args.seed, {})
+    bd = cell_data(dfa, "base", "positive", args.seed, {})
     with tempfile.TemporaryDirectory() as tmp:
         model, cell0, before = _train(bd, args, Path(tmp) / "protocol")
         t0 = time.perf_counter()

@@ -1,4 +1,4 @@
-"""Positive-only protocol on random DFAs: does the gap to RPNI close with more positives? (issue 4)
+"""Positive-only protocol on random DFAs: does the gap to RPNI close with more positives?
 
 The benchmark trains on 1000 accepted walks (the paper's count). This script trains the same cell
 (GRU, hidden factor 4, seed 0, the protocol's 20 epochs and weight decay) on more accepted walks
@@ -18,7 +18,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from pipeline.automata.benchmark import POSITIVE_THRESHOLD, _cached, cell_data_kw, run_cell
+from pipeline.automata.benchmark import POSITIVE_THRESHOLD, cached, cell_data_kw, run_cell
 
 TASKS = ("random-10-2-s0", "random-10-2-s1", "random-10-2-s2")
 KEYS = ("task", "n_train_positive", "n_train", "accuracy", "step_accuracy", "epochs", "stopped", "train_seconds",
@@ -34,7 +34,7 @@ def cell(task: str, n: int, out: Path, train_max_len: int | None = None) -> dict
 
     # the walk length and the decision threshold are part of the key: cells cached before either
     # existed (12-step walks, threshold 0.2) are not reused
-    return _cached(out, f"{task}_n{n}_len{data['train_max_len']}_t{POSITIVE_THRESHOLD}", run)
+    return cached(out, f"{task}_n{n}_len{data['train_max_len']}_t{POSITIVE_THRESHOLD}", run)
 
 
 def main() -> None:

@@ -238,10 +238,12 @@ def run_cell(task: str | DFA | None = None, variant: str = "base", backbone: str
         ``n_train``, ``n_test``, ``train_seconds``, ..., ``spec`` (the :class:`CellSpec`) and
         ``spec_digest``.
     """
-    if splits is not None and data:
-        raise LatmosConfigError("give data overrides or prepared splits, not both")
     spec, dfa = resolve_cell(task, variant, backbone, hidden_factor, seed, protocol, task_file, data, train,
                              extract, objective, distil, settings, splits)
+    if splits is not None:
+        _check_splits(splits, spec, dfa)
+        if data:
+            raise LatmosConfigError("give data overrides or prepared splits, not both")
     return run_spec(spec, dfa, out_dir=out_dir, progress=progress, splits=splits)
 
 

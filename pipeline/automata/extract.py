@@ -212,7 +212,7 @@ def _suffix_set(n_sym: int, rng: np.random.Generator, n_random: int = 16, max_le
     return suffixes
 
 
-def _batch_accept(model: TaskModel, bits: np.ndarray, seqs: list[np.ndarray], threshold: float,
+def batch_accept(model: TaskModel, bits: np.ndarray, seqs: list[np.ndarray], threshold: float,
                   batch: int = 4096, closed: bool = False) -> np.ndarray:
     """Model acceptance of the *last* step of each sequence (``closed``: of the running minimum)."""
     out = np.zeros(len(seqs), dtype=bool)
@@ -310,7 +310,7 @@ def extract_dfa_signature(model: TaskModel, atoms: list[str], symbols: np.ndarra
         if new:
             fresh = [u for _, u in new]
             seqs = fresh + [np.concatenate([u, s]) for u in fresh for s in suffixes]
-            acc = _batch_accept(model, bits, seqs, threshold, closed=closed)
+            acc = batch_accept(model, bits, seqs, threshold, closed=closed)
             head, rest = acc[:len(fresh)], acc[len(fresh):].reshape(len(fresh), len(suffixes))
             known.update(zip((k for k, _ in new), np.concatenate([head[:, None], rest], axis=1)))
         return np.stack([known[k] for k in keys])

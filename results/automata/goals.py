@@ -1,5 +1,5 @@
-"""Check the automata benchmark's goals (issue 4) against a results.json written by
-``latmos automata --preset paper``; prints a Markdown section.
+"""Check the automata benchmark's goals against a results.json written by
+``latmos automata run --config paper``; prints a Markdown section.
 
     python results/automata/goals.py runs/automata/results.json
 """
@@ -30,7 +30,7 @@ def main(path: str) -> int:
     res = read_json(path)
     cells = res["cells"]
     lat = [c for c in cells if str(c.get("model", "")).startswith("latmos")]
-    out = ["## Goals (issue 4)", ""]
+    out = ["## Goals (tuned on the benchmark's own tasks; see README)", ""]
 
     def sel(**kw):
         return [c for c in lat if all(c.get(k) == v for k, v in kw.items())]

@@ -74,13 +74,13 @@ def test_signature_extraction_recovers_parity(trained_parity):
     # closed (the positive protocol's reading): a sequence is accepted only if every prefix is
     import itertools
 
-    from pipeline.automata.extract import _batch_accept
+    from pipeline.automata.extract import batch_accept
 
     seqs = [np.array(s) for s in itertools.product([0, 1], repeat=3)]
     bits = valuation_bits(1)
-    raw = _batch_accept(model, bits, seqs, 0.5)
-    closed = _batch_accept(model, bits, seqs, 0.5, closed=True)
-    per_prefix = np.array([[_batch_accept(model, bits, [s[:t]], 0.5)[0] for t in (1, 2, 3)] for s in seqs])
+    raw = batch_accept(model, bits, seqs, 0.5)
+    closed = batch_accept(model, bits, seqs, 0.5, closed=True)
+    per_prefix = np.array([[batch_accept(model, bits, [s[:t]], 0.5)[0] for t in (1, 2, 3)] for s in seqs])
     assert np.array_equal(closed, per_prefix.all(1)) and (raw & ~closed).any()
     ex_c = extract_dfa_signature(model, d.atoms, data.train.symbols, max_prefixes=200, closed=True)
     assert ex_c.dfa.prefix_closed().equivalent(label_dfa(d).prefix_closed())  # "1" then only "0"s
