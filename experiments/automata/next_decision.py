@@ -1,7 +1,6 @@
 """Positive protocol, learner ``next``: its decision on tuning cells, with and without the walk-prefix rule.
 
-The experiment behind ``POSITIVE_WALK_PREFIXES_LIVE`` (docs/automata.md
-"Positive protocol: how the settings were chosen"). Each cell is a benchmark cell (:func:`run_cell`, GRU, hidden factor 4,
+The experiment behind ``POSITIVE_WALK_PREFIXES_LIVE`` (docs/automata_tuning.md). Each cell is a benchmark cell (:func:`run_cell`, GRU, hidden factor 4,
 ``objective="next"``, the preset's data and training), trained once with its model saved under
 ``--models``; the decisions are then scored on the cell's test set from the saved model. None of
 them changes training, so every row scores the same model:

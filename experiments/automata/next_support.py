@@ -1,7 +1,6 @@
 """Positive protocol, learner ``next``: the support term's weight, swept on tuning cells.
 
-The experiment behind ``NEXT_TRAIN["support_weight"]`` (docs/automata.md
-"Positive protocol: how the settings were chosen"). Each cell is a benchmark cell (:func:`run_cell`,
+The experiment behind ``NEXT_TRAIN["support_weight"]`` (docs/automata_tuning.md). Each cell is a benchmark cell (:func:`run_cell`,
 GRU, hidden factor 4, ``objective="next"``, the preset's data and training) with the support
 term's settings given here: ``--weight``, ``--power`` (default 1) and ``--in-val`` (default off) —
 so ``--weight 10`` alone is not the preset; the preset is ``--weight 10 --power 4 --in-val``. The
