@@ -10,8 +10,14 @@ Modules:
 * :mod:`~pipeline.automata.train` — a small seeded PyTorch loop around :class:`pipeline.core.model.TaskModel`.
 * :mod:`~pipeline.automata.baselines` — ALERGIA and RPNI (aalpy), spectral learning (scikit-splearn).
 * :mod:`~pipeline.automata.extract` — DFA extraction from a trained model's latent states.
-* :mod:`~pipeline.automata.benchmark` — one cell (:func:`run_cell`) or the whole benchmark
-  (:func:`run_benchmark`): Markdown tables, ``results.json`` and a plot.
+* :mod:`~pipeline.automata.settings` — the tuned constants, typed :class:`Settings`, the YAML presets
+  (``presets/paper.yaml``, ``presets/quick.yaml``).
+* :mod:`~pipeline.automata.decision` — decision thresholds and rules, the ``next`` walk posterior, metrics.
+* :mod:`~pipeline.automata.spec` — a cell's resolved, frozen :class:`CellSpec` (its hash names the cell).
+* :mod:`~pipeline.automata.cell` — one cell: LATMOS, extraction, guard distillation, the baselines.
+* :mod:`~pipeline.automata.grid` — a preset's grid, the spec-checked cell cache, re-extraction.
+* :mod:`~pipeline.automata.tables` — the Markdown tables and the plot.
+* :mod:`~pipeline.automata.benchmark` — the public facade re-exporting the above.
 
 The CLI (``latmos automata``) lives in :mod:`pipeline.cli.automata`; library code never imports it.
 """

@@ -3,7 +3,8 @@ preset (:func:`run_benchmark`), re-exported from the modules that hold them:
 
 * :mod:`~pipeline.automata.settings` — the tuned constants, :class:`Settings`, the YAML presets;
 * :mod:`~pipeline.automata.decision` — decision thresholds and rules, sequence metrics;
-* :mod:`~pipeline.automata.cell` — a cell's :class:`CellSpec`, its data, LATMOS, the baselines;
+* :mod:`~pipeline.automata.spec` — a cell's resolved :class:`CellSpec`, its data settings;
+* :mod:`~pipeline.automata.cell` — running a cell: LATMOS, extraction, distillation, the baselines;
 * :mod:`~pipeline.automata.grid` — the preset grid, its spec-checked cache, re-extraction;
 * :mod:`~pipeline.automata.tables` — the Markdown tables and the plot.
 
@@ -16,16 +17,10 @@ preset (:func:`run_benchmark`), re-exported from the modules that hold them:
 from __future__ import annotations
 
 from pipeline.automata.cell import (
-    CellSpec,
-    cell_data,
-    cell_data_kw,
     distil_guards,
     extraction_probes,
     positives,
     reference_sequences,
-    resolve_baselines,
-    resolve_cell,
-    resolve_task,
     run_baselines,
     run_cell,
 )
@@ -57,6 +52,7 @@ from pipeline.automata.settings import (
     load_preset,
     preset_names,
 )
+from pipeline.automata.spec import CellSpec, cell_data, cell_data_kw, resolve_baselines, resolve_cell, resolve_task
 from pipeline.automata.tables import write_tables
 
 __all__ = ["run_cell", "run_baselines", "run_benchmark", "reextract", "write_tables", "resolve_task", "resolve_cell",

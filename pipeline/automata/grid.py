@@ -23,18 +23,9 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.automata import settings as S
-from pipeline.automata.cell import (
-    CellSpec,
-    distil_guards,
-    extract,
-    resolve_baselines,
-    resolve_cell,
-    resolve_task,
-    run_baselines_spec,
-    run_spec,
-    task_digest,
-)
+from pipeline.automata.cell import distil_guards, extract, run_baselines_spec, run_spec
 from pipeline.automata.data import make_dataset
+from pipeline.automata.spec import CellSpec, resolve_baselines, resolve_cell, resolve_task, task_digest
 from pipeline.automata.tables import write_tables
 from pipeline.core.config import config_digest
 from pipeline.core.errors import LatmosConfigError
