@@ -24,7 +24,7 @@ from pipeline.automata.cell import (
     run_baselines,
     run_cell,
 )
-from pipeline.automata.decision import decision_threshold, next_decision_p
+from pipeline.automata.decision import NEXT_DECISION, POSITIVE_DECISION, decision_threshold, next_decision_p
 from pipeline.automata.grid import MAX_CELL_ID, cached, cell_id, plan, reextract, run_benchmark, short_id
 from pipeline.automata.settings import (
     BASELINE_METHODS,
@@ -32,7 +32,6 @@ from pipeline.automata.settings import (
     DISTIL_WALKS,
     EXTRACT_PROBES,
     GUARD_MAX_DEPTH,
-    NEXT_DECISION,
     NEXT_DROPOUT,
     NEXT_PRIOR_STRENGTH,
     NEXT_RATIO,
@@ -40,7 +39,6 @@ from pipeline.automata.settings import (
     NEXT_TRAIN_LEN_FACTOR,
     NOISY_DROPOUT,
     NOVEL_INPUT_NOISE,
-    POSITIVE_DECISION,
     POSITIVE_OBJECTIVES,
     POSITIVE_THRESHOLD,
     POSITIVE_TRAIN,

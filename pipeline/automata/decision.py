@@ -8,7 +8,7 @@ import numpy as np
 from pipeline.automata import settings as S
 from pipeline.core.errors import LatmosConfigError, require_real
 
-__all__ = ["decision_threshold", "next_decision_p", "next_posterior", "walk_prefixes", "prefix_closed",
+__all__ = ["decision_threshold", "decision_rule", "POSITIVE_DECISION", "NEXT_DECISION", "next_decision_p", "next_posterior", "walk_prefixes", "prefix_closed",
            "sequence_metrics"]
 
 
@@ -24,6 +24,24 @@ def decision_threshold(protocol: str, objective: str = "accept", n_symbols: int 
     if objective == "next":
         return st.next_ratio if n_symbols is None else st.next_ratio / n_symbols
     return st.positive_threshold
+
+
+def decision_rule(protocol: str, objective: str, settings: S.Settings | None = None) -> str | None:
+    """A positive-protocol cell's decision, as written into the cell (None on the paper protocol)."""
+    st = settings or S.Settings()
+    if protocol != "positive":
+        return None
+    if objective != "next":
+        return f"running min of P(accept) > {st.positive_threshold}"
+    k = st.next_prior_strength
+    return (f"running min of |valuations| x P(valuation | prefix) > {st.next_ratio}, P = (training walks continuing "
+            f"the prefix with it + {k:g} x model P) / (training walks continuing the prefix + {k:g}); "
+            f"{S.POSITIVE_WALK_PREFIXES_LIVE}")
+
+
+#: the decisions of the positive protocol's learners as written into their cells (default settings)
+POSITIVE_DECISION = decision_rule("positive", "accept")
+NEXT_DECISION = decision_rule("positive", "next")
 
 
 def next_decision_p(p: np.ndarray, symbols: np.ndarray, walks: np.ndarray,

@@ -20,13 +20,11 @@ from pipeline.core.config import load_typed, packaged_names
 from pipeline.core.errors import LatmosConfigError
 
 __all__ = ["DEFAULTS", "POSITIVE_TRAIN", "POSITIVE_TRAIN_LEN_FACTOR", "NEXT_TRAIN_LEN_FACTOR", "POSITIVE_THRESHOLD",
-           "POSITIVE_WALK_PREFIXES_LIVE", "POSITIVE_DECISION", "NEXT_TRAIN", "NEXT_DROPOUT", "NEXT_RATIO",
-           "NEXT_PRIOR_STRENGTH", "NEXT_DECISION", "POSITIVE_OBJECTIVES", "NOVEL_INPUT_NOISE", "GUARD_MAX_DEPTH",
+           "POSITIVE_WALK_PREFIXES_LIVE", "NEXT_TRAIN", "NEXT_DROPOUT", "NEXT_RATIO",
+           "NEXT_PRIOR_STRENGTH", "POSITIVE_OBJECTIVES", "NOVEL_INPUT_NOISE", "GUARD_MAX_DEPTH",
            "DISTIL_WALKS", "BASELINE_METHODS", "NOISY_DROPOUT", "EXTRACT_PROBES", "ALERGIA_EPS", "SPECTRAL_BASIS",
            "TrainOverrides", "DataOverrides", "Settings", "Preset", "load_preset", "preset_names", "PRESETS",
            "check_objective", "overrides"]
-
-TUNING = "docs/automata_tuning.md"
 
 #: a cell's data: training walks, test sequences, longest walk (the paper's sizes)
 DEFAULTS: dict[str, Any] = {"n_train": 1000, "n_test": 1000, "max_len": 12}
@@ -45,11 +43,8 @@ POSITIVE_THRESHOLD = 0.02
 #: positive protocol, learner ``next``: a prefix of an accepted training walk is live for certain, so
 #: its step is called live whatever P says (no parameter; docs/automata_tuning.md#walk-prefixes)
 POSITIVE_WALK_PREFIXES_LIVE = "a prefix of an accepted training walk is live"
-#: the ``accept`` learner's decision as written into its cells
-POSITIVE_DECISION = f"running min of P(accept) > {POSITIVE_THRESHOLD}"
-#: positive protocol, learner ``next``: the next-valuation head on the accepted walks alone, stopped
-#: on held-out walks, with the support term (docs/automata_tuning.md#next-learner,
-#: docs/automata_tuning.md#support-term)
+#: learner ``next``: the next-valuation head on the accepted walks alone, stopped on held-out walks,
+#: with the support term (docs/automata_tuning.md#next-learner, #support-term)
 NEXT_TRAIN: dict[str, Any] = {"objective": "next", "epochs": 200, "weight_decay": 0.0, "val_frac": 0.1,
                               "patience": 15, "max_seconds": 600.0, "support_weight": 10.0, "support_power": 4.0,
                               "support_in_val": True}
@@ -61,10 +56,6 @@ NEXT_RATIO = 0.32
 #: learner ``next``: the model's P is a Dirichlet prior of this many walks, updated with the training
 #: walks through the same prefix (rare states; docs/automata_tuning.md#prior-strength)
 NEXT_PRIOR_STRENGTH = 40.0
-#: the ``next`` learner's decision as written into its cells
-NEXT_DECISION = (f"running min of |valuations| x P(valuation | prefix) > {NEXT_RATIO}, P = (training walks continuing the "
-                 f"prefix with it + {NEXT_PRIOR_STRENGTH:g} x model P) / (training walks continuing the prefix + {NEXT_PRIOR_STRENGTH:g}); "
-                 f"{POSITIVE_WALK_PREFIXES_LIVE}")
 #: learners of a positive-protocol cell: ``accept`` (acceptance head on positives + synthesized
 #: negatives, the LATMOS claim) and ``next`` (next-observation head on the positives alone)
 POSITIVE_OBJECTIVES = OBJECTIVES

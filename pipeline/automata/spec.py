@@ -18,14 +18,14 @@ from typing import Any
 
 from pipeline.automata import settings as S
 from pipeline.automata.data import BenchmarkData, make_dataset
-from pipeline.automata.decision import decision_threshold
+from pipeline.automata.decision import decision_rule, decision_threshold
 from pipeline.automata.dfa import DFA, load_dfa, load_task
 from pipeline.automata.train import TrainConfig
 from pipeline.core.config import config_digest
 from pipeline.core.errors import LatmosConfigError
 
 __all__ = ["CellSpec", "SPEC_VERSION", "resolve_task", "task_digest", "cell_data_kw", "resolved_data", "cell_data",
-           "decision_rule", "resolve_cell", "resolve_baselines", "DATA_ARGS"]
+           "resolve_cell", "resolve_baselines", "DATA_ARGS"]
 
 #: the format of :class:`CellSpec`; a new field or meaning is a new version (and new cell ids)
 SPEC_VERSION = 1
@@ -132,19 +132,6 @@ def cell_data(dfa: DFA, variant: str, protocol: str, seed: int, data_kw: dict[st
               objective: str = "accept", settings: S.Settings | None = None) -> BenchmarkData:
     """The cell's train/test data (seeded by ``seed``)."""
     return make_dataset(dfa, variant, protocol, seed=seed, **cell_data_kw(protocol, data_kw, objective, settings))
-
-
-def decision_rule(protocol: str, objective: str, settings: S.Settings | None = None) -> str | None:
-    """A positive-protocol cell's decision, as written into the cell (None on the paper protocol)."""
-    st = settings or S.Settings()
-    if protocol != "positive":
-        return None
-    if objective != "next":
-        return f"running min of P(accept) > {st.positive_threshold}"
-    k = st.next_prior_strength
-    return (f"running min of |valuations| x P(valuation | prefix) > {st.next_ratio}, P = (training walks continuing "
-            f"the prefix with it + {k:g} x model P) / (training walks continuing the prefix + {k:g}); "
-            f"{S.POSITIVE_WALK_PREFIXES_LIVE}")
 
 
 def resolve_cell(task: str | DFA | None = None, variant: str = "base", backbone: str = "attention",
