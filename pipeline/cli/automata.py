@@ -155,7 +155,7 @@ def legacy_argv(argv: list[str]) -> list[str]:
             verb, i = "run", i + 2
             out += ["--config", nxt]
             continue
-        if a == "--seeds" and nxt is not None and nxt.isdigit():  # a count n: seeds 0..n-1
+        if a == "--seeds" and nxt is not None and nxt.isdigit() and "--preset" in argv:  # a count n: seeds 0..n-1
             out += ["--seeds", f"0-{int(nxt) - 1}" if int(nxt) >= 1 else "none"]
             i += 2
             continue
