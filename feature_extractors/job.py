@@ -46,7 +46,7 @@ from pipeline.core.errors import LatmosConfigError, LatmosDataError
 from pipeline.core.io import atomic_write_json, read_json
 from pipeline.core.progress import progress_bar
 from pipeline.egoexo.readers import SkipLog, Take, load_keystep_takes, takes_to_frame
-from pipeline.egoexo.store import cache_path, read_segment_table, write_segment_table
+from pipeline.egoexo.store import read_segment_table, write_segment_table
 
 __all__ = ["ExtractSummary", "extract_features", "results_to_table", "plan_parts", "MANIFEST_DIR"]
 
@@ -171,8 +171,8 @@ def _read_manifests(work: Path) -> list[tuple[Path, dict[str, Any]]]:
 
 
 def _clear(work: Path) -> None:
-    # parts, their caches (store.cache_path), and caches whose part is already gone
-    for p in [*work.glob("part-*.parquet"), *work.glob(cache_path(work / "part-*.parquet").name)]:
+    # parts, and the hidden embedding caches that older versions wrote beside them
+    for p in [*work.glob("part-*.parquet"), *work.glob(".part-*.embeddings.arrow")]:
         p.unlink(missing_ok=True)
     shutil.rmtree(work / MANIFEST_DIR, ignore_errors=True)
 
@@ -359,8 +359,7 @@ def _finish_part(work: Path, c: int, results: list[TakeResult], prov: dict[str, 
         write_segment_table(f, meta, emb, prov)
         rec.update(file=f.name, sha256=_file_sha256(f))
     else:
-        for stale in (f, cache_path(f)):
-            stale.unlink(missing_ok=True)
+        f.unlink(missing_ok=True)
         rec.update(file=None, sha256=None)
     manifest["parts"][str(c)] = rec
     manifest["parts"] = dict(sorted(manifest["parts"].items(), key=lambda kv: int(kv[0])))

@@ -15,17 +15,27 @@ A table is a single ``.parquet`` file or a directory of part files (one per shar
 the metadata as a DataFrame and the embeddings as one contiguous ``float32 [N, D]`` array without
 a Python loop over rows.
 
-Beside each part, :func:`write_segment_table` writes ``.<part>.embeddings.arrow``: the same
-embeddings, flat and uncompressed in Arrow IPC, tagged with the SHA-256 of the embedding bytes that
-is also stored in the Parquet schema metadata. The reader memory-maps it when the digests match
-(zero copy for a single part, ~raw-read speed); a missing or stale cache falls back to decoding the
-Parquet column, streamed batch by batch into one preallocated array (peak memory ~1x the data).
+Two file formats, chosen by the suffix, read the same way:
+
+* ``.parquet`` (the contract): metadata columns zstd-compressed; the embedding column stored PLAIN
+  and uncompressed (no byte-stream-split), so decoding it is a copy plus the list levels. Row groups
+  of 4096 rows are decoded in parallel straight into one preallocated array (peak memory ~1x the
+  embeddings plus one row group per thread).
+* ``.arrow`` (a documented second format): the same schema and metadata in an uncompressed Arrow IPC
+  file, memory-mapped: zero copy, raw-read speed, for tables read many times.
+
+No file is ever written beside a table: embeddings are always the file's own. (Older versions wrote
+a hidden ``.<part>.embeddings.arrow`` cache beside each part; it is ignored.) Every read checks that
+the embeddings are finite: a NaN/inf row raises :class:`LatmosDataError` naming the file, the row and
+its segment (a skip would shift the row indices that sequence tables point to).
+:func:`table_digest` is the table's identity (SHA-256 of its files' bytes) that later stages record.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -39,7 +49,7 @@ from pipeline.core.errors import LatmosDataError
 from pipeline.core.io import atomic_path
 
 __all__ = ["SegmentTable", "META_COLUMNS", "segment_schema", "write_segment_table", "read_segment_table",
-           "read_provenance", "table_files"]
+           "read_provenance", "table_files", "table_digest", "check_finite"]
 
 PROVENANCE_KEY = b"latmos"
 DIGEST_KEY = b"latmos_embedding_sha256"
@@ -106,12 +116,16 @@ def _to_arrow(meta: pd.DataFrame, embeddings: np.ndarray, provenance: dict[str, 
     return pa.Table.from_arrays(cols, schema=schema)
 
 
+ROW_GROUP = 4096  # rows per Parquet row group: the unit of parallel decoding
+SUFFIXES = (".parquet", ".arrow")
+
+
 def write_segment_table(path: str | Path, meta: pd.DataFrame, embeddings: np.ndarray,
                         provenance: dict[str, Any]) -> Path:
-    """Write a segment table to one Parquet file, atomically (temp file + rename).
+    """Write a segment table to one ``.parquet`` (or ``.arrow``) file, atomically (temp file + rename).
 
     Args:
-        path: target ``.parquet`` file.
+        path: target file; the suffix picks the format (module docstring).
         meta: metadata with :data:`META_COLUMNS`; rows are written in the given order (callers sort
             by take and start time).
         embeddings: ``[N, D]`` float array, finite.
@@ -122,78 +136,86 @@ def write_segment_table(path: str | Path, meta: pd.DataFrame, embeddings: np.nda
     """
     from pipeline import __version__
 
+    path = Path(path)
+    if path.suffix not in SUFFIXES:
+        raise LatmosDataError(f"{path}: a segment table file ends in .parquet or .arrow")
     emb = np.ascontiguousarray(embeddings, dtype=np.float32)
     digest = hashlib.sha256(memoryview(emb).cast("B")).hexdigest()
     prov = {"latmos_version": __version__, **provenance}
     table = _to_arrow(meta, emb, prov)
     table = table.replace_schema_metadata({**table.schema.metadata, DIGEST_KEY: digest.encode()})
     with atomic_path(path) as tmp:
-        pq.write_table(table, tmp, compression="zstd",
-                       use_dictionary=["take_uid", "take_name", "scenario", "split", "step_name", "step_description"],
-                       use_byte_stream_split=["embedding.list.element"], row_group_size=16384)
-    _write_cache(Path(path), emb, digest)
-    return Path(path)
-
-
-def cache_path(part: Path) -> Path:
-    """The embedding cache beside a Parquet part: ``.<name>.embeddings.arrow`` (a hidden file, so
-    ``pyarrow.dataset`` and globbing ``*.parquet`` never mistake it for a part)."""
-    stem = part.name[: -len(".parquet")] if part.name.endswith(".parquet") else part.name
-    return part.with_name(f".{stem}.embeddings.arrow")
-
-
-def _write_cache(part: Path, emb: np.ndarray, digest: str) -> None:
-    """Arrow IPC file holding the embeddings flat (uncompressed), memory-mappable zero-copy.
-
-    Parquet stays the contract (pandas, DuckDB, pyarrow.dataset read it); decoding a nested float
-    list from Parquet costs a repetition level per element, ~10x a raw read, so readers of this
-    package memory-map the cache instead when its digest matches the part's.
-    """
-    batch = pa.record_batch([pa.array(emb.reshape(-1), type=pa.float32())], names=["embedding"])
-    schema = batch.schema.with_metadata({DIGEST_KEY: digest.encode(), b"dim": str(emb.shape[1]).encode()})
-    with atomic_path(cache_path(part)) as tmp:
-        with pa.OSFile(str(tmp), "wb") as sink, pa.ipc.new_file(sink, schema) as w:
-            w.write_batch(batch.replace_schema_metadata(schema.metadata))
-
-
-def _read_cache(part: Path, digest: bytes | None, rows: int, dim: int) -> np.ndarray | None:
-    """The cached embeddings of ``part`` (memory-mapped, read-only) or None if absent or stale."""
-    c = cache_path(part)
-    if digest is None or not c.is_file():
-        return None
-    try:
-        reader = pa.ipc.open_file(pa.memory_map(str(c), "r"))
-        if (reader.schema.metadata or {}).get(DIGEST_KEY) != digest:
-            return None
-        flat = reader.get_batch(0).column(0).to_numpy(zero_copy_only=True)
-    except (pa.ArrowException, OSError, IndexError):
-        return None
-    return flat.reshape(rows, dim) if flat.size == rows * dim else None
+        if path.suffix == ".arrow":
+            with pa.OSFile(str(tmp), "wb") as sink, pa.ipc.new_file(sink, table.schema) as w:
+                w.write_table(table, max_chunksize=ROW_GROUP)
+        else:
+            compression = {c: "zstd" for c in META_COLUMNS} | {"embedding": "none"}
+            pq.write_table(table, tmp, compression=compression,
+                           use_dictionary=["take_uid", "take_name", "scenario", "split", "step_name",
+                                           "step_description"],
+                           column_encoding={"embedding.list.element": "PLAIN"}, row_group_size=ROW_GROUP)
+    return path
 
 
 def table_files(path: str | Path) -> list[Path]:
-    """The Parquet files of a table: ``path`` itself, or the ``*.parquet`` parts under a directory."""
+    """The files of a table: ``path`` itself, or the ``*.parquet`` / ``*.arrow`` parts under a directory
+    (hidden files, such as old embedding caches, are never parts)."""
     p = Path(path)
     if p.is_file():
         return [p]
     if p.is_dir():
-        files = sorted(f for f in p.rglob("*.parquet") if not f.name.startswith("."))
+        files = sorted(f for f in p.rglob("*") if f.suffix in SUFFIXES and f.is_file()
+                       and not any(part.startswith(".") for part in f.relative_to(p).parts))
         if not files:
             raise LatmosDataError(f"{p}: directory holds no .parquet part files")
         return files
     raise LatmosDataError(f"{p}: segment table not found")
 
 
+def _first_line(e: BaseException) -> str:
+    return str(e).splitlines()[0] if str(e) else type(e).__name__
+
+
+def _schema(f: Path) -> pa.Schema:
+    try:
+        if f.suffix == ".arrow":
+            with pa.memory_map(str(f), "r") as src:
+                return pa.ipc.open_file(src).schema
+        return pq.read_schema(f)
+    except Exception as e:
+        kind = "Arrow IPC" if f.suffix == ".arrow" else "Parquet"
+        raise LatmosDataError(f"{f}: not a readable {kind} file ({_first_line(e)})") from None
+
+
 def read_provenance(path: str | Path) -> dict[str, Any]:
     """The provenance dict of a table (of its first part for a directory)."""
     f = table_files(path)[0]
-    try:
-        md = pq.read_schema(f).metadata or {}
-    except Exception as e:
-        raise LatmosDataError(f"{f}: not a readable Parquet file ({e})") from None
+    md = _schema(f).metadata or {}
     if PROVENANCE_KEY not in md:
         raise LatmosDataError(f"{f}: no LATMOS provenance in the schema metadata (not a segment table)")
-    return json.loads(md[PROVENANCE_KEY])
+    try:
+        prov = json.loads(md[PROVENANCE_KEY])
+    except json.JSONDecodeError:
+        prov = None
+    if not isinstance(prov, dict):
+        raise LatmosDataError(f"{f}: the LATMOS provenance in the schema metadata is not a JSON object")
+    return prov
+
+
+def table_digest(path: str | Path) -> str:
+    """SHA-256 over the bytes of every file of the table (names relative to it, in order): the
+    identity that augment, train and evaluate record and check. Any rewrite of a part changes it."""
+    files = table_files(path)
+    base = Path(path) if Path(path).is_dir() else None
+    h = hashlib.sha256()
+    for f in files:
+        h.update((str(f.relative_to(base)) if base else "").encode() + b"\0")
+        try:
+            with f.open("rb") as fh:
+                h.update(hashlib.file_digest(fh, "sha256").digest())
+        except OSError as e:
+            raise LatmosDataError(f"{f}: cannot read ({e.strerror})") from None
+    return h.hexdigest()
 
 
 def _check_provenance(path: Path, prov: dict[str, Any], expect: dict[str, Any] | None) -> None:
@@ -205,18 +227,82 @@ def _check_provenance(path: Path, prov: dict[str, Any], expect: dict[str, Any] |
             raise LatmosDataError(f"{path}: provenance {key}={got!r} does not match the requested {want!r}")
 
 
+def _fill_parquet(f: Path, out: np.ndarray, dim: int) -> None:
+    """Decode the embedding column of Parquet file ``f`` into ``out`` (its rows), row groups in parallel."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    pf = pq.ParquetFile(f)
+    md = pf.metadata
+    starts = np.concatenate([[0], np.cumsum([md.row_group(i).num_rows for i in range(md.num_row_groups)])])
+    if starts[-1] != len(out):
+        raise LatmosDataError(f"{f}: {starts[-1]} embedding rows for {len(out)} metadata rows")
+
+    def one(i: int) -> None:
+        # each thread opens its own reader (ParquetFile is not thread-safe); arrow releases the GIL
+        col = pq.ParquetFile(f).read_row_group(i, columns=["embedding"], use_threads=False).column(0)
+        at = int(starts[i])
+        for chunk in col.chunks:
+            values = chunk.flatten().to_numpy(zero_copy_only=False)
+            out[at: at + len(chunk)] = values.reshape(-1, dim)
+            at += len(chunk)
+
+    threads = max(1, min(md.num_row_groups, os.cpu_count() or 1, 8))
+    if threads == 1:
+        for i in range(md.num_row_groups):
+            one(i)
+    else:
+        with ThreadPoolExecutor(threads) as pool:
+            list(pool.map(one, range(md.num_row_groups)))
+
+
+def _read_arrow(f: Path, dim: int) -> tuple[pa.Table, np.ndarray]:
+    """Metadata table and the memory-mapped (read-only, zero copy when in one chunk) embeddings."""
+    t = pa.ipc.open_file(pa.memory_map(str(f), "r")).read_all()
+    col = t.column("embedding")
+    if col.num_chunks == 1:
+        flat = col.chunk(0).flatten().to_numpy(zero_copy_only=True)
+        emb = flat.reshape(-1, dim)
+    else:
+        emb = np.empty((t.num_rows, dim), np.float32)
+        at = 0
+        for chunk in col.chunks:
+            emb[at: at + len(chunk)] = chunk.flatten().to_numpy(zero_copy_only=True).reshape(-1, dim)
+            at += len(chunk)
+    return t.select(META_COLUMNS), emb
+
+
+def check_finite(emb: np.ndarray, meta: pd.DataFrame | pa.Table, where: str | Path, row0: int = 0) -> None:
+    """Raise a one-line :class:`LatmosDataError` at the first row of ``emb`` holding NaN/inf."""
+    # one pass: a row sum is non-finite if any value is (or, rarely, on overflow: checked exactly)
+    with np.errstate(over="ignore", invalid="ignore"):
+        sums = emb.sum(axis=1, dtype=np.float32)
+    suspect = np.flatnonzero(~np.isfinite(sums))
+    if len(suspect) == 0:
+        return
+    bad = suspect[~np.isfinite(emb[suspect]).all(axis=1)]
+    if len(bad) == 0:
+        return
+    i = int(bad[0])
+    uid = meta["take_uid"][i]
+    idx = meta["segment_index"][i]
+    uid, idx = (uid.as_py(), idx.as_py()) if isinstance(meta, pa.Table) else (uid, idx)
+    raise LatmosDataError(f"{where}: embedding row {row0 + i} (take {uid}, segment {idx}) holds NaN/inf"
+                          f" ({len(bad)} such rows); re-extract the table")
+
+
 def read_segment_table(path: str | Path, expect: dict[str, Any] | None = None,
                        splits: list[str] | None = None) -> SegmentTable:
     """Read a segment table (file or directory of parts) into memory.
 
     Args:
-        path: a ``.parquet`` file or a directory of part files.
+        path: a ``.parquet`` / ``.arrow`` file or a directory of part files.
         expect: provenance keys that must match, e.g. ``{"source": "omnivore"}``; a mismatch raises
             :class:`LatmosDataError` naming the file and the key.
         splits: keep only these splits.
 
     Returns:
-        :class:`SegmentTable`; embeddings are one contiguous float32 array.
+        :class:`SegmentTable`; embeddings are one contiguous float32 array (read-only and
+        memory-mapped for a single ``.arrow`` file read whole), finite (checked).
     """
     files = table_files(path)
     provs = [read_provenance(f) for f in files]
@@ -225,44 +311,43 @@ def read_segment_table(path: str | Path, expect: dict[str, Any] | None = None,
         if p != comparable[0]:
             raise LatmosDataError(f"{f}: provenance differs from the other parts of {path}")
     _check_provenance(Path(path), provs[0], expect)
-    try:
-        metas = [pq.read_table(f, columns=META_COLUMNS) for f in files]
-        meta_table = pa.concat_tables(metas) if len(metas) > 1 else metas[0]
-        dim = pq.read_schema(files[0]).field("embedding").type.list_size
-    except Exception as e:
-        raise LatmosDataError(f"{path}: unreadable Parquet ({e})") from None
-    keep = None
+    dims, counts = [], []
+    for f in files:
+        try:
+            dims.append(int(_schema(f).field("embedding").type.list_size))
+            counts.append(pq.ParquetFile(f).metadata.num_rows if f.suffix != ".arrow" else None)
+        except (KeyError, AttributeError):
+            raise LatmosDataError(f"{f}: no fixed-size embedding column (not a segment table)") from None
+        except (pa.ArrowException, OSError) as e:
+            raise LatmosDataError(f"{f}: unreadable ({_first_line(e)})") from None
+        if dims[-1] != dims[0]:
+            raise LatmosDataError(f"{f}: embedding dim {dims[-1]} differs from the other parts ({dims[0]})")
+    dim = dims[0]
+    # several Parquet parts decode straight into one preallocated array (peak ~1x the embeddings)
+    total = sum(counts) if len(files) > 1 and None not in counts else None
+    out = np.empty((total, dim), np.float32) if total is not None else None
+    metas, embs, at = [], [], 0
+    for f in files:
+        try:
+            if f.suffix == ".arrow":
+                m, e = _read_arrow(f, dim)
+            else:
+                m = pq.read_table(f, columns=META_COLUMNS)
+                e = out[at: at + m.num_rows] if out is not None else np.empty((m.num_rows, dim), np.float32)
+                _fill_parquet(f, e, dim)
+        except (pa.ArrowException, OSError, KeyError) as e:
+            raise LatmosDataError(f"{f}: unreadable ({_first_line(e)})") from None
+        check_finite(e, m, f)
+        metas.append(m)
+        embs.append(e)
+        at += m.num_rows
+    meta_table = pa.concat_tables(metas) if len(metas) > 1 else metas[0]
+    emb = out if out is not None else np.concatenate(embs) if len(embs) > 1 else embs[0]
+    del embs
     if splits is not None:
         keep = np.isin(meta_table.column("split").to_numpy(zero_copy_only=False), splits)
         meta_table = meta_table.filter(pa.array(keep))
-    # Embeddings stream batch by batch into one preallocated array: peak memory stays ~1x the data.
-    emb = np.empty((meta_table.num_rows, dim), dtype=np.float32) if len(files) > 1 or keep is not None else None
-    at = src = 0
-    for f in files:
-        n_rows = pq.ParquetFile(f).metadata.num_rows
-        cached = _read_cache(f, (pq.read_schema(f).metadata or {}).get(DIGEST_KEY), n_rows, dim)
-        if cached is not None:
-            block = cached if keep is None else cached[keep[src: src + n_rows]]
-            src += n_rows
-            if emb is None:
-                emb = block  # one part, no filter: the memory-mapped array itself (zero copy)
-            else:
-                emb[at: at + len(block)] = block
-            at += len(block)
-            continue
-        if emb is None:
-            emb = np.empty((meta_table.num_rows, dim), dtype=np.float32)
-        try:
-            batches = pq.ParquetFile(f).iter_batches(batch_size=16384, columns=["embedding"])
-            for batch in batches:
-                block = batch.column(0).flatten().to_numpy(zero_copy_only=False).reshape(-1, dim)
-                if keep is not None:
-                    block = block[keep[src: src + len(block)]]
-                src += batch.num_rows
-                emb[at: at + len(block)] = block
-                at += len(block)
-        except (pa.ArrowException, OSError) as e:
-            raise LatmosDataError(f"{f}: unreadable embedding column ({e})") from None
+        emb = emb[keep]
     meta = meta_table.to_pandas()
     for c in ("step_unique_id",):
         meta[c] = meta[c].astype("Int32")

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
 import pyarrow.dataset as pads
+import pyarrow.parquet as pq
 import pytest
 
 from pipeline.core.errors import LatmosDataError
 from pipeline.egoexo import Segment, Take, takes_to_frame
-from pipeline.egoexo.store import read_provenance, read_segment_table, write_segment_table
+from pipeline.egoexo.store import ROW_GROUP, read_provenance, read_segment_table, table_digest, write_segment_table
 
 
 def _meta(n_takes=3, n=4, split="train"):
@@ -67,24 +69,67 @@ def test_bad_tables(tmp_path):
         read_segment_table(tmp_path / "nope.parquet")
 
 
-def test_embedding_cache(tmp_path):
-    from pipeline.egoexo.store import cache_path
-
+def test_no_side_file_and_old_side_files_are_ignored(tmp_path):
     meta = _meta(2, 3)
     emb = np.random.default_rng(2).standard_normal((len(meta), 8)).astype(np.float32)
     p = write_segment_table(tmp_path / "t.parquet", meta, emb, {"source": "x"})
-    c = cache_path(p)
-    assert c.is_file()
-    t = read_segment_table(p)
-    assert np.array_equal(t.embeddings, emb) and not t.embeddings.flags.writeable  # memory-mapped cache
-    c.unlink()  # no cache: decode Parquet
+    assert sorted(f.name for f in tmp_path.iterdir()) == ["t.parquet"]  # nothing beside the table
+    # an old version's hidden cache holding other embeddings (the table rewritten by another tool
+    # kept its schema metadata): the reader returns the file's own embeddings
+    stale = emb + 1
+    w = pa.ipc.new_file(str(tmp_path / ".t.embeddings.arrow"), pa.schema([("embedding", pa.float32())]))
+    w.write_batch(pa.record_batch([pa.array(stale.reshape(-1))], names=["embedding"]))
+    w.close()
     assert np.array_equal(read_segment_table(p).embeddings, emb)
-    write_segment_table(tmp_path / "t.parquet", meta, emb, {"source": "x"})
-    emb2 = emb + 1
-    write_segment_table(tmp_path / "u.parquet", meta, emb2, {"source": "x"})
-    cache_path(tmp_path / "u.parquet").replace(c)  # a stale cache (other digest) is ignored
-    assert np.array_equal(read_segment_table(p).embeddings, emb)
+    assert np.array_equal(read_segment_table(tmp_path).embeddings, emb)  # a directory: the cache is no part
     assert np.array_equal(read_segment_table(p, splits=["train"]).embeddings, emb)
+
+
+@pytest.mark.parametrize("rows", [5, ROW_GROUP * 2 + 3])
+def test_arrow_ipc_format_reads_like_parquet(tmp_path, rows):
+    meta = pd.concat([_meta(1, 1)] * rows, ignore_index=True)
+    emb = np.random.default_rng(3).standard_normal((rows, 6)).astype(np.float32)
+    a = read_segment_table(write_segment_table(tmp_path / "t.arrow", meta, emb, {"source": "x"}))
+    b = read_segment_table(write_segment_table(tmp_path / "t.parquet", meta, emb, {"source": "x"}))
+    assert np.array_equal(a.embeddings, emb) and np.array_equal(b.embeddings, emb)
+    assert a.meta.equals(b.meta) and a.provenance == b.provenance
+    assert pq.ParquetFile(tmp_path / "t.parquet").metadata.num_row_groups == -(-rows // ROW_GROUP)
+    with pytest.raises(LatmosDataError, match=r"\.parquet or \.arrow"):
+        write_segment_table(tmp_path / "t.npy", meta, emb, {})
+
+
+@pytest.mark.parametrize("fmt", ["parquet", "arrow"])
+def test_non_finite_embedding_row_refused_on_read(tmp_path, fmt):
+    meta = _meta(2, 3)
+    emb = np.random.default_rng(4).standard_normal((len(meta), 8)).astype(np.float32)
+    p = write_segment_table(tmp_path / f"t.{fmt}", meta, emb, {"source": "x"})
+    # another tool rewrites the file with one NaN row, keeping the schema metadata
+    t = (pq.read_table(p) if fmt == "parquet" else pa.ipc.open_file(str(p)).read_all())
+    bad = emb.copy()
+    bad[4, 2] = np.nan
+    col = pa.FixedSizeListArray.from_arrays(pa.array(bad.reshape(-1)), type=t.schema.field("embedding").type)
+    t = t.set_column(t.schema.get_field_index("embedding"), t.schema.field("embedding"), col)
+    if fmt == "parquet":
+        pq.write_table(t, p)
+    else:
+        with pa.OSFile(str(p), "wb") as sink, pa.ipc.new_file(sink, t.schema) as w:
+            w.write_table(t)
+    uid, seg = meta["take_uid"][4], meta["segment_index"][4]
+    with pytest.raises(LatmosDataError, match=rf"t\.{fmt}: embedding row 4 \(take {uid}, segment {seg}\) holds NaN/inf"):
+        read_segment_table(p)
+    # huge but finite values whose row sum overflows are no error
+    big = np.full((len(meta), 8), 3e38, np.float32)
+    assert np.isfinite(read_segment_table(write_segment_table(tmp_path / f"b.{fmt}", meta, big, {})).embeddings).all()
+
+
+def test_table_digest_changes_with_any_rewrite(tmp_path):
+    meta = _meta(2, 3)
+    emb = np.random.default_rng(5).standard_normal((len(meta), 8)).astype(np.float32)
+    p = write_segment_table(tmp_path / "t.parquet", meta, emb, {"source": "x"})
+    d = table_digest(p)
+    assert table_digest(write_segment_table(tmp_path / "t.parquet", meta, emb, {"source": "x"})) == d  # deterministic
+    write_segment_table(tmp_path / "t.parquet", meta, emb * 2, {"source": "x"})
+    assert table_digest(p) != d
 
 
 def test_atomic_writes_get_the_umask_mode_not_mkstemps_private_one(tmp_path):
