@@ -2,8 +2,10 @@
 
 1. Negative synthesis: the vectorised :func:`pipeline.job.augment.synthesize` vs a straightforward
    per-take Python loop doing identical work (same pools, same prefix-validity rejection).
-2. Loading a 100k × 1536 segment table into a contiguous float32 array vs reading the same bytes
-   raw (``np.fromfile``), each in a fresh process, with peak RSS relative to the data size.
+2. Loading a 100k × 1536 segment table (``.parquet`` and the ``.arrow`` second format, no side
+   file) into a contiguous float32 array and touching every value, vs reading the same bytes raw
+   (``np.fromfile``), each in a fresh process, with peak RSS relative to the embeddings' size
+   (goals: >= 0.5 x raw speed, peak <= 1.3 x).
 3. Training throughput (sequences/s) of the acceptance model on the embedded default's shape.
 
 Run: ``python benchmarks/bench_pipeline.py [--rows 100000] [--takes 3000]``.
@@ -119,24 +121,30 @@ def bench_load(n: int, d: int = 1536) -> dict:
                              "start_time": np.arange(n) * 1.0, "end_time": np.arange(n) * 1.0 + 0.5,
                              "step_unique_id": pd.array(np.arange(n) % 300, dtype="Int32"), "step_name": None,
                              "step_description": None, "is_essential": pd.array([True] * n, dtype="boolean")})
-        table, raw = Path(tmp) / "t.parquet", Path(tmp) / "raw.f32"
-        t = time.perf_counter()
-        write_segment_table(table, meta, emb, {"source": "bench"})
-        t_write = time.perf_counter() - t
+        raw = Path(tmp) / "raw.f32"
+        tables = {fmt: Path(tmp) / f"t.{fmt}" for fmt in ("parquet", "arrow")}
+        write_s = {}
+        for fmt, table in tables.items():
+            t = time.perf_counter()
+            write_segment_table(table, meta, emb, {"source": "bench"})
+            write_s[fmt] = round(time.perf_counter() - t, 2)
         emb.tofile(raw)
         data_mb = emb.nbytes / 2**20
         del emb
         res = {}
-        for mode, path in (("raw", raw), ("table", table)):
+        for key, mode, path in (("raw", "raw", raw), *((f, "table", tables[f]) for f in tables)):
             runs = [json.loads(subprocess.run([sys.executable, "-c", _LOAD, mode, str(path), str(n), str(d)],
                                               capture_output=True, text=True, check=True).stdout) for _ in range(3)]
-            res[mode] = min(runs, key=lambda r: r["seconds"])
-        return {"rows": n, "dim": d, "data_mb": round(data_mb, 1), "parquet_mb": round(table.stat().st_size / 2**20, 1),
-                "write_s": round(t_write, 2), "raw_read_s": round(res["raw"]["seconds"], 3),
-                "table_read_s": round(res["table"]["seconds"], 3),
-                "table_vs_raw_speed": round(res["raw"]["seconds"] / res["table"]["seconds"], 2),
-                "table_peak_rss_over_data": round(res["table"]["peak_rss_mb"] / data_mb, 2),
-                "raw_peak_rss_over_data": round(res["raw"]["peak_rss_mb"] / data_mb, 2)}
+            res[key] = min(runs, key=lambda r: r["seconds"])
+        out = {"rows": n, "dim": d, "data_mb": round(data_mb, 1), "raw_read_s": round(res["raw"]["seconds"], 3),
+               "raw_peak_rss_over_data": round(res["raw"]["peak_rss_mb"] / data_mb, 2)}
+        for fmt, table in tables.items():
+            r = res[fmt]
+            out[fmt] = {"file_mb": round(table.stat().st_size / 2**20, 1), "write_s": write_s[fmt],
+                        "read_s": round(r["seconds"], 3),
+                        "vs_raw_speed": round(res["raw"]["seconds"] / r["seconds"], 2), "goal_speed": ">= 0.5",
+                        "peak_rss_over_data": round(r["peak_rss_mb"] / data_mb, 2), "goal_peak": "<= 1.3"}
+        return out
 
 
 def bench_train(epochs: int = 2) -> dict:

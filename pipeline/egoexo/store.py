@@ -147,7 +147,7 @@ def write_segment_table(path: str | Path, meta: pd.DataFrame, embeddings: np.nda
     with atomic_path(path) as tmp:
         if path.suffix == ".arrow":
             with pa.OSFile(str(tmp), "wb") as sink, pa.ipc.new_file(sink, table.schema) as w:
-                w.write_table(table, max_chunksize=ROW_GROUP)
+                w.write_table(table.combine_chunks())  # one batch: read back zero copy
         else:
             compression = {c: "zstd" for c in META_COLUMNS} | {"embedding": "none"}
             pq.write_table(table, tmp, compression=compression,
