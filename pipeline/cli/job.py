@@ -32,7 +32,8 @@ def _cmd_extract(args: argparse.Namespace) -> int:
 def _cmd_augment(args: argparse.Namespace) -> int:
     from pipeline.job.run import augment_stage
 
-    _print(augment_stage(args.features, args.out, args.k_train, args.k_val, args.mode, args.seed, args.swap_prob))
+    _print(augment_stage(args.features, args.out, args.k_train, args.k_val, args.mode, args.seed, args.swap_prob,
+                        force=args.force))
     return 0
 
 
@@ -54,7 +55,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if args.devices is not None:
         cfg.train.devices = int(args.devices) if str(args.devices).isdigit() else args.devices
     res = train_stage(args.features, args.augment, args.out, cfg.model, cfg.train, cfg.seed, ckpt_path=args.ckpt_path,
-                      progress=not args.no_progress)
+                      progress=not args.no_progress, force=args.force)
     _print(res)
     return 0
 
@@ -63,7 +64,7 @@ def _cmd_keystep(args: argparse.Namespace) -> int:
     from pipeline.job.run import keystep_stage
 
     cfg = _load(args)
-    res = keystep_stage(args.features, args.model, args.out, cfg.keystep, cfg.seed, root=args.root)
+    res = keystep_stage(args.features, args.model, args.out, cfg.keystep, cfg.seed, root=args.root, force=args.force)
     _print({k: v for k, v in res.items() if k in ("keystep", "keystep_benchmark", "keystep_benchmark_info")})
     return 0
 
@@ -71,7 +72,7 @@ def _cmd_keystep(args: argparse.Namespace) -> int:
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from pipeline.job.run import evaluate_stage
 
-    m = evaluate_stage(args.features, args.model, args.augment, args.out, train_dir=args.train_dir)
+    m = evaluate_stage(args.features, args.model, args.augment, args.out, train_dir=args.train_dir, force=args.force)
     _print({"acceptance": m["acceptance"], **{k: m[k] for k in ("keystep", "keystep_benchmark") if k in m}})
     return 0
 
@@ -82,7 +83,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, {"seed": args.seed, "data.root": args.root, "data.source": args.source,
                                     "data.features": args.features, "train.max_epochs": args.max_epochs})
     m = run_pipeline(cfg, args.out, progress=not args.no_progress,
-                     expect_source=args.source if args.features else None)
+                     expect_source=args.source if args.features else None, force=args.force)
     acc = m["acceptance"]["val"]
     short = {"acceptance.val.step_accuracy": acc["step_accuracy"], "acceptance.val.auroc": acc["auroc"],
              "acceptance.val.sequence_accuracy": acc["sequence_accuracy"]}
@@ -94,6 +95,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
     short["seconds"] = m["timings_seconds"]["total"]
     _print(short)
     return 0
+
+
+def _add_force(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--force", action="store_true",
+                   help="clear an output directory that holds another stage's, input's or config's output")
 
 
 def add_subparser(sub) -> None:
@@ -117,6 +123,7 @@ def add_subparser(sub) -> None:
     p.add_argument("--swap-prob", type=float, default=0.5,
                    help="training only: probability of swapping a real segment for another of the same step")
     p.add_argument("--seed", type=int, default=0)
+    _add_force(p)
     p.set_defaults(func=_cmd_augment)
 
     p = sub.add_parser("train", help="train the acceptance model (Lightning)")
@@ -130,6 +137,7 @@ def add_subparser(sub) -> None:
     p.add_argument("--precision")
     p.add_argument("--ckpt-path", help="resume from this Lightning checkpoint (e.g. OUT/checkpoints/last.ckpt)")
     p.add_argument("--no-progress", action="store_true")
+    _add_force(p)
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("keystep", help="frozen-backbone key-step head + single-segment baseline")
@@ -138,12 +146,14 @@ def add_subparser(sub) -> None:
     p.add_argument("--out", required=True)
     p.add_argument("--root", help="Ego-Exo4D root with annotations/keystep_benchmark (278-class benchmark)")
     p.add_argument("--config", default="demo"), p.add_argument("--seed", type=int)
+    _add_force(p)
     p.set_defaults(func=_cmd_keystep)
 
     p = sub.add_parser("evaluate", help="acceptance metrics + report (merges keystep results in OUT/keystep)")
     p.add_argument("--features", required=True), p.add_argument("--model", required=True)
     p.add_argument("--augment", required=True), p.add_argument("--out", required=True, help="run directory")
     p.add_argument("--train-dir", help="train stage directory (for curves); default OUT/train")
+    _add_force(p)
     p.set_defaults(func=_cmd_evaluate)
 
     p = sub.add_parser("run", help="every stage end to end (embedded default when --root/--features are absent)")
@@ -155,4 +165,5 @@ def add_subparser(sub) -> None:
     p.add_argument("--seed", type=int)
     p.add_argument("--max-epochs", type=int)
     p.add_argument("--no-progress", action="store_true")
+    _add_force(p)
     p.set_defaults(func=_cmd_run)

@@ -37,6 +37,7 @@ from pipeline.egoexo.store import SegmentTable, read_segment_table, write_segmen
 from pipeline.job.augment import read_sequences, synthesize, take_sequences, write_sequences
 from pipeline.job.config import ModelSection, RunConfig, load_config
 from pipeline.job.evaluate import acceptance_metrics, acceptance_scores
+from pipeline.job.guards import check_rows, features_digest, guarded
 from pipeline.job.keystep import (
     KeystepConfig,
     LabelSpace,
@@ -66,8 +67,9 @@ def extract_stage(source: str, root: str | Path, out: str | Path, progress: bool
     return summary.as_dict()
 
 
+@guarded("augment")
 def augment_stage(features: str | Path, out_dir: str | Path, k_train: int = 2, k_val: int = 1,
-                  mode: str = "uniform", seed: int = 0, swap_prob: float = 0.5) -> dict[str, Any]:
+                  mode: str = "uniform", seed: int = 0, swap_prob: float = 0.5, force: bool = False) -> dict[str, Any]:
     """Synthesize negatives for the train and val splits of a segment table.
 
     Training negatives use ``seed``; validation negatives use a fixed derived seed (``seed + 10007``)
@@ -93,12 +95,14 @@ def _model_config(section: ModelSection, dim: int, provenance: dict[str, Any]) -
     # ModelSection's fields are TaskModelConfig fields (minus obs_shape/meta, which come from the data)
     return TaskModelConfig(obs_shape=[dim], **asdict(section),
                            meta={"feature_source": provenance.get("source"), "modality": provenance.get("modality"),
-                                 "feature_model": provenance.get("model")})
+                                 "feature_model": provenance.get("model"),
+                                 "features_sha256": provenance.get("features_sha256")})
 
 
+@guarded("train")
 def train_stage(features: str | Path, augment_dir: str | Path, out_dir: str | Path, model: ModelSection,
                 train: TrainConfig, seed: int = 0, ckpt_path: str | Path | None = None,
-                progress: bool = True) -> dict[str, Any]:
+                progress: bool = True, force: bool = False) -> dict[str, Any]:
     """Train the acceptance model on the sequence tables; the model lands in ``out_dir/model``."""
     table = read_segment_table(features)
     tr = read_sequences(Path(augment_dir) / "train.parquet")
@@ -121,7 +125,8 @@ def train_stage(features: str | Path, augment_dir: str | Path, out_dir: str | Pa
         def resample(epoch: int):
             return synthesize(table.meta, "train", k=k, mode=mode, seed=seed + 1_000_003 * epoch, swap_prob=swap)
 
-    res = fit_acceptance(table.embeddings, tr, va, _model_config(model, table.dim, table.provenance), train,
+    prov = {**table.provenance, "features_sha256": features_digest(features)}
+    res = fit_acceptance(table.embeddings, tr, va, _model_config(model, table.dim, prov), train,
                          out_dir, seed=seed, ckpt_path=ckpt_path, progress=progress, resample_train=resample)
     return {"model_dir": str(res.model_dir), "val": res.val_metrics, "epochs": res.epochs,
             "resampled_negatives": resample is not None,
@@ -136,8 +141,10 @@ def _head_eval(train_x: np.ndarray, train_y: np.ndarray, groups: np.ndarray, val
                            "epochs": fitted.epochs}
 
 
+@guarded("keystep")
 def keystep_stage(features: str | Path, model_dir: str | Path, out_dir: str | Path, config: KeystepConfig,
-                  seed: int = 0, root: str | Path | None = None, progress: bool = True) -> dict[str, Any]:
+                  seed: int = 0, root: str | Path | None = None, progress: bool = True,
+                  force: bool = False) -> dict[str, Any]:
     """Fit the frozen-backbone key-step head and the single-segment baseline; evaluate on val.
 
     Both label spaces: the training split's step ids, and (when ``root`` holds the benchmark files)
@@ -253,8 +260,10 @@ def _benchmark_test_predictions(root: str | Path, table: SegmentTable, model: Ta
             "test_segments_without_features": int((~ok).sum())}
 
 
+@guarded("evaluate")
 def evaluate_stage(features: str | Path, model_dir: str | Path, augment_dir: str | Path, run_dir: str | Path,
-                   keystep: dict[str, Any] | None = None, train_dir: str | Path | None = None) -> dict[str, Any]:
+                   keystep: dict[str, Any] | None = None, train_dir: str | Path | None = None,
+                   force: bool = False) -> dict[str, Any]:
     """Acceptance metrics on val (and train) sequences, merge key-step results, write the report."""
     from pipeline.job.report import write_report
 
@@ -265,6 +274,7 @@ def evaluate_stage(features: str | Path, model_dir: str | Path, augment_dir: str
     scores = {}
     for split in ("val", "train"):
         seqs = read_sequences(Path(augment_dir) / f"{split}.parquet")
+        check_rows(int(seqs.rows.max(initial=-1)), int(seqs.rows.min(initial=0)), len(table), Path(augment_dir) / f"{split}.parquet", features)
         p = acceptance_scores(model, table.embeddings, seqs)
         metrics["acceptance"][split] = acceptance_metrics(p, seqs)
         scores[split] = (seqs, p)
@@ -295,8 +305,9 @@ def read_provenance_checked(features: str | Path, source: str | None) -> dict[st
     return prov
 
 
+@guarded("run")
 def run_pipeline(config: RunConfig, out: str | Path, progress: bool = True,
-                 expect_source: str | None = None) -> dict[str, Any]:
+                 expect_source: str | None = None, force: bool = False) -> dict[str, Any]:
     """Run every stage into ``out``; with no ``data.root``/``data.features`` generate the embedded
     default world first. Returns the metrics (also in ``out/metrics.json``).
 
