@@ -10,6 +10,7 @@ DDP works unchanged), trains, reloads the best checkpoint and writes the model w
 from __future__ import annotations
 
 import math
+import random
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -21,19 +22,20 @@ import numpy as np
 import pandas as pd
 import torch
 import torch.nn.functional as F
+from lightning.fabric.utilities.exceptions import MisconfigurationException
 from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger
 from torchmetrics import MeanMetric, MetricCollection
 from torchmetrics.classification import BinaryAccuracy, BinaryAUROC
 
-from pipeline.core.errors import LatmosConfigError
+from pipeline.core.errors import LatmosConfigError, LatmosModelError, require_int
 from pipeline.core.io import atomic_path, atomic_write_json
 from pipeline.core.model import TaskModel, TaskModelConfig
 from pipeline.core.optim import lr_factor
 from pipeline.job.augment import SequenceSet
 from pipeline.job.datamodule import IGNORE, SequenceDataModule
 
-__all__ = ["TrainConfig", "TrainResult", "AcceptanceModule", "fit_acceptance"]
+__all__ = ["TrainConfig", "TrainResult", "AcceptanceModule", "fit_acceptance", "check_checkpoint", "RNGStateCallback"]
 
 
 @dataclass
@@ -57,6 +59,9 @@ class TrainConfig:
     deterministic: bool = True
     resample_negatives: bool = True  # fresh training negatives every epoch (validation stays fixed)
     feature_noise: float = 0.0  # training only: add N(0, (feature_noise * per-dim std)^2) to observations
+    # epochs the LR schedule spans (None: max_epochs). Training in parts (2 epochs, then resumed to
+    # 4) equals one 4-epoch run only when the first part already used the 4-epoch schedule.
+    schedule_epochs: int | None = None
 
 
 @dataclass
@@ -145,13 +150,93 @@ class AcceptanceModule(L.LightningModule):
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
 
-def _merge_resumed_log(log_csv: Path, previous: pd.DataFrame) -> None:
-    """Lightning's CSVLogger rewrites metrics.csv on resume; put the epochs before the resume back."""
-    new = pd.read_csv(log_csv) if log_csv.is_file() else previous.iloc[:0]
-    start = new["epoch"].min() if len(new) else np.inf
-    merged = pd.concat([previous[previous["epoch"] < start], new], ignore_index=True)
-    with atomic_path(log_csv) as tmp:
-        merged.to_csv(tmp, index=False)
+def _log_parts(log_dir: Path) -> list[Path]:
+    return sorted(log_dir.glob("part-*/metrics.csv"), key=lambda f: int(f.parent.name.split("-")[1]))
+
+
+def _merge_log_parts(log_dir: Path) -> None:
+    """``logs/metrics.csv`` from every (re)start's ``logs/part-<k>/metrics.csv``: a later part
+    replaces the epochs it ran again (a resume restarts the interrupted epoch)."""
+    merged = None
+    for f in _log_parts(log_dir):
+        try:
+            part = pd.read_csv(f)
+        except (pd.errors.EmptyDataError, pd.errors.ParserError):
+            continue  # a part killed before its first row
+        if merged is None or not len(part):
+            merged = part if merged is None else merged
+            continue
+        merged = pd.concat([merged[merged["epoch"] < part["epoch"].min()], part], ignore_index=True)
+    if merged is not None:
+        with atomic_path(log_dir / "metrics.csv") as tmp:
+            merged.to_csv(tmp, index=False)
+
+
+class RNGStateCallback(L.Callback):
+    """Saves the torch / numpy / python RNG states in every checkpoint and restores them on resume,
+    so a resumed run draws what the uninterrupted one would (dropout, feature noise)."""
+
+    def on_save_checkpoint(self, trainer, pl_module, checkpoint: dict[str, Any]) -> None:
+        kind, keys, pos, has_gauss, gauss = np.random.get_state()
+        checkpoint["latmos_rng"] = {
+            "torch": torch.get_rng_state(), "numpy": [kind, torch.from_numpy(keys.astype(np.int64)), pos, has_gauss, gauss],
+            "python": list(random.getstate()[1]), "python_version": random.getstate()[0],
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []}
+
+    def on_load_checkpoint(self, trainer, pl_module, checkpoint: dict[str, Any]) -> None:
+        st = checkpoint.get("latmos_rng")
+        if st is None:
+            return
+        torch.set_rng_state(st["torch"])
+        kind, keys, pos, has_gauss, gauss = st["numpy"]
+        np.random.set_state((kind, keys.numpy().astype(np.uint32), pos, has_gauss, gauss))
+        random.setstate((st["python_version"], tuple(st["python"]), None))
+        if st["cuda"] and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(st["cuda"])
+
+
+def check_checkpoint(ckpt_path: str | Path, module: L.LightningModule) -> None:
+    """Before Lightning sees it: the checkpoint exists, loads with ``weights_only=True`` (no pickled
+    code) and holds this module's architecture (same config, same parameter names and shapes)."""
+    import pickle
+
+    ckpt = Path(ckpt_path)
+    if not ckpt.is_file():
+        raise LatmosModelError(f"{ckpt}: checkpoint not found")
+    try:
+        state = torch.load(ckpt, map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, AttributeError, TypeError) as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise LatmosModelError(f"{ckpt}: not a loadable Lightning checkpoint (weights_only load refused: {first[:200]})") from None
+    if not isinstance(state, dict) or "state_dict" not in state:
+        raise LatmosModelError(f"{ckpt}: not a Lightning checkpoint (no state_dict)")
+    theirs = (state.get("hyper_parameters") or {}).get("model_config")
+    ours = module.hparams["model_config"]
+    if theirs != ours:
+        diff = sorted(k for k in set(ours) | set(theirs or {}) if (theirs or {}).get(k) != ours.get(k))
+        raise LatmosModelError(f"{ckpt}: a checkpoint of another architecture (differs in {', '.join(diff[:5])})")
+    steps = (state.get("hyper_parameters") or {}).get("total_steps")
+    if steps is not None and steps != module.hparams["total_steps"]:
+        import sys
+
+        print(f"warning: {ckpt}: its LR schedule spans {steps} steps, this run's {module.hparams['total_steps']}; "
+              "the resumed run follows the new schedule (set train.schedule_epochs to train in parts exactly)",
+              file=sys.stderr)
+    want = {k: tuple(v.shape) for k, v in module.state_dict().items()}
+    got = {k: tuple(v.shape) for k, v in state["state_dict"].items() if isinstance(v, torch.Tensor)}
+    if want != got:
+        raise LatmosModelError(f"{ckpt}: parameters do not match the model (names or shapes differ)")
+
+
+def _check_trainer_config(config: TrainConfig) -> None:
+    require_int("train.max_epochs", config.max_epochs, 1)
+    require_int("train.batch_size", config.batch_size, 1)
+    require_int("train.schedule_epochs", config.schedule_epochs, 1, none_ok=True)
+    if str(config.accelerator).lower() in ("gpu", "cuda") and not torch.cuda.is_available():
+        raise LatmosConfigError(f"train.accelerator: {config.accelerator!r} asked for, but this machine has no "
+                                "CUDA GPU (torch.cuda.is_available() is False); use cpu or auto")
+    if str(config.accelerator).lower() == "mps" and not torch.backends.mps.is_available():
+        raise LatmosConfigError("train.accelerator: 'mps' asked for, but MPS is not available here")
 
 
 def train_feature_std(embeddings: np.ndarray, train: SequenceSet) -> list[float]:
@@ -185,6 +270,7 @@ def fit_acceptance(embeddings: np.ndarray, train: SequenceSet, val: SequenceSet,
         raise LatmosConfigError(f"model obs_shape {model_config.obs_shape} does not match embedding dim {embeddings.shape[1]}")
     if len(train) == 0 or len(val) == 0:
         raise LatmosConfigError("training needs non-empty train and val sequence sets")
+    _check_trainer_config(config)
     out_dir = Path(out_dir)
     L.seed_everything(seed, workers=True, verbose=False)
     resample = resample_train if config.resample_negatives else None
@@ -193,26 +279,34 @@ def fit_acceptance(embeddings: np.ndarray, train: SequenceSet, val: SequenceSet,
     steps_per_epoch = math.ceil(math.ceil(len(train) / config.batch_size) / max(1, world))
     feature_std = train_feature_std(embeddings, train) if config.feature_noise > 0 else None
     module = AcceptanceModule(model_config.__dict__ | {"meta": dict(model_config.meta)}, config.lr,
-                              config.weight_decay, config.warmup_steps, steps_per_epoch * config.max_epochs,
+                              config.weight_decay, config.warmup_steps,
+                              steps_per_epoch * (config.schedule_epochs or config.max_epochs),
                               config.feature_noise, feature_std)
+    if ckpt_path:
+        check_checkpoint(ckpt_path, module)
     ckpt_cb = ModelCheckpoint(dirpath=out_dir / "checkpoints", filename="best", monitor=config.monitor,
                               mode="min" if config.monitor.endswith("loss") else "max", save_last=True)
     early = EarlyStopping(monitor=config.monitor, mode=ckpt_cb.mode, patience=config.patience)
-    logger = CSVLogger(out_dir, name="logs", version="")
-    trainer = L.Trainer(max_epochs=config.max_epochs, accelerator=config.accelerator, devices=config.devices,
-                        strategy=config.strategy, precision=config.precision, logger=logger,
-                        callbacks=[ckpt_cb, early], gradient_clip_val=config.gradient_clip,
-                        log_every_n_steps=config.log_every_n_steps, deterministic=config.deterministic,
-                        enable_progress_bar=progress, enable_model_summary=False, use_distributed_sampler=False,
-                        default_root_dir=out_dir, num_sanity_val_steps=0,
-                        reload_dataloaders_every_n_epochs=1 if resample else 0)
-    log_csv = out_dir / "logs" / "metrics.csv"
-    previous = pd.read_csv(log_csv) if ckpt_path and log_csv.is_file() else None
+    # every (re)start logs into its own part; logs/metrics.csv is their merge (no log is ever deleted)
+    log_dir = out_dir / "logs"
+    parts = _log_parts(log_dir) if ckpt_path else []
+    logger = CSVLogger(out_dir, name="logs", version=f"part-{len(parts)}")
+    try:
+        # the data order is a function of the epoch (dataloaders rebuilt every epoch), so a resumed
+        # run sees the batches and resampled negatives of an uninterrupted one
+        trainer = L.Trainer(max_epochs=config.max_epochs, accelerator=config.accelerator, devices=config.devices,
+                            strategy=config.strategy, precision=config.precision, logger=logger,
+                            callbacks=[ckpt_cb, early, RNGStateCallback()], gradient_clip_val=config.gradient_clip,
+                            log_every_n_steps=config.log_every_n_steps, deterministic=config.deterministic,
+                            enable_progress_bar=progress, enable_model_summary=False, use_distributed_sampler=False,
+                            default_root_dir=out_dir, num_sanity_val_steps=0, reload_dataloaders_every_n_epochs=1)
+    except (MisconfigurationException, ValueError) as e:
+        raise LatmosConfigError(f"train: invalid Trainer settings ({str(e).splitlines()[0]})") from None
     t0 = time.perf_counter()
-    trainer.fit(module, datamodule=dm, ckpt_path=str(ckpt_path) if ckpt_path else None)
+    trainer.fit(module, datamodule=dm, ckpt_path=str(ckpt_path) if ckpt_path else None, weights_only=True)
     fit_seconds = time.perf_counter() - t0
-    if previous is not None and trainer.is_global_zero:
-        _merge_resumed_log(log_csv, previous)
+    if trainer.is_global_zero:
+        _merge_log_parts(log_dir)
     best = Path(ckpt_cb.best_model_path) if ckpt_cb.best_model_path else None
     # Final validation of the best weights, outside the training logger (so curves stay per epoch).
     evaluator = L.Trainer(accelerator=config.accelerator, devices=config.devices, strategy=config.strategy,
