@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -44,6 +45,7 @@ import pandas as pd
 from feature_extractors.base import TakeResult, get_extractor
 from pipeline.core.errors import LatmosConfigError, LatmosDataError
 from pipeline.core.io import atomic_write_json, read_json
+from pipeline.core.outdir import os_error
 from pipeline.core.progress import progress_bar
 from pipeline.egoexo.readers import SkipLog, Take, load_keystep_takes, takes_to_frame
 from pipeline.egoexo.store import read_segment_table, write_segment_table
@@ -249,9 +251,15 @@ def extract_features(source: str, root: str | Path, out: str | Path, splits: tup
     fingerprint = hashlib.sha256(json.dumps(identity, sort_keys=True, default=str).encode()).hexdigest()
 
     work = out.parent / f".{out.name}.parts" if single_file else out
-    if single_file and out.exists() and not work.exists():
-        pass  # a finished single-file table: rebuilt (the old behaviour: the file is overwritten atomically)
-    work.mkdir(parents=True, exist_ok=True)
+    if single_file and out.exists() and not work.exists() and not overwrite:
+        raise LatmosConfigError(f"{out}: a segment table is already there; use a new --out or overwrite")
+    try:
+        work.mkdir(parents=True, exist_ok=True)
+        probe = work / f".write-probe-{os.getpid()}"
+        probe.write_bytes(b"")  # a read-only or full output directory fails here, before any extraction
+        probe.unlink()
+    except OSError as e:
+        raise os_error(work, e) from None
     manifests = _read_manifests(work)
     foreign = [p for p, m in manifests if m.get("fingerprint") != fingerprint]
     if foreign:
@@ -304,7 +312,10 @@ def extract_features(source: str, root: str | Path, out: str | Path, splits: tup
                 bar.update(len(r.take.segments))
                 bar.set_postfix(takes=n_ok, failed=n_fail, refresh=False)
                 if not need[c]:
-                    records[c] = _finish_part(work, c, got.pop(c), shard_prov, manifest, own_path)
+                    try:  # disk full, permission: one line naming the path; atomic writes leave no partial part
+                        records[c] = _finish_part(work, c, got.pop(c), shard_prov, manifest, own_path)
+                    except OSError as e:
+                        raise os_error(work / _part_name(c), e) from None
             missing = [c for c in need if need[c]]
             if missing:
                 raise RuntimeError(f"source {source!r} did not yield every take (parts {missing[:5]})")
@@ -340,7 +351,10 @@ def extract_features(source: str, root: str | Path, out: str | Path, splits: tup
         tables = [read_segment_table(f) for f in files]
         meta = pd.concat([t.meta for t in tables], ignore_index=True)
         emb = np.concatenate([t.embeddings for t in tables])
-        write_segment_table(out, meta, emb, prov)
+        try:
+            write_segment_table(out, meta, emb, prov)
+        except OSError as e:
+            raise os_error(out, e) from None
         shutil.rmtree(work, ignore_errors=True)
         n_files = 1
     return ExtractSummary(out, n_takes, n_done, n_rows, skips, failed, time.perf_counter() - t0, n_resumed,

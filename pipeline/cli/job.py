@@ -6,6 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
+from pipeline.cli.common import positive_int
+
 __all__ = ["add_subparser"]
 
 
@@ -132,7 +134,7 @@ def add_subparser(sub) -> None:
     p.add_argument("--out", required=True, help="stage directory (checkpoints, logs, model/)")
     p.add_argument("--config", default="demo", help="packaged config name or YAML path (model/train sections)")
     p.add_argument("--seed", type=int)
-    p.add_argument("--max-epochs", type=int)
+    p.add_argument("--max-epochs", type=positive_int)
     p.add_argument("--accelerator"), p.add_argument("--devices"), p.add_argument("--strategy")
     p.add_argument("--precision")
     p.add_argument("--ckpt-path", help="resume from this Lightning checkpoint (e.g. OUT/checkpoints/last.ckpt)")
@@ -163,7 +165,7 @@ def add_subparser(sub) -> None:
     p.add_argument("--features", help="start from an existing segment table (e.g. from `latmos extract`)")
     p.add_argument("--out", required=True, help="run directory")
     p.add_argument("--seed", type=int)
-    p.add_argument("--max-epochs", type=int)
+    p.add_argument("--max-epochs", type=positive_int)
     p.add_argument("--no-progress", action="store_true")
     _add_force(p)
     p.set_defaults(func=_cmd_run)

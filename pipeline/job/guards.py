@@ -81,6 +81,24 @@ def check_rows(rows_max: int, rows_min: int, n: int, path: Path, features: Any) 
         raise LatmosDataError(f"{path}: row indices outside {features} ({n} rows); rerun augment")
 
 
+def check_negatives(augment_dir: Path, splits: tuple[str, ...]) -> None:
+    """Training and acceptance metrics need negatives: a table made with ``k = 0`` is refused."""
+    import pyarrow.parquet as pq
+
+    for split in splits:
+        f = augment_dir / f"{split}.parquet"
+        try:
+            dev = pq.read_table(f, columns=["deviation"]).column(0).to_numpy()
+        except FileNotFoundError:
+            raise LatmosDataError(f"{f}: sequence table not found") from None
+        except Exception as e:  # noqa: BLE001 - any unreadable file is one line
+            raise LatmosDataError(f"{f}: not a sequence table ({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+        if not (dev >= 0).any():
+            flag = "--k-train" if split == "train" else "--k-val"
+            raise LatmosDataError(f"{f}: no negative sequences (augmented with {flag} 0?); rerun augment with "
+                                  f"{flag} >= 1")
+
+
 # stage -> (output argument, compatible stages, clear keeps nested stage directories)
 _STAGES = {"augment": ("out_dir", (), False), "train": ("out_dir", (), False),
            "keystep": ("out_dir", (), False), "evaluate": ("run_dir", ("run",), True),
@@ -127,6 +145,7 @@ def guarded(stage: str) -> Callable[[F], F]:
                     inputs["augment"] = augment_digest(aug)
                     paths.append(aug)
                     _same_table(aug, _augment_features(aug), digest, p["features"], "augment tables")
+                    check_negatives(aug, ("train", "val") if stage == "train" else ("val",))
                 if "model_dir" in p:
                     md = Path(p["model_dir"])
                     inputs["model"] = model_digest(md)
