@@ -1,0 +1,280 @@
+"""The fault matrix: bad input and faults across the main job's commands, driven through
+``pipeline.cli.main`` in-process on the tiny world. Every case must exit 2 with one line
+``error: <file or flag>: <problem>`` (no traceback, no silent result) and change no existing output."""
+
+from __future__ import annotations
+
+import errno
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.cli import main
+
+
+def _rc(args: list[str]) -> int:
+    """Exit status of ``latmos ARGS`` in-process (usage errors exit through argparse)."""
+    try:
+        return main(args)
+    except SystemExit as e:
+        return int(e.code)
+
+
+def _snapshot(*dirs: Path) -> dict[str, str]:
+    out = {}
+    for d in dirs:
+        for f in sorted(Path(d).rglob("*")) if Path(d).is_dir() else [Path(d)]:
+            if f.is_file():
+                out[str(f)] = hashlib.sha256(f.read_bytes()).hexdigest()
+    return out
+
+
+class World:
+    """Shared inputs: the tiny table, its augment tables (k = 1, and k = 0), one trained tiny model,
+    another table of the same shape (other embeddings), one with a NaN row."""
+
+    def __init__(self, root: Path, table: Path, world: Path, cfg: Path) -> None:
+        self.root, self.table, self.world, self.cfg = root, table, world, cfg
+        self.aug, self.aug0, self.train = root / "aug", root / "aug0", root / "train"
+
+    def path(self, name: str) -> Path:
+        return self.root / name
+
+
+@pytest.fixture(scope="module")
+def w(tiny_table, tiny_world, tiny_config_yaml, tmp_path_factory) -> World:
+    from pipeline.egoexo.store import read_segment_table, write_segment_table
+
+    root = tmp_path_factory.mktemp("faults")
+    x = World(root, tiny_table, tiny_world, tiny_config_yaml)
+    assert main(["augment", "--features", str(tiny_table), "--out", str(x.aug), "--k-train", "1"]) == 0
+    assert main(["augment", "--features", str(tiny_table), "--out", str(x.aug0), "--k-train", "0", "--k-val", "0"]) == 0
+    assert main(["train", "--features", str(tiny_table), "--augment", str(x.aug), "--out", str(x.train), "--config",
+                 str(tiny_config_yaml), "--max-epochs", "1", "--no-progress"]) == 0
+    t = read_segment_table(tiny_table)
+    write_segment_table(root / "other.parquet", t.meta, t.embeddings[::-1].copy(), t.provenance)
+    (root / "nan").mkdir()
+    nan_table = root / "nan" / "segments.parquet"
+    shutil.copy(tiny_table, nan_table)
+    _rewrite_embedding_row(nan_table, 7, np.nan)
+    other_cfg = root / "other_cfg.yaml"
+    other_cfg.write_text(tiny_config_yaml.read_text().replace("hidden_dim: 32", "hidden_dim: 16"))
+    evil = root / "evil.ckpt"
+
+    class Evil:
+        def __reduce__(self):
+            return (os.system, ("echo pwned > " + str(root / "pwned"),))
+
+    torch.save({"state_dict": {}, "x": Evil()}, evil)
+    return x
+
+
+def _rewrite_embedding_row(path: Path, row: int, value: float) -> None:
+    """Another tool rewrites the table, schema metadata kept, one embedding value changed."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    t = pq.read_table(path)
+    emb = np.stack(t.column("embedding").to_numpy(zero_copy_only=False)).astype(np.float32)
+    emb[row, 0] = value
+    i = t.schema.get_field_index("embedding")
+    t = t.set_column(i, t.schema.field("embedding"),
+                     pa.FixedSizeListArray.from_arrays(pa.array(emb.reshape(-1)), type=t.schema.field("embedding").type))
+    pq.write_table(t, path)
+
+
+def _train(w: World, out: Path, *extra: str, features: Path | None = None, aug: Path | None = None) -> list[str]:
+    return ["train", "--features", str(features or w.table), "--augment", str(aug or w.aug), "--out", str(out),
+            "--config", str(w.cfg), "--no-progress", *extra]
+
+
+def _evaluate(w: World, out: Path, features: Path | None = None, aug: Path | None = None) -> list[str]:
+    return ["evaluate", "--features", str(features or w.table), "--model", str(w.train / "model"), "--augment",
+            str(aug or w.aug), "--out", str(out), "--train-dir", str(w.train)]
+
+
+def _bad_rows_aug(w: World) -> Path:
+    from pipeline.job.augment import read_sequences, write_sequences
+
+    d = w.path("aug_rows")
+    if not d.exists():
+        shutil.copytree(w.aug, d)
+        s = read_sequences(d / "val.parquet")
+        s.rows = s.rows + 100_000
+        write_sequences(d / "val.parquet", s)
+    return d
+
+
+def _foreign_dir(w: World) -> Path:
+    d = w.path("notes")
+    d.mkdir(exist_ok=True)
+    (d / "my_notes.txt").write_text("mine")
+    return d
+
+
+def _bad_manifest(w: World) -> Path:
+    d = w.path("badman")
+    d.mkdir(exist_ok=True)
+    (d / "MANIFEST.json").write_text("{not json")
+    return d
+
+
+# (id, argv builder, text the one-line error must hold: the file or flag and the problem)
+CASES: list[tuple[str, Callable[[World], list[str]], str]] = [
+    ("train-epochs-0", lambda w: _train(w, w.path("t1"), "--max-epochs", "0"), "--max-epochs: 0 is not >= 1"),
+    ("train-epochs-neg", lambda w: _train(w, w.path("t1"), "--max-epochs", "-1"), "--max-epochs: -1 is not >= 1"),
+    ("run-epochs-0", lambda w: ["run", "--out", str(w.path("r1")), "--max-epochs", "0"], "--max-epochs: 0 is not >= 1"),
+    ("train-k-train-0", lambda w: _train(w, w.path("t1"), aug=w.aug0), "aug0/train.parquet: no negative sequences"),
+    ("evaluate-k-val-0", lambda w: _evaluate(w, w.path("e1"), aug=w.aug0), "aug0/val.parquet: no negative sequences"),
+    ("train-other-table", lambda w: _train(w, w.path("t1"), features=w.path("other.parquet")),
+     "aug: augment tables made from another segment table"),
+    ("evaluate-other-table", lambda w: _evaluate(w, w.path("e1"), features=w.path("other.parquet")),
+     "aug: augment tables made from another segment table"),
+    ("keystep-other-table", lambda w: ["keystep", "--features", str(w.path("other.parquet")), "--model",
+                                       str(w.train / "model"), "--out", str(w.path("k1"))],
+     "model: model trained on tables made from another segment table"),
+    ("nan-row", lambda w: ["augment", "--features", str(w.path("nan") / "segments.parquet"), "--out",
+                           str(w.path("a1"))], "segments.parquet: embedding row 7 (take "),
+    ("evaluate-rows-outside", lambda w: _evaluate(w, w.path("e1"), aug=_bad_rows_aug(w)),
+     "aug_rows/val.parquet: row indices outside"),
+    ("train-into-augment-dir", lambda w: _train(w, w.aug), "aug: holds the output of stage 'augment'"),
+    ("augment-into-train-dir", lambda w: ["augment", "--features", str(w.table), "--out", str(w.train)],
+     "train: holds the output of stage 'train'"),
+    ("augment-other-config", lambda w: ["augment", "--features", str(w.table), "--out", str(w.aug), "--k-train", "3"],
+     "aug: holds augment output made with another config"),
+    ("train-into-foreign-files", lambda w: _train(w, _foreign_dir(w)), "notes: holds files that no latmos stage recorded"),
+    ("bad-manifest", lambda w: ["augment", "--features", str(w.table), "--out", str(_bad_manifest(w))],
+     "badman/MANIFEST.json: not a LATMOS manifest"),
+    ("ckpt-missing", lambda w: _train(w, w.path("t2"), "--ckpt-path", str(w.path("none.ckpt"))),
+     "none.ckpt: checkpoint not found"),
+    ("ckpt-other-architecture", lambda w: ["train", "--features", str(w.table), "--augment", str(w.aug), "--out",
+                                           str(w.path("t3")), "--config", str(w.path("other_cfg.yaml")), "--ckpt-path",
+                                           str(w.train / "checkpoints" / "last.ckpt"), "--no-progress"],
+     "last.ckpt: a checkpoint of another architecture (differs in hidden_dim"),
+    ("ckpt-malicious-pickle", lambda w: _train(w, w.path("t4"), "--ckpt-path", str(w.path("evil.ckpt"))),
+     "evil.ckpt: not a loadable Lightning checkpoint (weights_only load refused"),
+    ("features-missing", lambda w: ["augment", "--features", str(w.path("nope.parquet")), "--out", str(w.path("a2"))],
+     "nope.parquet: segment table not found"),
+    ("model-missing", lambda w: ["keystep", "--features", str(w.table), "--model", str(w.path("nomodel")), "--out",
+                                 str(w.path("k2"))], "nomodel: model directory not found"),
+    ("augment-dir-missing", lambda w: _evaluate(w, w.path("e2"), aug=w.path("noaug")),
+     "noaug/train.parquet: file not found"),
+    ("extract-over-table", lambda w: ["extract", "--source", "omnivore", "--root", str(w.world), "--out", str(w.table),
+                                      "--no-progress"], "segments.parquet: a segment table is already there"),
+]
+if not torch.cuda.is_available():
+    CASES.append(("train-gpu-on-cpu", lambda w: _train(w, w.path("t5"), "--accelerator", "gpu"),
+                  "train.accelerator: 'gpu' asked for, but this machine has no CUDA GPU"))
+
+
+@pytest.mark.parametrize("argv, expect", [c[1:] for c in CASES], ids=[c[0] for c in CASES])
+def test_fault(w, argv, expect, capsys):
+    args = argv(w)
+    guarded = [w.table, w.aug, w.aug0, w.train, w.path("other.parquet"), w.path("nan"), w.world]
+    before = _snapshot(*guarded)
+    capsys.readouterr()
+    assert _rc(args) == 2
+    err = capsys.readouterr().err.strip()
+    lines = [ln for ln in err.splitlines() if not ln.startswith("warning: ")]
+    assert len(lines) == 1 and lines[0].startswith("error: "), err
+    assert expect in lines[0], lines[0]
+    assert "Traceback" not in err
+    assert _snapshot(*guarded) == before  # no existing output changed
+    assert not w.path("pwned").exists()  # the malicious checkpoint never ran
+
+
+def test_disk_full_while_augmenting_leaves_nothing_looking_complete(w, monkeypatch, capsys):
+    import pyarrow.parquet as pq
+
+    def full(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device", str(a[1]))
+
+    monkeypatch.setattr(pq, "write_table", full)
+    out = w.path("full")
+    assert main(["augment", "--features", str(w.table), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and err.endswith(": no space left on the device") and "\n" not in err
+    assert not (out / "train.parquet").exists() and not list(out.glob(".*.tmp"))
+    assert json.loads((out / "MANIFEST.json").read_text())["status"] == "running"  # never "complete"
+
+
+def test_read_only_output_directory(w, monkeypatch, capsys):
+    real_mkdir = Path.mkdir
+
+    def ro(self, *a, **k):
+        if str(self).startswith(str(w.path("ro"))):
+            raise OSError(errno.EROFS, "Read-only file system", str(self))
+        return real_mkdir(self, *a, **k)
+
+    monkeypatch.setattr(Path, "mkdir", ro)
+    assert main(["augment", "--features", str(w.table), "--out", str(w.path("ro") / "aug")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"error: {w.path('ro') / 'aug'}: read-only file system"
+
+
+def test_a_second_run_into_a_locked_directory_is_refused(w, capsys):
+    out = w.path("locked")
+    out.mkdir()
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import fcntl, os, socket, sys, time\n"
+        f"fd = os.open({str(out / '.latmos.lock')!r}, os.O_RDWR | os.O_CREAT)\n"
+        "fcntl.flock(fd, fcntl.LOCK_EX)\n"
+        "os.write(fd, f'{os.getpid()} {socket.gethostname()}'.encode())\n"
+        "print('held', flush=True)\n"
+        "time.sleep(60)\n")], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        assert main(["augment", "--features", str(w.table), "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err == f"error: {out}: in use by another latmos run (pid {holder.pid} on {os.uname().nodename}); " \
+                      "wait for it to finish or use another --out"
+        assert sorted(p.name for p in out.iterdir()) == [".latmos.lock"]
+    finally:
+        holder.kill()
+        holder.wait()
+    # the holder died without cleaning up: its lock is stale and taken over
+    assert main(["augment", "--features", str(w.table), "--out", str(out)]) == 0
+    m = json.loads((out / "MANIFEST.json").read_text())
+    assert m["status"] == "complete" and f"stale lock of pid {holder.pid}" in m["lock_note"]
+    assert not (out / ".latmos.lock").exists()
+
+
+def test_force_clears_and_a_rerun_replaces(w, capsys):
+    d = _foreign_dir(w)
+    assert main(["augment", "--features", str(w.table), "--out", str(d), "--force"]) == 0
+    assert not (d / "my_notes.txt").exists() and (d / "train.parquet").is_file()
+    m = json.loads((d / "MANIFEST.json").read_text())
+    assert m["stage"] == "augment" and m["status"] == "complete" and len(m["inputs"]["features"]) == 64
+    (d / "stale_extra.txt").write_text("left by an older run of the same stage")
+    assert main(["augment", "--features", str(w.table), "--out", str(d)]) == 0  # same stage, inputs, config
+    assert not (d / "stale_extra.txt").exists()
+    # --force never deletes an input that lies inside the directory
+    inside = w.path("holds_input")
+    inside.mkdir()
+    shutil.copy(w.table, inside / "segments.parquet")
+    (inside / "x.txt").write_text("x")
+    capsys.readouterr()
+    assert main(["augment", "--features", str(inside / "segments.parquet"), "--out", str(inside), "--force"]) == 2
+    assert "clearing it would delete the input" in capsys.readouterr().err
+    assert (inside / "segments.parquet").is_file()
+
+
+def test_evaluate_into_a_run_directory_keeps_the_stage_directories(w, capsys):
+    run = w.path("evalrun")
+    assert main(["keystep", "--features", str(w.table), "--model", str(w.train / "model"), "--out",
+                 str(run / "keystep"), "--config", str(w.cfg)]) == 0
+    assert main(_evaluate(w, run)) == 0
+    assert (run / "metrics.json").is_file() and (run / "keystep" / "keystep_summary.json").is_file()
+    m = json.loads((run / "MANIFEST.json").read_text())
+    assert m["stage"] == "evaluate" and m["status"] == "complete" and set(m["inputs"]) == {"features", "model", "augment"}
+    time.sleep(0.01)
