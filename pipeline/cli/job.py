@@ -94,6 +94,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             short[f"{key}.val.top1_latent"] = m[key]["val"]["top1_latent"]
             short[f"{key}.val.top1_single"] = m[key]["val"]["top1_single"]
     short["report"] = str(Path(args.out) / "report.md")
+    short["skipped"] = {stage: sk for stage, sk in m.get("skips", {}).items() if sk}
     short["seconds"] = m["timings_seconds"]["total"]
     _print(short)
     return 0

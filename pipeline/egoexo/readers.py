@@ -216,6 +216,12 @@ def load_keystep_takes(root: str | Path, splits: tuple[str, ...] | list[str] = R
             segs = [s for i, r in enumerate(raw)
                     if (s := _parse_segment(r, path, f"take {uid} segment {i}", skips)) is not None]
             segs.sort(key=lambda s: (s.start_time, s.end_time))
+            keys: set[tuple] = set()  # a segment listed twice is kept once, counted
+            for s in list(segs):
+                if (k := (s.start_time, s.end_time, s.step_unique_id)) in keys:
+                    skips.add("duplicate segments (same take, times and step) dropped", f"{uid} at {k[0]:g}s")
+                    segs.remove(s)
+                keys.add(k)
             if not segs:
                 skips.add("takes without usable segments", uid)
                 continue

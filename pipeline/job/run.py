@@ -321,6 +321,7 @@ def run_pipeline(config: RunConfig, out: str | Path, progress: bool = True,
     root = cfg.data.root
     timings: dict[str, float] = {}
     features: Path
+    summary: dict[str, Any] = {}
     if cfg.data.features:
         features = Path(cfg.data.features)
         read_provenance_checked(features, expect_source)
@@ -352,5 +353,7 @@ def run_pipeline(config: RunConfig, out: str | Path, progress: bool = True,
     timings["evaluate"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
     metrics["timings_seconds"] = {k: round(v, 1) for k, v in timings.items()}
+    # every stage's counted skips, with examples, in the final summary
+    metrics["skips"] = {"extract": summary.get("skipped", {}), "keystep": metrics.get("keystep_skips", {})}
     atomic_write_json(out / "metrics.json", metrics)
     return metrics

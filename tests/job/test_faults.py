@@ -11,7 +11,6 @@ import os
 import shutil
 import subprocess
 import sys
-import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -277,4 +276,21 @@ def test_evaluate_into_a_run_directory_keeps_the_stage_directories(w, capsys):
     assert (run / "metrics.json").is_file() and (run / "keystep" / "keystep_summary.json").is_file()
     m = json.loads((run / "MANIFEST.json").read_text())
     assert m["stage"] == "evaluate" and m["status"] == "complete" and set(m["inputs"]) == {"features", "model", "augment"}
-    time.sleep(0.01)
+
+
+def test_duplicate_segments_in_a_keystep_json_are_counted_skips(w, tmp_path):
+    from pipeline.egoexo.readers import SkipLog, load_keystep_takes
+
+    root = tmp_path / "dup"
+    shutil.copytree(w.world / "annotations", root / "annotations")
+    shutil.copy(w.world / "takes.json", root / "takes.json")
+    f = root / "annotations" / "keystep_train.json"
+    data = json.loads(f.read_text())
+    uid, take = next(iter(data["annotations"].items()))
+    take["segments"].append(dict(take["segments"][0]))  # listed twice
+    f.write_text(json.dumps(data))
+    clean = {t.take_uid: len(t.segments) for t in load_keystep_takes(w.world, ("train",))}
+    skips = SkipLog("read")
+    got = {t.take_uid: len(t.segments) for t in load_keystep_takes(root, ("train",), skips)}
+    assert got == clean
+    assert skips.counts["duplicate segments (same take, times and step) dropped"] == 1
