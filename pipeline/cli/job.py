@@ -16,9 +16,11 @@ def _print(obj) -> None:
 
 
 def _cmd_synth(args: argparse.Namespace) -> int:
+    from pipeline.core.outdir import stage_output
     from pipeline.egoexo.synthetic import generate_world
 
-    summary = generate_world(args.out, seed=args.seed)
+    with stage_output(args.out, "synth", {}, {"seed": args.seed}, force=args.force):  # never over another data set
+        summary = generate_world(args.out, seed=args.seed)
     _print(summary.as_dict() if hasattr(summary, "as_dict") else summary.__dict__)
     return 0
 
@@ -109,6 +111,7 @@ def add_subparser(sub) -> None:
     p = sub.add_parser("synth", help="write the embedded default world in the Ego-Exo4D layout")
     p.add_argument("--out", required=True, help="output root directory")
     p.add_argument("--seed", type=int, default=0)
+    _add_force(p)
     p.set_defaults(func=_cmd_synth)
 
     from pipeline.cli.extract import add_extract_arguments

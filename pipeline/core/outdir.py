@@ -194,54 +194,68 @@ def stage_output(path: str | Path, stage: str, inputs: dict[str, str] | None = N
 
     path = Path(path)
     inputs = dict(inputs or {})
+    created = not path.exists()
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise os_error(path, e) from None
     if not path.is_dir():
         raise LatmosDataError(f"{path}: not a directory")
-    with _locked(path) as note:
-        old = read_manifest(path)
-        cdig = _config_digest(config)
-        problem = None
-        if old is not None:
-            if old["stage"] not in (stage, *compatible):
-                problem = f"holds the output of stage {old['stage']!r}"
+    failed_empty = False
+    try:
+        with _locked(path) as note:
+            old = read_manifest(path)
+            cdig = _config_digest(config)
+            problem = None
+            if old is not None:
+                if old["stage"] not in (stage, *compatible):
+                    problem = f"holds the output of stage {old['stage']!r}"
+                else:
+                    for k in sorted(set(inputs) & set(old.get("inputs") or {})):
+                        if old["inputs"][k] != inputs[k]:
+                            problem = f"holds {old['stage']} output made from another {k} (sha256 {old['inputs'][k][:12]}…)"
+                            break
+                    if problem is None and old["stage"] == stage and not resume and old.get("config_sha256") != cdig:
+                        problem = f"holds {stage} output made with another config"
+            elif _foreign_entries(path, keep_nested):
+                problem = f"holds files that no latmos stage recorded (e.g. {_foreign_entries(path, keep_nested)[0].name})"
+            if problem is not None and not force:
+                raise LatmosDataError(f"{path}: {problem}; use another --out, or --force to clear it")
+            if problem is not None or (old is not None and old["stage"] == stage and not resume):
+                _clear(path, input_paths, keep_nested)
+                old = None
+            if old is not None and old["stage"] != stage:  # writing into a compatible stage's directory
+                manifest = old
+                manifest.setdefault("also", {})[stage] = {"inputs": inputs, "config_sha256": cdig}
             else:
-                for k in sorted(set(inputs) & set(old.get("inputs") or {})):
-                    if old["inputs"][k] != inputs[k]:
-                        problem = f"holds {old['stage']} output made from another {k} (sha256 {old['inputs'][k][:12]}…)"
-                        break
-                if problem is None and old["stage"] == stage and not resume and old.get("config_sha256") != cdig:
-                    problem = f"holds {stage} output made with another config"
-        elif _foreign_entries(path, keep_nested):
-            problem = f"holds files that no latmos stage recorded (e.g. {_foreign_entries(path, keep_nested)[0].name})"
-        if problem is not None and not force:
-            raise LatmosDataError(f"{path}: {problem}; use another --out, or --force to clear it")
-        if problem is not None or (old is not None and old["stage"] == stage and not resume):
-            _clear(path, input_paths, keep_nested)
-            old = None
-        if old is not None and old["stage"] != stage:  # writing into a compatible stage's directory
-            manifest = old
-            manifest.setdefault("also", {})[stage] = {"inputs": inputs, "config_sha256": cdig}
-        else:
-            manifest = {"stage": stage, "status": "running", "inputs": inputs, "config": config,
-                        "config_sha256": cdig, "latmos_version": __version__, "pid": os.getpid(),
-                        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
-            if note:
-                manifest["lock_note"] = note
-        try:
-            atomic_write_json(path / MANIFEST, manifest)
-        except OSError as e:
-            raise os_error(path, e) from None
-        try:
-            yield manifest
-        except OSError as e:
-            raise os_error(path, e) from None
-        if manifest.get("stage") == stage:
-            manifest["status"] = "complete"
-            manifest["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
-        try:
-            atomic_write_json(path / MANIFEST, manifest)
-        except OSError as e:
-            raise os_error(path, e) from None
+                manifest = {"stage": stage, "status": "running", "inputs": inputs, "config": config,
+                            "config_sha256": cdig, "latmos_version": __version__, "pid": os.getpid(),
+                            "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+                if note:
+                    manifest["lock_note"] = note
+            try:
+                atomic_write_json(path / MANIFEST, manifest)
+            except OSError as e:
+                raise os_error(path, e) from None
+            try:
+                yield manifest
+            except BaseException as e:
+                # a stage that failed before writing anything leaves the directory as it found it
+                if manifest.get("stage") == stage and not _foreign_entries(path, False):
+                    with contextlib.suppress(OSError):
+                        (path / MANIFEST).unlink()
+                    failed_empty = True
+                if isinstance(e, OSError):
+                    raise os_error(path, e) from None
+                raise
+            if manifest.get("stage") == stage:
+                manifest["status"] = "complete"
+                manifest["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+            try:
+                atomic_write_json(path / MANIFEST, manifest)
+            except OSError as e:
+                raise os_error(path, e) from None
+    finally:
+        if failed_empty and created:
+            with contextlib.suppress(OSError):
+                path.rmdir()

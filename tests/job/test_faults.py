@@ -171,6 +171,31 @@ CASES: list[tuple[str, Callable[[World], list[str]], str]] = [
     ("extract-over-table", lambda w: ["extract", "--source", "omnivore", "--root", str(w.world), "--out", str(w.table),
                                       "--no-progress"], "segments.parquet: a segment table is already there"),
 ]
+CASES += [
+    ("train-bad-precision", lambda w: _train(w, w.path("t6"), "--precision", "bogus"), "train: invalid Trainer settings"),
+    ("train-bad-strategy", lambda w: _train(w, w.path("t6"), "--strategy", "bogus"), "train: invalid Trainer settings"),
+    ("ckpt-truncated", lambda w: _train(w, w.path("t7"), "--ckpt-path", str(_truncated_ckpt(w))),
+     "cut.ckpt: not a loadable Lightning checkpoint"),
+    ("features-empty-dir", lambda w: ["augment", "--features", str(_empty_dir(w)), "--out", str(w.path("a3"))],
+     "empty: directory holds no .parquet part files"),
+    ("out-is-a-file", lambda w: ["augment", "--features", str(w.table), "--out", str(w.path("other.parquet"))],
+     "other.parquet: "),
+    ("synth-into-foreign-files", lambda w: ["synth", "--out", str(_foreign_dir(w))],
+     "notes: holds files that no latmos stage recorded"),
+]
+
+
+def _truncated_ckpt(w: World) -> Path:
+    f = w.path("cut.ckpt")
+    f.write_bytes((w.train / "checkpoints" / "last.ckpt").read_bytes()[:1000])
+    return f
+
+
+def _empty_dir(w: World) -> Path:
+    (w.path("empty")).mkdir(exist_ok=True)
+    return w.path("empty")
+
+
 if not torch.cuda.is_available():
     CASES.append(("train-gpu-on-cpu", lambda w: _train(w, w.path("t5"), "--accelerator", "gpu"),
                   "train.accelerator: 'gpu' asked for, but this machine has no CUDA GPU"))
@@ -204,7 +229,8 @@ def test_disk_full_while_augmenting_leaves_nothing_looking_complete(w, monkeypat
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and err.endswith(": no space left on the device") and "\n" not in err
     assert not (out / "train.parquet").exists() and not list(out.glob(".*.tmp"))
-    assert json.loads((out / "MANIFEST.json").read_text())["status"] == "running"  # never "complete"
+    assert not (out / "MANIFEST.json").exists()  # nothing written: the directory is left as it was (none)
+    assert not out.exists()
 
 
 def test_read_only_output_directory(w, monkeypatch, capsys):
