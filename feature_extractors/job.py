@@ -23,7 +23,8 @@ extracted on its own (a source never batches across parts, see
   list) is refused rather than mixed (``overwrite=True`` clears it).
 
 Output: ``out`` is a directory of parts (what :func:`pipeline.egoexo.store.read_segment_table` and pyarrow
-datasets read as one table), or — if it ends in ``.parquet`` — one file: the parts are built in a
+datasets read as one table), or — if it ends in ``.parquet`` (or ``.arrow``, the memory-mapped second format of
+:mod:`pipeline.egoexo.store`) — one file: the parts are built in a
 hidden ``.<name>.parts/`` work directory beside it (resumable the same way), merged atomically
 into ``out`` at the end and the work directory removed (one shard only).
 """
@@ -208,7 +209,7 @@ def extract_features(source: str, root: str | Path, out: str | Path, splits: tup
     Args:
         source: registered source name (``omnivore``, ``egovlpv2``, ``xclip``, ``open_clip``).
         root: Ego-Exo4D download root (annotations + features or videos).
-        out: output directory of part files, or a ``.parquet`` file (module docstring).
+        out: output directory of part files, or a ``.parquet`` / ``.arrow`` file (module docstring).
         splits: raw key-step splits to read.
         options: keyword arguments of the source's constructor (merged under the explicit ones below).
         progress: show a progress bar (segments/s and ETA).
@@ -228,7 +229,7 @@ def extract_features(source: str, root: str | Path, out: str | Path, splits: tup
     if num_shards < 1 or not 0 <= shard_index < num_shards:
         raise LatmosConfigError(f"shard_index must be in [0, {num_shards}) and num_shards >= 1 "
                                 f"(got {shard_index}/{num_shards})")
-    single_file = out.suffix == ".parquet"
+    single_file = out.suffix in (".parquet", ".arrow")  # .arrow: the memory-mapped second format
     if single_file and num_shards > 1:
         raise LatmosConfigError(f"{out}: a sharded run writes a directory of parts; give --out a directory")
     opts = dict(options or {})

@@ -239,14 +239,14 @@ def _fill_parquet(f: Path, out: np.ndarray, dim: int) -> None:
 
     def one(i: int) -> None:
         # each thread opens its own reader (ParquetFile is not thread-safe); arrow releases the GIL
-        col = pq.ParquetFile(f).read_row_group(i, columns=["embedding"], use_threads=False).column(0)
+        col = pq.ParquetFile(f, memory_map=True).read_row_group(i, columns=["embedding"], use_threads=False).column(0)
         at = int(starts[i])
         for chunk in col.chunks:
             values = chunk.flatten().to_numpy(zero_copy_only=False)
             out[at: at + len(chunk)] = values.reshape(-1, dim)
             at += len(chunk)
 
-    threads = max(1, min(md.num_row_groups, os.cpu_count() or 1, 8))
+    threads = max(1, min(md.num_row_groups, os.cpu_count() or 1, 4))  # each holds one row group in flight
     if threads == 1:
         for i in range(md.num_row_groups):
             one(i)

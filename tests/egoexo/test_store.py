@@ -148,3 +148,13 @@ def test_atomic_writes_get_the_umask_mode_not_mkstemps_private_one(tmp_path):
     for p in (out, tmp_path / "sub" / "m.bin"):
         assert stat.S_IMODE(os.stat(p).st_mode) == 0o644
     assert not list(tmp_path.rglob("*.tmp"))
+
+
+def test_extract_writes_the_arrow_format_too(tiny_world, tiny_table, tmp_path):
+    from feature_extractors.job import extract_features
+
+    out = tmp_path / "segments.arrow"
+    extract_features("omnivore", tiny_world, out, progress=False)
+    a, b = read_segment_table(out), read_segment_table(tiny_table)
+    assert np.array_equal(a.embeddings, b.embeddings) and a.meta.equals(b.meta)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["segments.arrow"]
