@@ -142,8 +142,8 @@ def _locked(path: Path) -> Iterator[str | None]:
 
 
 def _foreign_entries(path: Path, keep_nested: bool) -> list[Path]:
-    """Entries that a clear would remove (hidden files and, with ``keep_nested``, stage directories
-    nested inside with their own manifest stay)."""
+    """Entries that a clear would remove: all but the lock, the manifest, temporary files and, with
+    ``keep_nested``, stage directories nested inside with their own manifest."""
     out = []
     for e in sorted(path.iterdir()):
         if e.name in (LOCK, MANIFEST) or e.name.startswith(".") and e.name.endswith(".tmp"):

@@ -71,13 +71,13 @@ def _same_table(what: Path, recorded: str | None, digest: str, features: Any, ki
         print(f"warning: {what}: no record of the segment table it was made from (older output); "
               f"cannot check it against {features}", file=sys.stderr)
     elif recorded != digest:
-        raise LatmosDataError(f"{what}: {kind} made from another segment table (sha256 {recorded[:12]}…), not "
+        raise LatmosDataError(f"{what}: {kind} another segment table (sha256 {recorded[:12]}…), not "
                               f"{features} (sha256 {digest[:12]}…); rerun the stages from that table")
 
 
-def check_rows(rows_max: int, rows_min: int, n: int, path: Path, features: Any) -> None:
-    """Sequence rows must index the segment table."""
-    if rows_max >= n or rows_min < 0:
+def check_rows(rows: Any, n: int, path: Path, features: Any) -> None:
+    """Sequence rows (an int array) must index the segment table of ``n`` rows."""
+    if len(rows) and (rows.max() >= n or rows.min() < 0):
         raise LatmosDataError(f"{path}: row indices outside {features} ({n} rows); rerun augment")
 
 
@@ -144,13 +144,13 @@ def guarded(stage: str) -> Callable[[F], F]:
                     aug = Path(p["augment_dir"])
                     inputs["augment"] = augment_digest(aug)
                     paths.append(aug)
-                    _same_table(aug, _augment_features(aug), digest, p["features"], "augment tables")
+                    _same_table(aug, _augment_features(aug), digest, p["features"], "augment tables made from")
                     check_negatives(aug, ("train", "val") if stage == "train" else ("val",))
                 if "model_dir" in p:
                     md = Path(p["model_dir"])
                     inputs["model"] = model_digest(md)
                     paths.append(md)
-                    _same_table(md, _model_features(md), digest, p["features"], "model trained on tables")
+                    _same_table(md, _model_features(md), digest, p["features"], "a model trained on")
                 config = {k: _jsonable(v) for k, v in p.items() if k not in _NOT_CONFIG}
             resume = stage == "train" and p.get("ckpt_path") is not None
             if resume:  # a resumed training may run longer; the rest of its config must be the same

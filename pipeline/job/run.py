@@ -109,8 +109,7 @@ def train_stage(features: str | Path, augment_dir: str | Path, out_dir: str | Pa
     va = read_sequences(Path(augment_dir) / "val.parquet")
     n = len(table)
     for name, s in (("train", tr), ("val", va)):
-        if len(s.rows) and (s.rows.max() >= n or s.rows.min() < 0):
-            raise LatmosDataError(f"{augment_dir}/{name}.parquet: row indices do not fit {features} ({n} rows); rerun augment")
+        check_rows(s.rows, n, Path(augment_dir) / f"{name}.parquet", features)
     # fresh negatives per epoch use the settings the augment stage recorded; without its summary
     # (a sequence table made elsewhere) the given training negatives are kept for every epoch
     summary = Path(augment_dir) / "augment_summary.json"
@@ -274,7 +273,7 @@ def evaluate_stage(features: str | Path, model_dir: str | Path, augment_dir: str
     scores = {}
     for split in ("val", "train"):
         seqs = read_sequences(Path(augment_dir) / f"{split}.parquet")
-        check_rows(int(seqs.rows.max(initial=-1)), int(seqs.rows.min(initial=0)), len(table), Path(augment_dir) / f"{split}.parquet", features)
+        check_rows(seqs.rows, len(table), Path(augment_dir) / f"{split}.parquet", features)
         p = acceptance_scores(model, table.embeddings, seqs)
         metrics["acceptance"][split] = acceptance_metrics(p, seqs)
         scores[split] = (seqs, p)

@@ -141,7 +141,7 @@ CASES: list[tuple[str, Callable[[World], list[str]], str]] = [
      "aug: augment tables made from another segment table"),
     ("keystep-other-table", lambda w: ["keystep", "--features", str(w.path("other.parquet")), "--model",
                                        str(w.train / "model"), "--out", str(w.path("k1"))],
-     "model: model trained on tables made from another segment table"),
+     "model: a model trained on another segment table"),
     ("nan-row", lambda w: ["augment", "--features", str(w.path("nan") / "segments.parquet"), "--out",
                            str(w.path("a1"))], "segments.parquet: embedding row 7 (take "),
     ("evaluate-rows-outside", lambda w: _evaluate(w, w.path("e1"), aug=_bad_rows_aug(w)),
