@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from pipeline.cli.common import positive_int
+from pipeline.cli.common import non_negative_int, positive_int
 
 __all__ = ["add_subparser"]
 
@@ -123,8 +123,8 @@ def add_subparser(sub) -> None:
     p = sub.add_parser("augment", help="synthesize negatives → sequence tables (train/val)")
     p.add_argument("--features", required=True, help="segment table")
     p.add_argument("--out", required=True, help="output directory (train.parquet, val.parquet)")
-    p.add_argument("--k-train", type=int, default=2, help="negatives per take and step (train)")
-    p.add_argument("--k-val", type=int, default=1, help="negatives per take and step (val, fixed)")
+    p.add_argument("--k-train", type=non_negative_int, default=2, help="negatives per take and step (train)")
+    p.add_argument("--k-val", type=non_negative_int, default=1, help="negatives per take and step (val, fixed)")
     p.add_argument("--mode", default="uniform", choices=["uniform", "scenario"])
     p.add_argument("--swap-prob", type=float, default=0.5,
                    help="training only: probability of swapping a real segment for another of the same step")

@@ -151,6 +151,9 @@ def guarded(stage: str) -> Callable[[F], F]:
                     inputs["model"] = model_digest(md)
                     paths.append(md)
                     _same_table(md, _model_features(md), digest, p["features"], "a model trained on")
+                for key in ("root", "train_dir"):  # optional inputs, but when given they must exist
+                    if p.get(key) is not None and not Path(p[key]).is_dir():
+                        raise LatmosDataError(f"{p[key]}: directory not found (given as {key})")
                 config = {k: _jsonable(v) for k, v in p.items() if k not in _NOT_CONFIG}
             resume = stage == "train" and p.get("ckpt_path") is not None
             if resume:  # a resumed training may run longer; the rest of its config must be the same

@@ -300,7 +300,7 @@ def fit_acceptance(embeddings: np.ndarray, train: SequenceSet, val: SequenceSet,
                             log_every_n_steps=config.log_every_n_steps, deterministic=config.deterministic,
                             enable_progress_bar=progress, enable_model_summary=False, use_distributed_sampler=False,
                             default_root_dir=out_dir, num_sanity_val_steps=0, reload_dataloaders_every_n_epochs=1)
-    except (MisconfigurationException, ValueError) as e:
+    except (MisconfigurationException, ValueError, TypeError) as e:
         raise LatmosConfigError(f"train: invalid Trainer settings ({str(e).splitlines()[0]})") from None
     t0 = time.perf_counter()
     trainer.fit(module, datamodule=dm, ckpt_path=str(ckpt_path) if ckpt_path else None, weights_only=True)
