@@ -194,6 +194,7 @@ def stage_output(path: str | Path, stage: str, inputs: dict[str, str] | None = N
 
     path = Path(path)
     inputs = dict(inputs or {})
+    input_paths = list(input_paths)
     created = not path.exists()
     try:
         path.mkdir(parents=True, exist_ok=True)
@@ -228,7 +229,8 @@ def stage_output(path: str | Path, stage: str, inputs: dict[str, str] | None = N
                 manifest = old
                 manifest.setdefault("also", {})[stage] = {"inputs": inputs, "config_sha256": cdig}
             else:
-                manifest = {"stage": stage, "status": "running", "inputs": inputs, "config": config,
+                manifest = {"stage": stage, "status": "running", "inputs": inputs,
+                            "input_paths": [str(x) for x in input_paths], "config": config,
                             "config_sha256": cdig, "latmos_version": __version__, "pid": os.getpid(),
                             "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
                 if note:
