@@ -246,7 +246,8 @@ def test_disk_full_while_augmenting_leaves_nothing_looking_complete(w, monkeypat
     assert not out.exists()
 
 
-def test_read_only_output_directory(w, monkeypatch, capsys):
+@pytest.mark.parametrize("cmd", ["augment", "extract", "synth"])
+def test_read_only_output_directory(w, monkeypatch, capsys, cmd):
     real_mkdir = Path.mkdir
 
     def ro(self, *a, **k):
@@ -255,9 +256,13 @@ def test_read_only_output_directory(w, monkeypatch, capsys):
         return real_mkdir(self, *a, **k)
 
     monkeypatch.setattr(Path, "mkdir", ro)
-    assert main(["augment", "--features", str(w.table), "--out", str(w.path("ro") / "aug")]) == 2
+    out = w.path("ro") / "out"
+    argv = {"augment": ["augment", "--features", str(w.table), "--out", str(out)],
+            "extract": ["extract", "--source", "omnivore", "--root", str(w.world), "--out", str(out), "--no-progress"],
+            "synth": ["synth", "--out", str(out)]}[cmd]
+    assert main(argv) == 2
     err = capsys.readouterr().err.strip()
-    assert err == f"error: {w.path('ro') / 'aug'}: read-only file system"
+    assert err == f"error: {out}: read-only file system"
 
 
 def test_a_second_run_into_a_locked_directory_is_refused(w, capsys):
