@@ -210,11 +210,15 @@ def check_checkpoint(ckpt_path: str | Path, module: L.LightningModule) -> None:
         raise LatmosModelError(f"{ckpt}: not a loadable Lightning checkpoint (weights_only load refused: {first[:200]})") from None
     if not isinstance(state, dict) or "state_dict" not in state:
         raise LatmosModelError(f"{ckpt}: not a Lightning checkpoint (no state_dict)")
-    theirs = (state.get("hyper_parameters") or {}).get("model_config")
-    ours = module.hparams["model_config"]
+    theirs = dict((state.get("hyper_parameters") or {}).get("model_config") or {})
+    ours = dict(module.hparams["model_config"])
+    their_meta, our_meta = theirs.pop("meta", None) or {}, ours.pop("meta", None) or {}
     if theirs != ours:
-        diff = sorted(k for k in set(ours) | set(theirs or {}) if (theirs or {}).get(k) != ours.get(k))
+        diff = sorted(k for k in set(ours) | set(theirs) if theirs.get(k) != ours.get(k))
         raise LatmosModelError(f"{ckpt}: a checkpoint of another architecture (differs in {', '.join(diff[:5])})")
+    mine, other = our_meta.get("features_sha256"), their_meta.get("features_sha256")
+    if mine and other and mine != other:  # an older checkpoint without the record is accepted
+        raise LatmosModelError(f"{ckpt}: a checkpoint trained on another segment table")
     steps = (state.get("hyper_parameters") or {}).get("total_steps")
     if steps is not None and steps != module.hparams["total_steps"]:
         import sys
