@@ -108,18 +108,25 @@ def _locked(path: Path) -> Iterator[str | None]:
             _HELD[key][1] -= 1
         return
     lock = path / LOCK
-    try:
-        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666)
-    except OSError as e:
-        raise os_error(path, e) from None
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        owner = os.read(fd, 200).decode(errors="replace").split()
+    while True:
+        try:
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666)
+        except OSError as e:
+            raise os_error(path, e) from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            owner = os.read(fd, 200).decode(errors="replace").split()
+            os.close(fd)
+            who = f"pid {owner[0]} on {owner[1]}" if len(owner) >= 2 else "another process"
+            raise LatmosDataError(f"{path}: in use by another latmos run ({who}); wait for it to finish or use "
+                                  "another --out") from None
+        try:  # the file we locked must still be the lock (its last owner may have removed it meanwhile)
+            if os.fstat(fd).st_ino == os.stat(lock).st_ino:
+                break
+        except FileNotFoundError:
+            pass
         os.close(fd)
-        who = f"pid {owner[0]} on {owner[1]}" if len(owner) >= 2 else "another process"
-        raise LatmosDataError(f"{path}: in use by another latmos run ({who}); wait for it to finish or use "
-                              "another --out") from None
     note = None
     old = os.read(fd, 200).decode(errors="replace").split()
     if old and old[0].isdigit():  # a lock file nobody holds: its owner died without cleaning up

@@ -193,9 +193,19 @@ CASES += [
      "nowhere: directory not found (given as root)"),
     ("evaluate-train-dir-missing", lambda w: [*_evaluate(w, w.path("e3"))[:-1], str(w.path("nowhere"))],
      "nowhere: directory not found (given as train_dir)"),
+    ("ckpt-other-table", lambda w: _train(w, w.path("t9"), "--ckpt-path", str(w.train / "checkpoints" / "last.ckpt"),
+                                          features=w.path("other.parquet"), aug=_other_aug(w)),
+     "last.ckpt: a checkpoint trained on another segment table"),
     ("synth-into-foreign-files", lambda w: ["synth", "--out", str(_foreign_dir(w))],
      "notes: holds files that no latmos stage recorded"),
 ]
+
+
+def _other_aug(w: World) -> Path:
+    d = w.path("aug_other")
+    if not d.exists():
+        assert main(["augment", "--features", str(w.path("other.parquet")), "--out", str(d), "--k-train", "1"]) == 0
+    return d
 
 
 def _truncated_ckpt(w: World) -> Path:
