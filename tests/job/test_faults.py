@@ -348,3 +348,22 @@ def test_duplicate_segments_in_a_keystep_json_are_counted_skips(w, tmp_path):
     got = {t.take_uid: len(t.segments) for t in load_keystep_takes(root, ("train",), skips)}
     assert got == clean
     assert skips.counts["duplicate segments (same take, times and step) dropped"] == 1
+
+
+def test_two_runs_into_one_directory_at_once(w):
+    """Two processes racing into one directory: each finishes or is refused on one line; the
+    directory ends complete and readable, never mixed."""
+    from pipeline.job.augment import read_sequences
+
+    out = w.path("race")
+    cmd = [sys.executable, "-c", "import sys; from pipeline.cli import main; sys.exit(main(sys.argv[1:]))",
+           "augment", "--features", str(w.table), "--out", str(out)]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    procs = [subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+             for _ in range(2)]
+    results = [(p.wait(timeout=300), p.stderr.read()) for p in procs]
+    assert any(rc == 0 for rc, _ in results)
+    for rc, err in results:
+        assert rc == 0 or (rc == 2 and "in use by another latmos run" in err and "Traceback" not in err), err
+    assert json.loads((out / "MANIFEST.json").read_text())["status"] == "complete"
+    assert len(read_sequences(out / "train.parquet")) > 0 and not (out / ".latmos.lock").exists()
