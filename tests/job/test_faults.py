@@ -330,6 +330,9 @@ def test_evaluate_into_a_run_directory_keeps_the_stage_directories(w, capsys):
     assert (run / "metrics.json").is_file() and (run / "keystep" / "keystep_summary.json").is_file()
     m = json.loads((run / "MANIFEST.json").read_text())
     assert m["stage"] == "evaluate" and m["status"] == "complete" and set(m["inputs"]) == {"features", "model", "augment"}
+    (run / "plots" / "old_plot.png").write_bytes(b"stale")
+    assert main([*_evaluate(w, run), "--force"]) == 0  # a clear keeps the nested stage directories
+    assert (run / "keystep" / "keystep_summary.json").is_file() and not (run / "plots" / "old_plot.png").exists()
 
 
 def test_duplicate_segments_in_a_keystep_json_are_counted_skips(w, tmp_path):
