@@ -165,9 +165,10 @@ class SequenceDataModule(L.LightningDataModule):
                           num_workers=self.num_workers, persistent_workers=False)
 
     def train_dataloader(self) -> DataLoader:
-        """Epoch 0 uses the augment stage's training set; with ``resample_train`` (and the Trainer's
-        ``reload_dataloaders_every_n_epochs=1``) every later epoch draws fresh negatives, seeded by
-        the epoch, so a resumed run sees the same data as an uninterrupted one."""
+        """Epoch 0 uses the augment stage's training set; with ``resample_train`` every later epoch
+        draws fresh negatives, seeded by the epoch. The Trainer rebuilds this loader every epoch
+        (``reload_dataloaders_every_n_epochs=1``), so the batch order and the negatives are functions
+        of the epoch alone and a resumed run sees the data of an uninterrupted one."""
         epoch = self.trainer.current_epoch if self.trainer is not None else 0
         seqs = self.train_set if self.resample_train is None or epoch == 0 else self.resample_train(epoch)
         return self._loader(seqs, train=True, epoch=epoch)
