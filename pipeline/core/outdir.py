@@ -9,7 +9,7 @@ On entry it takes the directory's lock (``.latmos.lock``, holding the owner's pi
 ``flock`` so a killed owner never leaves it held: a lock file of a dead process is *stale* and taken
 over), then compares the directory with what is asked for. The directory is accepted when it is
 new or empty, or its manifest names the same stage (or a ``compatible`` one) with the same inputs
-(same digests) and — unless ``resume`` — the same config. Anything else (another stage's output,
+(same digests) and the same config. Anything else (another stage's output,
 another input's, another config's, or files no stage wrote) raises a one-line
 :class:`LatmosDataError` unless ``force``, which clears the directory first. A rerun of the same
 stage with the same inputs and config replaces its previous output (cleared first, so old
@@ -192,7 +192,7 @@ def stage_output(path: str | Path, stage: str, inputs: dict[str, str] | None = N
             names both manifests have.
         config: the stage's settings (JSON-able), compared by digest.
         force: clear a directory that holds anything else instead of refusing.
-        resume: keep the directory's files (a resumed training) and accept another config.
+        resume: keep the directory's files (a resumed training).
         compatible: other stages whose directory this stage may write into (evaluate into ``run``'s).
         input_paths: inputs that must never be cleared (a directory that holds one is refused).
         keep_nested: a clear keeps subdirectories that hold their own manifest.
@@ -223,7 +223,7 @@ def stage_output(path: str | Path, stage: str, inputs: dict[str, str] | None = N
                         if old["inputs"][k] != inputs[k]:
                             problem = f"holds {old['stage']} output made from another {k} (sha256 {old['inputs'][k][:12]}…)"
                             break
-                    if problem is None and old["stage"] == stage and not resume and old.get("config_sha256") != cdig:
+                    if problem is None and old["stage"] == stage and old.get("config_sha256") != cdig:
                         problem = f"holds {stage} output made with another config"
             elif _foreign_entries(path, keep_nested):
                 problem = f"holds files that no latmos stage recorded (e.g. {_foreign_entries(path, keep_nested)[0].name})"

@@ -156,7 +156,7 @@ def guarded(stage: str) -> Callable[[F], F]:
                         raise LatmosDataError(f"{p[key]}: directory not found (given as {key})")
                 config = {k: _jsonable(v) for k, v in p.items() if k not in _NOT_CONFIG}
             resume = stage == "train" and p.get("ckpt_path") is not None
-            if resume:  # a resumed training may run longer; the rest of its config must be the same
+            if stage == "train":  # a resumed training may run longer; the rest of its config must be the same
                 config["train"] = {k: v for k, v in config["train"].items() if k != "max_epochs"}
             with stage_output(p[out_arg], stage, inputs, config, force=bool(p.get("force")), resume=resume,
                               compatible=compatible, input_paths=paths, keep_nested=keep_nested):
