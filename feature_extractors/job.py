@@ -23,7 +23,8 @@ extracted on its own (a source never batches across parts, see
   list) is refused rather than mixed (``overwrite=True`` clears it).
 
 Output: ``out`` is a directory of parts (what :func:`pipeline.egoexo.store.read_segment_table` and pyarrow
-datasets read as one table), or — if it ends in ``.parquet`` — one file: the parts are built in a
+datasets read as one table), or — if it ends in ``.parquet`` (or ``.arrow``, the memory-mapped second format of
+:mod:`pipeline.egoexo.store`) — one file: the parts are built in a
 hidden ``.<name>.parts/`` work directory beside it (resumable the same way), merged atomically
 into ``out`` at the end and the work directory removed (one shard only).
 """
@@ -32,6 +33,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -44,9 +46,10 @@ import pandas as pd
 from feature_extractors.base import TakeResult, get_extractor
 from pipeline.core.errors import LatmosConfigError, LatmosDataError
 from pipeline.core.io import atomic_write_json, read_json
+from pipeline.core.outdir import os_error
 from pipeline.core.progress import progress_bar
 from pipeline.egoexo.readers import SkipLog, Take, load_keystep_takes, takes_to_frame
-from pipeline.egoexo.store import cache_path, read_segment_table, write_segment_table
+from pipeline.egoexo.store import read_segment_table, write_segment_table
 
 __all__ = ["ExtractSummary", "extract_features", "results_to_table", "plan_parts", "MANIFEST_DIR"]
 
@@ -171,8 +174,8 @@ def _read_manifests(work: Path) -> list[tuple[Path, dict[str, Any]]]:
 
 
 def _clear(work: Path) -> None:
-    # parts, their caches (store.cache_path), and caches whose part is already gone
-    for p in [*work.glob("part-*.parquet"), *work.glob(cache_path(work / "part-*.parquet").name)]:
+    # parts, and the hidden embedding caches that older versions wrote beside them
+    for p in [*work.glob("part-*.parquet"), *work.glob(".part-*.embeddings.arrow")]:
         p.unlink(missing_ok=True)
     shutil.rmtree(work / MANIFEST_DIR, ignore_errors=True)
 
@@ -206,7 +209,7 @@ def extract_features(source: str, root: str | Path, out: str | Path, splits: tup
     Args:
         source: registered source name (``omnivore``, ``egovlpv2``, ``xclip``, ``open_clip``).
         root: Ego-Exo4D download root (annotations + features or videos).
-        out: output directory of part files, or a ``.parquet`` file (module docstring).
+        out: output directory of part files, or a ``.parquet`` / ``.arrow`` file (module docstring).
         splits: raw key-step splits to read.
         options: keyword arguments of the source's constructor (merged under the explicit ones below).
         progress: show a progress bar (segments/s and ETA).
@@ -226,7 +229,7 @@ def extract_features(source: str, root: str | Path, out: str | Path, splits: tup
     if num_shards < 1 or not 0 <= shard_index < num_shards:
         raise LatmosConfigError(f"shard_index must be in [0, {num_shards}) and num_shards >= 1 "
                                 f"(got {shard_index}/{num_shards})")
-    single_file = out.suffix == ".parquet"
+    single_file = out.suffix in (".parquet", ".arrow")  # .arrow: the memory-mapped second format
     if single_file and num_shards > 1:
         raise LatmosConfigError(f"{out}: a sharded run writes a directory of parts; give --out a directory")
     opts = dict(options or {})
@@ -249,9 +252,15 @@ def extract_features(source: str, root: str | Path, out: str | Path, splits: tup
     fingerprint = hashlib.sha256(json.dumps(identity, sort_keys=True, default=str).encode()).hexdigest()
 
     work = out.parent / f".{out.name}.parts" if single_file else out
-    if single_file and out.exists() and not work.exists():
-        pass  # a finished single-file table: rebuilt (the old behaviour: the file is overwritten atomically)
-    work.mkdir(parents=True, exist_ok=True)
+    if single_file and out.exists() and not work.exists() and not overwrite:
+        raise LatmosConfigError(f"{out}: a segment table is already there; use a new --out or overwrite")
+    try:
+        work.mkdir(parents=True, exist_ok=True)
+        probe = work / f".write-probe-{os.getpid()}"
+        probe.write_bytes(b"")  # a read-only or full output directory fails here, before any extraction
+        probe.unlink()
+    except OSError as e:
+        raise os_error(work, e) from None
     manifests = _read_manifests(work)
     foreign = [p for p, m in manifests if m.get("fingerprint") != fingerprint]
     if foreign:
@@ -304,7 +313,10 @@ def extract_features(source: str, root: str | Path, out: str | Path, splits: tup
                 bar.update(len(r.take.segments))
                 bar.set_postfix(takes=n_ok, failed=n_fail, refresh=False)
                 if not need[c]:
-                    records[c] = _finish_part(work, c, got.pop(c), shard_prov, manifest, own_path)
+                    try:  # disk full, permission: one line naming the path; atomic writes leave no partial part
+                        records[c] = _finish_part(work, c, got.pop(c), shard_prov, manifest, own_path)
+                    except OSError as e:
+                        raise os_error(work / _part_name(c), e) from None
             missing = [c for c in need if need[c]]
             if missing:
                 raise RuntimeError(f"source {source!r} did not yield every take (parts {missing[:5]})")
@@ -340,7 +352,10 @@ def extract_features(source: str, root: str | Path, out: str | Path, splits: tup
         tables = [read_segment_table(f) for f in files]
         meta = pd.concat([t.meta for t in tables], ignore_index=True)
         emb = np.concatenate([t.embeddings for t in tables])
-        write_segment_table(out, meta, emb, prov)
+        try:
+            write_segment_table(out, meta, emb, prov)
+        except OSError as e:
+            raise os_error(out, e) from None
         shutil.rmtree(work, ignore_errors=True)
         n_files = 1
     return ExtractSummary(out, n_takes, n_done, n_rows, skips, failed, time.perf_counter() - t0, n_resumed,
@@ -359,8 +374,7 @@ def _finish_part(work: Path, c: int, results: list[TakeResult], prov: dict[str, 
         write_segment_table(f, meta, emb, prov)
         rec.update(file=f.name, sha256=_file_sha256(f))
     else:
-        for stale in (f, cache_path(f)):
-            stale.unlink(missing_ok=True)
+        f.unlink(missing_ok=True)
         rec.update(file=None, sha256=None)
     manifest["parts"][str(c)] = rec
     manifest["parts"] = dict(sorted(manifest["parts"].items(), key=lambda kv: int(kv[0])))

@@ -23,6 +23,7 @@ from pipeline.cli.common import (
     add_seed,
     config_from_args,
     emit,
+    non_negative_int,
     progress_enabled,
     save_config,
 )
@@ -46,11 +47,13 @@ def _required(value: Any, what: str) -> Any:
 
 
 def _cmd_synth(args: argparse.Namespace) -> int:
+    from pipeline.core.outdir import stage_output
     from pipeline.egoexo.synthetic import generate_world
 
     cfg = resolve_config(args, {"data.synth_seed": args.seed})  # --seed is the world's seed here
-    summary = generate_world(args.out, seed=cfg.data.synth_seed)
-    save_config(cfg, args.out)
+    with stage_output(args.out, "synth", {}, {"seed": cfg.data.synth_seed}, force=args.force):  # never over another data set
+        summary = generate_world(args.out, seed=cfg.data.synth_seed)
+        save_config(cfg, args.out)
     emit(args, summary.as_dict(), keys=("root", "seed", "num_takes", "annotated_takes", "segments_by_split",
                                         "num_steps", "seconds"))
     return 0
@@ -80,7 +83,8 @@ def _cmd_augment(args: argparse.Namespace) -> int:
                                 "augment.k_val": args.k_val, "augment.mode": args.mode,
                                 "augment.swap_prob": args.swap_prob})
     a = cfg.augment
-    res = augment_stage(_features(args, cfg), args.out, a.k_train, a.k_val, a.mode, cfg.seed, a.swap_prob)
+    res = augment_stage(_features(args, cfg), args.out, a.k_train, a.k_val, a.mode, cfg.seed, a.swap_prob,
+                        force=args.force)
     save_config(cfg, args.out)
     emit(args, res)
     return 0
@@ -97,7 +101,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
                                 "train.accelerator": args.accelerator, "train.devices": _devices(args.devices),
                                 "train.strategy": args.strategy, "train.precision": args.precision})
     res = train_stage(_features(args, cfg), args.augment, args.out, cfg.model, cfg.train, cfg.seed,
-                      ckpt_path=args.ckpt_path, progress=progress_enabled(args))
+                      ckpt_path=args.ckpt_path, progress=progress_enabled(args), force=args.force)
     save_config(cfg, args.out)
     emit(args, res)
     return 0
@@ -108,7 +112,7 @@ def _cmd_keystep(args: argparse.Namespace) -> int:
 
     cfg = resolve_config(args, {"seed": args.seed, "data.features": args.features, "data.root": args.root})
     res = keystep_stage(_features(args, cfg), args.model, args.out, cfg.keystep, cfg.seed, root=cfg.data.root,
-                        progress=progress_enabled(args))
+                        progress=progress_enabled(args), force=args.force)
     save_config(cfg, args.out)
     emit(args, {k: v for k, v in res.items() if k in ("keystep", "keystep_benchmark", "keystep_benchmark_info")})
     return 0
@@ -118,7 +122,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from pipeline.job.run import evaluate_stage
 
     cfg = resolve_config(args, {"data.features": args.features})
-    m = evaluate_stage(_features(args, cfg), args.model, args.augment, args.out, train_dir=args.train_dir)
+    m = evaluate_stage(_features(args, cfg), args.model, args.augment, args.out, train_dir=args.train_dir,
+                       force=args.force)
     if not (Path(args.out) / "config.yaml").is_file():  # a run directory keeps the config of its run
         save_config(cfg, args.out)
     emit(args, {"acceptance": m["acceptance"], **{k: m[k] for k in ("keystep", "keystep_benchmark") if k in m}})
@@ -131,7 +136,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     cfg = resolve_config(args, {"seed": args.seed, "data.root": args.root, "data.source": args.source,
                                 "data.features": args.features, "train.max_epochs": args.epochs})
     m = run_pipeline(cfg, args.out, progress=progress_enabled(args),
-                     expect_source=args.source if cfg.data.features else None)  # writes OUT/config.yaml
+                     expect_source=args.source if cfg.data.features else None, force=args.force)  # writes OUT/config.yaml
     acc = m["acceptance"]["val"]
     short = {"acceptance.val.step_accuracy": acc["step_accuracy"], "acceptance.val.auroc": acc["auroc"],
              "acceptance.val.sequence_accuracy": acc["sequence_accuracy"]}
@@ -139,13 +144,15 @@ def _cmd_run(args: argparse.Namespace) -> int:
         if key in m:
             short[f"{key}.val.top1_latent"] = m[key]["val"]["top1_latent"]
             short[f"{key}.val.top1_single"] = m[key]["val"]["top1_single"]
+    short["skipped"] = {stage: sk for stage, sk in m.get("skips", {}).items() if sk}
     short["report"] = str(Path(args.out) / "report.md")
     short["seconds"] = m["timings_seconds"]["total"]
     emit(args, short)
     return 0
 
 
-def _common(p: argparse.ArgumentParser, out_help: str, progress: bool = True, seed: bool = True) -> None:
+def _common(p: argparse.ArgumentParser, out_help: str, progress: bool = True, seed: bool = True,
+            force: bool = True) -> None:
     """The flags every main-job command has."""
     add_out(p, help=out_help)
     add_config(p, default="demo", help="packaged run config name or YAML path (default demo)")
@@ -154,6 +161,9 @@ def _common(p: argparse.ArgumentParser, out_help: str, progress: bool = True, se
     if progress:
         add_progress(p)
     add_json(p)
+    if force:
+        p.add_argument("--force", action="store_true",
+                       help="clear an output directory that holds another stage's, input's or config's output")
 
 
 def add_subparser(sub) -> None:
@@ -173,8 +183,8 @@ def add_subparser(sub) -> None:
     p = sub.add_parser("augment", help="synthesize negatives → sequence tables (train/val)")
     _common(p, "output directory (train.parquet, val.parquet)", progress=False)
     p.add_argument("--features", help="segment table (key data.features)")
-    p.add_argument("--k-train", type=int, help="negatives per take and step, train (key augment.k_train)")
-    p.add_argument("--k-val", type=int, help="negatives per take and step, val, fixed (key augment.k_val)")
+    p.add_argument("--k-train", type=non_negative_int, help="negatives per take and step, train (key augment.k_train)")
+    p.add_argument("--k-val", type=non_negative_int, help="negatives per take and step, val, fixed (key augment.k_val)")
     p.add_argument("--mode", choices=["uniform", "scenario"], help="negative draw (key augment.mode)")
     p.add_argument("--swap-prob", type=float,
                    help="training only: probability of swapping a real segment for another of the same step "

@@ -88,7 +88,9 @@ def test_synth_seed_reaches_the_world(tmp_path, monkeypatch, capsys):
     assert seen["seed"] == 4 and capsys.readouterr().out.splitlines() == [f"root: {tmp_path / 'w'}", "seed: 4",
                                                                           "num_takes: 1"]
     assert yaml.safe_load((tmp_path / "w" / "config.yaml").read_text())["data"]["synth_seed"] == 4
-    assert main(["synth", "--out", str(tmp_path / "w"), "--set", "data.synth_seed=9", "--json"]) == 0
+    assert main(["synth", "--out", str(tmp_path / "w"), "--set", "data.synth_seed=9"]) == 2  # another world's seed
+    assert "--force" in capsys.readouterr().err
+    assert main(["synth", "--out", str(tmp_path / "w2"), "--set", "data.synth_seed=9", "--json"]) == 0
     assert seen["seed"] == 9 and json.loads(capsys.readouterr().out)["bytes_written"] == 7
 
 
@@ -132,4 +134,4 @@ def test_python_m_pipeline_cli(tmp_path):
     r = subprocess.run([sys.executable, "-m", "pipeline.cli", "augment", "--out", str(tmp_path), "--k-train", "-1",
                         "--features", "F"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and r.stdout == ""
-    assert r.stderr.strip().endswith("augment.k_train must be an integer >= 0, got -1")
+    assert r.stderr.strip() == "error: latmos augment: argument --k-train: -1 is not >= 0"

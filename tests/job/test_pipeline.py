@@ -84,7 +84,8 @@ def test_stages_alone_and_resume(tiny_world, tiny_table, tiny_config_yaml, tmp_p
     assert yaml.safe_load(run_config)["data"]["features"] == str(tiny_table)
     assert main(["evaluate", "--features", str(tiny_table), "--model", str(tr / "model"), "--augment", str(aug),
                  "--out", str(tmp_path / "run"), "--train-dir", str(tr), "--set", "seed=7"]) == 0
-    assert (tmp_path / "run" / "config.yaml").read_text() == run_config  # a run directory keeps its config
+    # a rerun of the stage replaces its whole output (MANIFEST rule), the resolved config included
+    assert yaml.safe_load((tmp_path / "run" / "config.yaml").read_text())["seed"] == 7
 
 
 @pytest.mark.slow
