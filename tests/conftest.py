@@ -18,7 +18,7 @@ def tiny_world(tmp_path_factory) -> Path:
     from pipeline.egoexo.synthetic import SynthConfig, generate_world
 
     root = tmp_path_factory.mktemp("world")
-    generate_world(root, seed=3, config=SynthConfig(takes_per_scenario=12, benchmark_min_instances=2))
+    generate_world(root, seed=3, config=SynthConfig.small(takes_per_scenario=12, benchmark_min_instances=2))
     return root
 
 

@@ -1,4 +1,4 @@
-"""The embedded default world (pipeline/egoexo/synthetic.py): determinism, real layout, readers, edge cases,
+"""The synthetic worlds (pipeline/egoexo/synthetic/): determinism, real layout, readers, edge cases,
 task-graph constraints, confusable prototypes and benchmark consistency. Uses a small config."""
 
 from __future__ import annotations
@@ -27,11 +27,12 @@ from pipeline.egoexo.synthetic import (
     confusable_clusters,
     generate_world,
     is_valid_order,
+    TaskGraphs,
     num_feature_windows,
     scenario_by_name,
 )
 
-SMALL = SynthConfig(takes_per_scenario=8, benchmark_min_instances=3, duration_scale=0.5)
+SMALL = SynthConfig.small(takes_per_scenario=8, benchmark_min_instances=3, duration_scale=0.5)
 UUID_RE = re.compile(r"^[0-9a-f]{8}-[0-9a-f]{4}-4[0-9a-f]{3}-[89ab][0-9a-f]{3}-[0-9a-f]{12}$")
 
 
@@ -197,7 +198,7 @@ def test_precedence_constraints_hold(world):
 
 
 def test_confusable_prototypes_near_identical():
-    w = build_world(0, SynthConfig(takes_per_scenario=5))
+    w = build_world(0, SynthConfig.small(takes_per_scenario=5))
     P = w.prototypes.astype(np.float64)
     mean = P.mean(axis=0)
     clusters = confusable_clusters()
@@ -257,8 +258,8 @@ def test_benchmark_consistent(world):
     assert all(splits[u] == "test" for u in test["take_uid"])
 
 
-def test_default_world_plan():
-    cfg = SynthConfig()
+def test_small_world_plan():
+    cfg = SynthConfig.small()
     w = build_world(0, cfg)
     assert 350 <= len(w.takes) <= 450
     nseg = [len(t.segments) for t in w.takes]
@@ -277,7 +278,7 @@ def test_default_world_plan():
 
 
 def test_rendered_windows_follow_segments():
-    w = build_world(1, SynthConfig(takes_per_scenario=5))
+    w = build_world(1, SynthConfig.small(takes_per_scenario=5))
     from pipeline.egoexo.synthetic import render_take_features
     t = w.takes[0]
     x32 = render_take_features(w, t)
@@ -296,10 +297,49 @@ def test_rendered_windows_follow_segments():
 
 
 def test_regenerate_into_same_root_leaves_no_stale_files(tmp_path):
-    cfg = SynthConfig(takes_per_scenario=5, duration_scale=0.3, benchmark_min_instances=2)
+    cfg = SynthConfig.small(takes_per_scenario=5, duration_scale=0.3, benchmark_min_instances=2)
     generate_world(tmp_path, seed=0, config=cfg)
     s = generate_world(tmp_path, seed=1, config=cfg)
     files = list((tmp_path / "features/omnivore_video").glob("*.pt"))
     assert len(files) == s.num_feature_files
     uids = set(load_splits(tmp_path))
     assert all(p.name.split("_")[0] in uids for p in files)
+
+
+def test_procedure_world_statistics():
+    """The embedded default has the real benchmark's shape: >= 8 scenarios of 15-40 steps, takes of 5
+    to >= 60 segments, repeats, confusable twins at many positions, heavy-tailed durations, every
+    take valid for its task graph."""
+    w = build_world(0)
+    assert len(w.scenarios) >= 8 and all(15 <= len(sc.steps) <= 40 for sc in w.scenarios)
+    orders = [[s.step.uid for s in t.segments if not s.degenerate] for t in w.takes]
+    lengths = np.array([len(o) for o in orders])
+    assert lengths.min() == 5 and lengths.max() >= 60 and 15 <= np.median(lengths) <= 35
+    assert any(len(set(o)) < len(o) for o in orders)  # repeated steps
+    graphs = TaskGraphs(w.scenarios)
+    assert (graphs.first_invalid([t.scenario.name for t in w.takes], orders) < 0).all()
+    members = {u: c for c, us in confusable_clusters(w.scenarios).items() for u in us}
+    pos = [i for o in orders for i, u in enumerate(o) if u in members]
+    assert 0.3 <= len(pos) / lengths.sum() <= 0.55 and np.std(pos) > 8  # twins at many positions
+    d = np.array([s.end_time - s.start_time for t in w.takes for s in t.segments if not s.degenerate])
+    assert np.percentile(d, 99) > 5 * np.median(d)  # heavy tail
+    assert len(w.edge_cases["degenerate_segments"]) == 2
+    assert {t.split for t in w.takes} == {"train", "val", "test"}
+
+
+def test_validity_rule_cases():
+    """Order, skip and repeat break the task graph; a repeatable step may recur; the vectorised rule
+    agrees with the per-sequence one."""
+    sc = build_world(0).scenarios[0]
+    key = {s.key: s.uid for s in sc.steps}
+    chain = [key["a0"], key["a1"]]
+    assert is_valid_order(sc, chain)
+    assert not is_valid_order(sc, chain[::-1])  # a1 needs a0 (essential) first
+    assert not is_valid_order(sc, [key["a0"], key["a0"]])  # a0 is not repeatable
+    rep = next(s for s in sc.steps if s.repeatable)
+    anc = [sc.step(a).uid for a in sorted(sc.ancestors()[rep.key], key=lambda k: [s.key for s in sc.steps].index(k))]
+    assert is_valid_order(sc, anc + [rep.uid, rep.uid])
+    assert not is_valid_order(sc, [key[f"fin{0}"]])  # finishing needs both branches
+    graphs = TaskGraphs((sc,))
+    seqs = [chain, chain[::-1], [key["a0"], key["a0"]], [key["b0"], 99999]]
+    assert graphs.first_invalid([sc.name] * 4, seqs).tolist() == [-1, 0, 1, 1]
