@@ -15,7 +15,8 @@ import numpy as np
 
 from pipeline.core.errors import LatmosConfigError
 
-__all__ = ["plan_negatives", "NegativePlan", "step_labels", "continuation_counts", "ragged_arange"]
+__all__ = ["plan_negatives", "NegativePlan", "step_labels", "continuation_counts", "ragged_arange", "first_unseen_prefix",
+           "edit_sequences"]
 
 _P = np.uint64(1_000_003)  # rolling-hash multiplier for step-id prefixes
 
@@ -197,3 +198,48 @@ def plan_negatives(steps: np.ndarray, offsets: np.ndarray, pool_steps: np.ndarra
         keep = np.ones(n_neg, bool)
         keep[bad.nonzero()[0]] = False
     return NegativePlan(neg_take, neg_dev, neg_offsets, choice, keep)
+
+
+def first_unseen_prefix(steps: np.ndarray, offsets: np.ndarray, ref_steps: np.ndarray,
+                        ref_offsets: np.ndarray) -> np.ndarray:
+    """Per sequence (CSR ``steps``/``offsets``), the first position j whose prefix ``s_0..s_j`` is
+    the prefix of no reference sequence (the synthesis rule without ground truth); -1 when the
+    whole sequence is a prefix of a reference sequence."""
+    lengths = np.diff(offsets)
+    count = _hash_counter(_prefix_hashes(ref_steps, ref_offsets))
+    h = _prefix_hashes(steps, offsets)
+    # drop each sequence's empty-prefix hash: entry offsets[t] + j hashes the prefix s_0..s_j
+    keep = np.ones(len(h), bool)
+    keep[offsets[:-1] + np.arange(len(lengths))] = False
+    unseen = count(h[keep]) == 0
+    pos = ragged_arange(lengths)
+    seq_of = np.repeat(np.arange(len(lengths)), lengths)
+    out = np.full(len(lengths), -1, np.int64)
+    idx = np.flatnonzero(unseen)[::-1]  # reversed so the earliest wins on assignment
+    out[seq_of[idx]] = pos[idx]
+    return out
+
+
+def edit_sequences(lengths: np.ndarray, family: str, seq: np.ndarray, at: np.ndarray,
+                   other: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Gather plans of the same-sequence edits: for each candidate (source ``seq``, position ``at``,
+    second position ``other``), the source positions of its elements, flat with CSR offsets.
+
+    * ``order``: element ``other`` (> ``at``) brought forward to position ``at``;
+    * ``skip``: element ``at`` removed;
+    * ``repeat``: element ``other`` (< ``at``) done again, inserted at position ``at``.
+
+    Returns ``(src, offsets)``: ``src`` indexes positions of the source sequence (0-based).
+    """
+    n = lengths[seq]
+    new_len = n + {"order": 0, "skip": -1, "repeat": 1}[family]
+    offsets = np.concatenate([[0], np.cumsum(new_len)]).astype(np.int64)
+    p = ragged_arange(new_len)
+    a, o = np.repeat(at, new_len), np.repeat(other, new_len)
+    if family == "order":
+        src = np.where(p < a, p, np.where(p == a, o, np.where(p <= o, p - 1, p)))
+    elif family == "skip":
+        src = np.where(p < a, p, p + 1)
+    else:
+        src = np.where(p < a, p, np.where(p == a, o, p - 1))
+    return src.astype(np.int64), offsets

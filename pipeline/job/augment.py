@@ -36,7 +36,7 @@ from pipeline.core.errors import LatmosConfigError, LatmosDataError
 from pipeline.core.io import atomic_path
 from pipeline.core.negatives import plan_negatives, ragged_arange, step_labels
 
-__all__ = ["SequenceSet", "take_sequences", "synthesize", "write_sequences", "read_sequences"]
+__all__ = ["SequenceSet", "take_sequences", "synthesize", "build_split_set", "write_sequences", "read_sequences"]
 
 
 
@@ -51,6 +51,10 @@ class SequenceSet:
         take: ``int64 [n]`` index of the source take (into ``take_uids``).
         take_uids: take uid per take index.
         split: the split every sequence comes from.
+        family: ``int8 [n]`` or None; index into :data:`pipeline.job.families.FAMILIES` of each
+            negative's family, -1 for positives.
+        synthesis_deviation: ``int32 [n]`` or None; the synthesis rule's deviation where
+            ``deviation`` comes from ground truth (-1: the rule calls it a valid execution).
     """
 
     rows: np.ndarray
@@ -59,6 +63,8 @@ class SequenceSet:
     take: np.ndarray
     take_uids: np.ndarray
     split: str
+    family: np.ndarray | None = None
+    synthesis_deviation: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.deviation)
@@ -87,7 +93,27 @@ class SequenceSet:
         lengths = self.lengths[idx]
         offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
         gather = np.repeat(self.offsets[idx], lengths) + ragged_arange(lengths)
-        return SequenceSet(self.rows[gather], offsets, self.deviation[idx], self.take[idx], self.take_uids, self.split)
+        return SequenceSet(self.rows[gather], offsets, self.deviation[idx], self.take[idx], self.take_uids, self.split,
+                           None if self.family is None else self.family[idx],
+                           None if self.synthesis_deviation is None else self.synthesis_deviation[idx])
+
+    def families(self) -> np.ndarray:
+        """Family index per sequence (-1 for positives), also for sets made without families."""
+        return self.family if self.family is not None else np.full(len(self), -1, np.int8)
+
+    def synthesis_deviations(self) -> np.ndarray:
+        return self.synthesis_deviation if self.synthesis_deviation is not None else self.deviation
+
+    @staticmethod
+    def concat(parts: list[SequenceSet]) -> SequenceSet:
+        """Sequences of several sets of one split (same ``take_uids``), in order."""
+        first = parts[0]
+        offsets = np.concatenate([[0], np.cumsum(np.concatenate([p.lengths for p in parts]))]).astype(np.int64)
+        return SequenceSet(np.concatenate([p.rows for p in parts]), offsets,
+                           np.concatenate([p.deviation for p in parts]).astype(np.int32),
+                           np.concatenate([p.take for p in parts]), first.take_uids, first.split,
+                           np.concatenate([p.families() for p in parts]).astype(np.int8),
+                           np.concatenate([p.synthesis_deviations() for p in parts]).astype(np.int32))
 
 
 def take_sequences(meta: pd.DataFrame, split: str) -> SequenceSet:
@@ -201,6 +227,55 @@ def synthesize(meta: pd.DataFrame, split: str, k: int = 1, mode: str = "uniform"
     return out
 
 
+def build_split_set(meta: pd.DataFrame, split: str, weights: dict[str, float], k: float, seed: int,
+                    truth=None, swap_prob: float = 0.0, share: bool = True) -> tuple[SequenceSet, dict[str, dict]]:
+    """Positives of ``split`` plus negatives of the weighted families (:mod:`pipeline.job.families`).
+
+    With ``share`` (training mix) family ``f`` gets about ``k * w_f / sum(w)`` negatives per take and
+    position; without it (evaluation sets) ``k * w_f`` each. ``truth`` (task graphs) labels every
+    prefix from the ground truth; ``swap_prob`` swaps real segments as :func:`synthesize` does.
+    Returns the set and per-family :class:`~pipeline.job.families.FamilyStats` dicts.
+    """
+    from pipeline.job.families import FAMILIES, FamilyStats, check_weights, family_negatives
+
+    weights = check_weights(weights)
+    pos = take_sequences(meta, split)
+    if meta["step_unique_id"].iloc[pos.rows].isna().any():
+        raise LatmosDataError(f"split {split!r} has segments without step_unique_id; negatives need labelled takes")
+    total = sum(weights.values()) if share else 1.0
+    parts, stats = [pos], {}
+    for f in FAMILIES:
+        w = weights.get(f, 0.0)
+        if w <= 0:
+            continue
+        st = FamilyStats()
+        parts.append(family_negatives(meta, pos, f, k * w / total, seed, truth, st))
+        stats[f] = st.as_dict()
+    out = SequenceSet.concat(parts)
+    if swap_prob > 0:
+        if not 0.0 <= swap_prob <= 1.0:
+            raise LatmosConfigError(f"swap_prob must be in [0, 1], got {swap_prob}")
+        out = swap_instances(meta, out, swap_prob, np.random.default_rng([seed, 99]))
+    return out, stats
+
+
+def swap_instances(meta: pd.DataFrame, seqs: SequenceSet, swap_prob: float, rng: np.random.Generator) -> SequenceSet:
+    """Each real segment (before the synthesis rule's deviation) replaced, with ``swap_prob``, by
+    another segment of the same step from the split (step sequences and labels unchanged)."""
+    steps = meta["step_unique_id"].to_numpy(dtype=np.int64, na_value=-1)
+    pool = take_sequences(meta, seqs.split).rows
+    order = pool[np.argsort(steps[pool], kind="stable")]
+    sorted_steps = steps[order]
+    real = step_labels(seqs.lengths, seqs.synthesis_deviations()).astype(bool)
+    swap = np.flatnonzero(real & (rng.random(len(seqs.rows)) < swap_prob))
+    s = steps[seqs.rows[swap]]
+    lo, hi = np.searchsorted(sorted_steps, s, "left"), np.searchsorted(sorted_steps, s, "right")
+    rows = seqs.rows.copy()
+    rows[swap] = order[lo + (rng.random(len(swap)) * (hi - lo)).astype(np.int64)]
+    return SequenceSet(rows, seqs.offsets, seqs.deviation, seqs.take, seqs.take_uids, seqs.split, seqs.family,
+                       seqs.synthesis_deviation)
+
+
 def write_sequences(path: str | Path, seqs: SequenceSet, meta: dict[str, str] | None = None) -> Path:
     """Write a sequence table (README, "Data contracts") to Parquet, atomically."""
     rows = pa.ListArray.from_arrays(pa.array(seqs.offsets.astype(np.int32)), pa.array(seqs.rows, pa.int64()))
@@ -209,6 +284,8 @@ def write_sequences(path: str | Path, seqs: SequenceSet, meta: dict[str, str] | 
         "take_uid": pa.array(seqs.take_uids[seqs.take].astype(str)),
         "split": pa.array([seqs.split] * len(seqs)),
         "deviation": pa.array(seqs.deviation.astype(np.int32)),
+        "family": pa.array(seqs.families().astype(np.int8)),
+        "synthesis_deviation": pa.array(seqs.synthesis_deviations().astype(np.int32)),
         "rows": rows,
     }).replace_schema_metadata({b"latmos_sequences": __import__("json").dumps(meta or {}).encode()})
     with atomic_path(path) as tmp:
@@ -237,5 +314,6 @@ def read_sequences(path: str | Path) -> SequenceSet:
     splits = set(t.column("split").to_pylist())
     if len(splits) != 1:
         raise LatmosDataError(f"{path}: holds several splits {sorted(splits)}")
+    extra = {c: t.column(c).to_numpy() for c in ("family", "synthesis_deviation") if c in t.column_names}
     return SequenceSet(rows, offsets, t.column("deviation").to_numpy().astype(np.int32), take.astype(np.int64),
-                       take_uids.astype(object), splits.pop())
+                       take_uids.astype(object), splits.pop(), extra.get("family"), extra.get("synthesis_deviation"))

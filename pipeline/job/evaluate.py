@@ -7,6 +7,8 @@
 * ``positive_step_accuracy`` / ``negative_step_accuracy`` — accuracy on label-1 / label-0 steps.
 * ``detection_delay`` — mean number of steps after the deviation until the first rejection
   (over negatives that are rejected at all), and ``detected`` — the fraction rejected by the end.
+
+Per family (:func:`by_family`): the positives of the set together with one family's negatives.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from pipeline.core.negatives import step_labels
 from pipeline.job.augment import SequenceSet
 from pipeline.job.datamodule import as_tensor_readonly, collate_sequences
 
-__all__ = ["acceptance_scores", "acceptance_metrics"]
+__all__ = ["acceptance_scores", "acceptance_metrics", "family_subset", "by_family"]
 
 
 @torch.no_grad()
@@ -40,11 +42,12 @@ def acceptance_scores(model: TaskModel, embeddings: np.ndarray, seqs: SequenceSe
     return out
 
 
-def acceptance_metrics(p: np.ndarray, seqs: SequenceSet) -> dict[str, float]:
-    """Metrics of flat scores ``p`` (from :func:`acceptance_scores`) on ``seqs``."""
+def acceptance_metrics(p: np.ndarray, seqs: SequenceSet, threshold: float = 0.5) -> dict[str, float]:
+    """Metrics of flat scores ``p`` (from :func:`acceptance_scores`) on ``seqs``; a step is accepted
+    when its score is above ``threshold``."""
     lengths = seqs.lengths
     y = step_labels(lengths, seqs.deviation)
-    pred = (p > 0.5).astype(np.int64)
+    pred = (p > threshold).astype(np.int64)
     correct = pred == y
     seq_of = np.repeat(np.arange(len(seqs)), lengths)
     seq_wrong = np.bincount(seq_of, weights=~correct, minlength=len(seqs))
@@ -69,3 +72,25 @@ def acceptance_metrics(p: np.ndarray, seqs: SequenceSet) -> dict[str, float]:
         m["detected"] = float(det.mean())
         m["detection_delay"] = float((first[neg][det] - seqs.deviation[neg][det]).mean()) if det.any() else float("nan")
     return m
+
+
+def family_subset(seqs: SequenceSet, code: int) -> np.ndarray:
+    """Indices of the positives and of the negatives of family ``code`` (flat steps follow)."""
+    fam = seqs.families()
+    return np.flatnonzero((seqs.deviation < 0) | (fam == code))
+
+
+def by_family(p: np.ndarray, seqs: SequenceSet, threshold: float = 0.5) -> dict[str, dict[str, float]]:
+    """:func:`acceptance_metrics` of the positives plus each family's negatives, per family present."""
+    from pipeline.core.negatives import ragged_arange
+    from pipeline.job.families import FAMILIES
+
+    fam = seqs.families()
+    out = {}
+    for code in np.unique(fam[(seqs.deviation >= 0)]):
+        idx = family_subset(seqs, int(code))
+        sub = seqs.select(idx)
+        flat = np.repeat(seqs.offsets[idx], seqs.lengths[idx]) + ragged_arange(seqs.lengths[idx])
+        name = FAMILIES[int(code)] if code >= 0 else "unlabelled"
+        out[name] = acceptance_metrics(p[flat], sub, threshold)
+    return out

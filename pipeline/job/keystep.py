@@ -8,8 +8,13 @@ label space). Here:
   returns one latent vector per segment-table row (``h_k`` of the segment in its take's context).
 * :func:`fit_head` trains a classifier ``Linear → LeakyReLU → Dropout → Linear`` on standardised
   features with AdamW and early stopping on a held-out 10 % of the *training takes* (never on val).
-* The baseline is the same head on the single segment's embedding. Both are evaluated on the same
-  validation segments (top-1 / top-5).
+* LATMOS's head reads ``h_k`` together with the segment's own embedding (``features:
+  latent+segment``, the paper's encoder concatenation), so the context is added to what the segment
+  shows rather than replacing it; ``features: latent`` reads ``h_k`` alone.
+* Baselines (:mod:`pipeline.job.baselines`): the same head on the single segment, on the segment
+  plus its position, on the segment plus the mean of the previous segments, and the single head's
+  probabilities decoded with training bigrams (Viterbi). All are evaluated on the same val and test
+  segments (top-1 / top-5).
 
 Label spaces (:class:`LabelSpace`): the training split's ``step_unique_id`` s (LATMOS's 629-style
 space, written as ``label_mapping.csv`` with the benchmark's columns), or the official benchmark
@@ -39,7 +44,7 @@ from pipeline.egoexo.readers import SkipLog
 from pipeline.job.augment import SequenceSet
 from pipeline.job.datamodule import as_tensor_readonly, collate_sequences
 
-__all__ = ["LabelSpace", "KeystepConfig", "KeystepHead", "latent_features", "fit_head", "predict_proba",
+__all__ = ["LabelSpace", "KeystepConfig", "KeystepHead", "latent_features", "fit_head", "predict_proba", "keystep_methods",
            "topk_accuracy", "match_benchmark_rows", "write_predictions", "FittedHead"]
 
 
@@ -98,6 +103,13 @@ class KeystepConfig:
     max_epochs: int = 200
     patience: int = 15
     holdout_fraction: float = 0.1
+    features: str = "latent+segment"  # LATMOS head input: latent (h_k only) | latent+segment (h_k and the segment)
+
+    def validate(self) -> None:
+        from pipeline.core.errors import LatmosConfigError
+
+        if self.features not in ("latent", "latent+segment"):
+            raise LatmosConfigError(f"keystep.features: {self.features!r} is not one of latent, latent+segment")
 
 
 class KeystepHead(nn.Module):
@@ -237,3 +249,75 @@ def write_predictions(path: str | Path, names: list[str], proba: np.ndarray, spa
              for n, t, p in zip(names, top, proba)}
     return atomic_write_json(path, {"split": split, "label_space": space.name, "num_classes": space.num_classes,
                                     "predictions": preds})
+
+
+def _save_head(head: KeystepHead, path: Path) -> None:
+    from safetensors.torch import save_file
+
+    with atomic_path(path) as tmp:  # no pickles
+        save_file({k: v.contiguous() for k, v in head.state_dict().items()}, str(tmp))
+
+
+KEYSTEP_METHODS = ("latmos", "latent_only", "single", "position", "prev_mean", "viterbi")
+
+
+def keystep_methods(emb: np.ndarray, latent: np.ndarray, head_in: np.ndarray, y: np.ndarray, split: np.ndarray,
+                    takes: np.ndarray, positives: dict[str, SequenceSet], eval_splits: list[str], space: LabelSpace,
+                    config: KeystepConfig, seed: int, baselines, skips: SkipLog, out_dir: Path) -> dict:
+    """Key-step top-1/top-5 of LATMOS's head and the baselines (module docstring) on each split of
+    ``eval_splits``, in the training split's label space. Writes the LATMOS and single heads and
+    ``val_predictions.npz``. Per split: ``top1_latent`` / ``top1_single`` (LATMOS / single) and
+    ``methods`` (every method)."""
+    from pipeline.job.baselines import bigram_counts, keystep_features, viterbi_decode
+
+    run_baselines = baselines is None or baselines.enabled
+    feats = {"latmos": head_in, "single": emb}
+    if run_baselines:
+        if head_in is not latent:
+            feats["latent_only"] = latent
+        for kind in ("position", "prev_mean"):
+            feats[kind] = sum(keystep_features(emb, p, kind) for p in positives.values())
+    tr_rows = np.flatnonzero((split == "train") & (y >= 0))
+    rows = {s: np.flatnonzero((split == s) & (y >= 0)) for s in eval_splits}
+    for s in eval_splits:
+        n_out = int(((split == s) & (y < 0)).sum())
+        if n_out:
+            skips.add(f"{s} segments with a step id outside the training label space", "", n_out)
+    out: dict[str, dict] = {s: {"methods": {}} for s in eval_splits}
+    probas: dict[str, dict[str, np.ndarray]] = {s: {} for s in eval_splits}
+    for name, x in feats.items():
+        fitted = fit_head(x[tr_rows], y[tr_rows], takes[tr_rows], space.num_classes, config, seed)
+        if name in ("latmos", "single"):
+            _save_head(fitted.head, out_dir / f"train_space_{'latent' if name == 'latmos' else name}_head.safetensors")
+        for s in eval_splits:
+            proba = predict_proba(fitted.head, x[positives[s].rows])  # every segment of the takes (Viterbi needs all)
+            probas[s][name] = proba
+            ok = y[positives[s].rows] >= 0
+            out[s]["methods"][name] = {"top1": topk_accuracy(proba[ok], y[positives[s].rows][ok], 1),
+                                       "top5": topk_accuracy(proba[ok], y[positives[s].rows][ok], 5),
+                                       "epochs": fitted.epochs}
+    if run_baselines:
+        tr = positives["train"]
+        alpha = baselines.smoothing if baselines is not None else 0.1
+        counts = bigram_counts(y[tr.rows], tr.offsets, space.num_classes)
+        prior = np.bincount(y[tr_rows], minlength=space.num_classes) + 1.0
+        prior = prior / prior.sum()
+        for s in eval_splits:
+            path = viterbi_decode(probas[s]["single"], positives[s].offsets, counts, prior, alpha)
+            ok = y[positives[s].rows] >= 0
+            out[s]["methods"]["viterbi"] = {"top1": float((path[ok] == y[positives[s].rows][ok]).mean()),
+                                            "top5": float("nan")}
+    for s in eval_splits:
+        m = out[s]["methods"]
+        out[s].update(top1_latent=m["latmos"]["top1"], top5_latent=m["latmos"]["top5"],
+                      top1_single=m["single"]["top1"], top5_single=m["single"]["top5"],
+                      epochs_latent=m["latmos"]["epochs"], epochs_single=m["single"]["epochs"],
+                      num_train_segments=int(len(tr_rows)), num_val_segments=int(len(rows[s])),
+                      num_classes=space.num_classes, head_features=config.features)
+    if "val" in eval_splits:
+        pv = positives["val"]
+        ok = y[pv.rows] >= 0
+        np.savez_compressed(out_dir / "val_predictions.npz", rows=pv.rows[ok], y=y[pv.rows][ok],
+                            latent=probas["val"]["latmos"][ok].astype(np.float32),
+                            single=probas["val"]["single"][ok].astype(np.float32))
+    return out

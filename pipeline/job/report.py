@@ -82,6 +82,84 @@ def plot_accept_curves(seqs: SequenceSet, p: np.ndarray, path: Path, n_takes: in
     return _save(fig, path)
 
 
+def plot_order_negative(seqs: SequenceSet, p: np.ndarray, path: Path, n: int = 3) -> str | None:
+    """P(accept) along ``order`` negatives (the take's own later segment brought forward) next to
+    the real take they come from."""
+    from pipeline.job.families import FAMILIES
+
+    neg = np.flatnonzero(seqs.families() == FAMILIES.index("order"))
+    if not len(neg):
+        return None
+    pos_of = {int(seqs.take[j]): j for j in np.flatnonzero(seqs.deviation < 0)}
+    rng = np.random.default_rng(0)
+    chosen = rng.choice(neg, size=min(n, len(neg)), replace=False)
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(chosen), figsize=(4.2 * len(chosen), 3.2), squeeze=False)
+    for ax, q in zip(axes[0], chosen):
+        j = pos_of.get(int(seqs.take[q]))
+        if j is not None:
+            ax.plot(p[seqs.offsets[j]: seqs.offsets[j + 1]], "k-o", ms=3, lw=2, label="real take")
+        ax.plot(p[seqs.offsets[q]: seqs.offsets[q + 1]], "-o", color="tab:red", ms=3, label="order negative")
+        ax.axvline(seqs.deviation[q], color="tab:red", ls=":", label="first invalid step")
+        ax.axhline(0.5, color="grey", lw=0.5)
+        ax.set_ylim(-0.03, 1.03), ax.set_xlabel("step k"), ax.set_title(str(seqs.take_uids[seqs.take[q]])[:13], fontsize=9)
+    axes[0][0].set_ylabel("P(accept | o_0..o_k)")
+    axes[0][0].legend(fontsize=7, loc="lower left")
+    fig.suptitle(f"{seqs.split}: a take's own later segment brought forward (red) vs the real take (black)")
+    return _save(fig, path)
+
+
+def _procedure_sections(metrics: dict[str, Any]) -> list[str]:
+    """The family x method tables, key-step methods and the label noise of the synthesis rule."""
+    lines: list[str] = []
+    fam = metrics.get("acceptance_by_family", {})
+    for split in ("test", "val"):
+        if split not in fam:
+            continue
+        lines += ["", f"## Acceptance by negative family and method ({split})", "",
+                  "Each row: the positives of the split plus one family's negatives. LATMOS accepts above 0.5; "
+                  "a baseline's threshold is the one that maximises val step accuracy.", "",
+                  "| family | method | step acc. | AUROC | detected | delay | sequences |", "|---|---|---|---|---|---|---|"]
+        methods = fam[split]
+        families = list(next(iter(methods.values())).keys()) if methods else []
+        for f in families:
+            for name, per in methods.items():
+                m = per.get(f)
+                if m:
+                    lines.append(f"| {f} | {name} | {_fmt(m['step_accuracy'])} | {_fmt(m['auroc'])} | "
+                                 f"{_fmt(m.get('detected', float('nan')))} | {_fmt(m.get('detection_delay', float('nan')))} | "
+                                 f"{m['num_sequences']} |")
+    ks = metrics.get("keystep", {})
+    if any("methods" in v for v in ks.values()):
+        splits = [s for s in ("val", "test") if s in ks]
+        lines += ["", "## Key-step top-1 by method (training-split label space)", "",
+                  "| method | " + " | ".join(splits) + " |", "|---|" + "---|" * len(splits)]
+        for name in ks[splits[0]]["methods"]:
+            lines.append(f"| {name} | " + " | ".join(_fmt(ks[s]["methods"][name]["top1"]) for s in splits) + " |")
+    neg = metrics.get("negatives", {})
+    if neg:
+        lines += ["", "## Negatives and their labels", ""]
+        for split in ("val", "test"):
+            if split not in neg:
+                continue
+            truth = neg[split]["labels"] == "truth"
+            lines += [f"{split}: labels from {'the task graphs (ground truth)' if truth else 'the synthesis rule'}.", ""]
+            if not truth:
+                lines += ["No ground truth here (real data): the synthesis rule's label (\"not a prefix of any real "
+                          "take of the split\") is all there is, and it can call a valid order a negative.", ""]
+            lines += ["| family | candidates | kept | too-short takes | rule: valid negatives | rule: step label noise |",
+                      "|---|---|---|---|---|---|"]
+            for f, st in neg[split]["families"].items():
+                noise = st.get("noise") or {}
+                lines.append(f"| {f} | {st['candidates']} | {st['kept']} | {st['takes_too_short']} | "
+                             f"{_fmt(noise.get('valid_negatives', float('nan')))} | "
+                             f"{_fmt(noise.get('step_label_noise', float('nan')))} |")
+            lines.append("")
+        if "training_mix" in neg:
+            lines += [f"Training mix (synthesis-rule labels, weights): {neg['training_mix']}.", ""]
+    return lines
+
+
 def confused_pairs(y: np.ndarray, proba: np.ndarray, n: int = 4) -> list[tuple[int, int, int]]:
     """The ``n`` class pairs the classifier confuses most: ``(a, b, count)``."""
     c = proba.shape[1]
@@ -170,6 +248,8 @@ def write_report(run_dir: Path, metrics: dict[str, Any], table: SegmentTable, mo
         label_names = dict(zip(lm["label_id"], lm["step_name"].astype(str)))
     curves = plot_training_curves(train_dir, plots / "training_curves.png")
     accept = plot_accept_curves(*scores["val"], plots / "p_accept_val.png")
+    order_split = "test" if "test" in scores else "val"
+    order = plot_order_negative(*scores[order_split], plots / "p_accept_order.png")
     conf, conf_rows = plot_confusion(keystep_dir, label_names, plots / "keystep_confusion.png")
     pca = plot_latent_pca(model, table, plots / "latent_pca.png")
     acc = metrics["acceptance"]
@@ -185,6 +265,7 @@ def write_report(run_dir: Path, metrics: dict[str, Any], table: SegmentTable, mo
                      f"{_fmt(m['positive_step_accuracy'])} | {_fmt(m['negative_step_accuracy'])} | "
                      f"{_fmt(m.get('detected', float('nan')))} | {_fmt(m.get('detection_delay', float('nan')))} | "
                      f"{m['num_sequences']} |")
+    lines += _procedure_sections(metrics)
     lines += ["", "## Key-step recognition (frozen backbone vs single segment, val)", "",
               "| label space | classes | top-1 latent | top-1 single | top-5 latent | top-5 single | val segments |",
               "|---|---|---|---|---|---|---|"]
@@ -203,6 +284,7 @@ def write_report(run_dir: Path, metrics: dict[str, Any], table: SegmentTable, mo
         lines += ["", "## Training", "", ", ".join(f"{k}: {v}" for k, v in t.items())]
     lines += ["", "## Plots", ""]
     for title, f in (("Training curves", curves), ("P(accept) along validation takes", accept),
+                     ("P(accept) along order negatives and their real takes", order),
                      ("Key-step confusion", conf), ("Latent states", pca)):
         if f:
             lines += [f"### {title}", "", f"![{title}](plots/{f})", ""]
