@@ -42,5 +42,6 @@ def tiny_config_yaml(tmp_path_factory) -> Path:
         "model: {hidden_dim: 32, num_layers: 2, num_heads: 2, dropout: 0.0}\n"
         "train: {max_epochs: 8, batch_size: 16, lr: 0.003, warmup_steps: 5, accelerator: cpu, devices: 1, patience: 3}\n"
         "keystep: {hidden: 32, max_epochs: 20, patience: 5}\n"
+        "baselines: {gru_max_epochs: 2}\n"
     )
     return p

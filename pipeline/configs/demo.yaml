@@ -1,4 +1,5 @@
-# The embedded default: a synthetic procedural world in the Ego-Exo4D layout, Omnivore-style features.
+# The embedded default: the procedure world (8 scenarios, Ego-Exo4D layout, Omnivore-style features),
+# negatives of five families, LATMOS and its baselines on val (selection) and test (report).
 name: demo
 seed: 0
 data:
@@ -6,28 +7,38 @@ data:
   source: omnivore
   features: null
   synth_seed: 0
+  synth_size: default # default (procedure world) | small (the fast tests' world)
 augment:
-  k_train: 2          # negatives per take and deviation step
-  k_val: 1
-  mode: uniform       # uniform over step ids | scenario (hard negatives)
+  k_train: 0.25       # training negatives per take and position, shared by the families by weight
+  k_val: 1.0          # val/test negatives per take and position, per family
+  families: {uniform: 1.0, scenario: 1.0, order: 1.0, skip: 1.0, repeat: 1.0}
+  eval_families: [uniform, scenario, order, skip, repeat]
+  labels: auto        # val/test labels from the task graphs where the world has them
+  train_labels: synthesis  # training labels: the synthesis rule (positives only)
   swap_prob: 0.5      # training: swap real segments for other instances of the same step
 model:
-  hidden_dim: 128
+  hidden_dim: 64
   backbone: attention # the paper's choice
-  num_layers: 4
+  num_layers: 2
   num_heads: 4
   dropout: 0.2
 train:
-  max_epochs: 20
+  max_epochs: 8
   batch_size: 64
-  lr: 0.001
-  patience: 5
+  lr: 0.002
+  warmup_steps: 20
+  patience: 3
   monitor: val/loss
   feature_noise: 0.5  # training: Gaussian noise at half the per-dimension feature std
   resample_negatives: true
   accelerator: cpu
   devices: 1
 keystep:
-  hidden: 128
-  max_epochs: 200
-  patience: 15
+  hidden: 256
+  max_epochs: 100
+  patience: 10
+  features: latent+segment
+baselines:
+  enabled: true
+  gru: true
+  gru_max_epochs: 5

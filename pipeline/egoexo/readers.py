@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import csv
 import math
+import re
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,7 +33,7 @@ from pipeline.core.errors import LatmosDataError
 from pipeline.core.io import read_json
 
 __all__ = ["Segment", "Take", "SkipLog", "KeystepVocabulary", "load_keystep_takes", "load_takes_json",
-           "load_splits", "load_vocabulary", "load_benchmark_segments", "load_label_mapping",
+           "load_splits", "load_vocabulary", "load_benchmark_segments", "load_label_mapping", "parse_segment_name",
            "takes_to_frame", "keystep_json_path", "benchmark_dir", "load_benchmark_takes"]
 
 RAW_SPLITS = ("train", "val")
@@ -304,12 +305,28 @@ def load_label_mapping(root: str | Path) -> pd.DataFrame:
     return df.sort_values("label_id").reset_index(drop=True)
 
 
-def load_benchmark_segments(root: str | Path, split: str) -> pd.DataFrame:
+SEGMENT_NAME_RE = re.compile(r"^(?P<split>[^/]+)/(?P<take_name>[^/]+)/start(?P<start>-?[0-9]+(?:\.[0-9]*)?)"
+                             r"_end(?P<end>-?[0-9]+(?:\.[0-9]*)?)_(?P<cam>[A-Za-z]+[0-9]*(?:_[0-9]+-[0-9]+)?)\.mp4$")
+
+
+def parse_segment_name(name: str) -> dict[str, str]:
+    """The parts of an ``ego_segment_name`` (``<split>/<take_name>/start<s>_end<e>_<cam>.mp4``) as
+    strings: the time tokens keep their printed decimals (0 to 5 in the real files; never rebuild a
+    name from floats) and the camera may have no digits (``aria_214-1``). A one-line
+    :class:`LatmosDataError` when it does not match."""
+    m = SEGMENT_NAME_RE.match(name)
+    if m is None:
+        raise LatmosDataError(f"segment name {name!r} is not <split>/<take_name>/start<s>_end<e>_<cam>.mp4")
+    return m.groupdict()
+
+
+def load_benchmark_segments(root: str | Path, split: str, skips: SkipLog | None = None) -> pd.DataFrame:
     """``keystep_benchmark/keystep_segment_<split>.json`` segments as a DataFrame.
 
     ``split`` is ``train``, ``val`` or ``test`` (read from ``keystep_segment_test_unannotated.json``,
-    whose segments carry no labels). Columns: ego_segment_name, take_uid, take_name, start_time,
-    end_time, step_unique_id (Int32, null when unannotated), label_id (Int32), step_name.
+    whose segments carry no labels). Columns: ego_segment_name (the string as given), take_uid,
+    take_name, start_time, end_time, step_unique_id (Int32, null when unannotated), label_id (Int32),
+    step_name. Segments with end <= start are left out and counted in ``skips``.
     """
     name = "test_unannotated" if split == "test" else split
     path = benchmark_dir(root) / f"keystep_segment_{name}.json"
@@ -330,6 +347,11 @@ def load_benchmark_segments(root: str | Path, split: str) -> pd.DataFrame:
                      "step_unique_id": _as_int(s.get("step_unique_id"), path, f"segment {i}.step_unique_id"),
                      "label_id": _as_int(s.get("label_id"), path, f"segment {i}.label_id"),
                      "step_name": s.get("step_name")})
+    kept = [r for r in rows if r["end_time"] > r["start_time"]]
+    if skips is not None and len(kept) < len(rows):
+        bad = next(r for r in rows if r["end_time"] <= r["start_time"])
+        skips.add("zero-length or inverted benchmark segments", bad["ego_segment_name"], len(rows) - len(kept))
+    rows = kept
     if not rows:
         raise LatmosDataError(f"{path}: split {split!r} has no segments")
     df = pd.DataFrame(rows)

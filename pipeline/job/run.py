@@ -234,7 +234,7 @@ def keystep_stage(features: str | Path, model_dir: str | Path, out_dir: str | Pa
         bspace.write_csv(out_dir / "benchmark_label_mapping.csv")
         rows_by_split, labels_by_split, bench_frames = {}, {}, {}
         for s in ("train", "val"):
-            bench = load_benchmark_segments(root, s)
+            bench = load_benchmark_segments(root, s, skips=skips)
             r = match_benchmark_rows(meta, bench, skips=skips)
             lab = bench["label_id"].to_numpy(dtype=np.int64, na_value=-1)
             ok = (r >= 0) & (lab >= 0)

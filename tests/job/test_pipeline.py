@@ -50,6 +50,14 @@ def test_run_end_to_end(tiny_world, tiny_config_yaml, tmp_path, capsys):
     assert len(p["top5"]) == min(5, preds["num_classes"]) and p["top5"][0][0] == p["label_id"]
     # the world's val-only step id is counted, not silently mislabelled
     assert any("outside the training label space" in r for r in m["keystep_skips"])
+    # every family x method on val, ground-truth labels (the small world has synth_world.json)
+    fam = m["acceptance_by_family"]["val"]
+    assert set(fam) == {"latmos", "latmos_gru", "scenario_rule", "style_break", "position", "step_bigram"}
+    assert set(fam["latmos"]) == {"uniform", "scenario", "order", "skip", "repeat"}
+    assert m["negatives"]["val"]["labels"] == "truth"
+    assert set(m["keystep"]["val"]["methods"]) == {"latmos", "latent_only", "single", "position", "prev_mean", "viterbi"}
+    assert (run / "plots" / "p_accept_order.png").stat().st_size > 1000
+    assert "Acceptance by negative family and method (val)" in report and "Key-step top-1 by method" in report
 
 
 def test_stages_alone_and_resume(tiny_world, tiny_table, tiny_config_yaml, tmp_path, capsys):
@@ -129,3 +137,18 @@ def test_train_stage_rejects_an_incomplete_augment_summary(tiny_table, tmp_path,
                  "--no-progress"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and "augment_summary.json: no swap_prob" in err and "\n" not in err
+
+
+@pytest.mark.slow
+def test_run_on_a_small_procedure_world(tmp_path, tiny_config_yaml):
+    """The procedure world end to end: annotated test takes, val selects, metrics report val and test."""
+    from pipeline.egoexo.synthetic import SynthConfig, generate_world
+
+    root = tmp_path / "world"
+    generate_world(root, seed=5, config=SynthConfig(takes_per_scenario=6, n_scenarios=2, benchmark_min_instances=2))
+    run = tmp_path / "run"
+    assert main(["run", "--config", str(tiny_config_yaml), "--root", str(root), "--out", str(run), "--no-progress"]) == 0
+    m = json.loads((run / "metrics.json").read_text())
+    assert {"val", "test"} <= set(m["acceptance"]) and {"val", "test"} <= set(m["keystep"])
+    assert m["negatives"]["test"]["labels"] == "truth" and "test" in m["acceptance_by_family"]
+    assert "Acceptance by negative family and method (test)" in (run / "report.md").read_text()
