@@ -37,10 +37,10 @@ from pipeline.egoexo.readers import (
 from pipeline.egoexo.store import SegmentTable, read_segment_table, write_segment_table
 from pipeline.egoexo.synthetic import SynthConfig, load_task_graphs
 from pipeline.job.augment import build_split_set, read_sequences, take_sequences, write_sequences
-from pipeline.job.config import ModelSection, RunConfig, load_config
-from pipeline.job.families import FAMILIES, check_families, check_weights
-from pipeline.job.evaluate import acceptance_metrics, acceptance_scores, by_family
 from pipeline.job.baselines import BaselineConfig
+from pipeline.job.config import ModelSection, RunConfig, load_config
+from pipeline.job.evaluate import acceptance_metrics, acceptance_scores, by_family
+from pipeline.job.families import FAMILIES, check_families, check_weights
 from pipeline.job.keystep import (
     KeystepConfig,
     LabelSpace,

@@ -23,11 +23,11 @@ from pipeline.egoexo import (
 from pipeline.egoexo.synthetic import (
     SCENARIOS,
     SynthConfig,
+    TaskGraphs,
     build_world,
     confusable_clusters,
     generate_world,
     is_valid_order,
-    TaskGraphs,
     num_feature_windows,
     scenario_by_name,
 )

@@ -314,7 +314,7 @@ def procedure_scenarios(seed: int, n_scenarios: int = 8, steps: tuple[int, int] 
         local = iter(range(10 + si * 100, 100 + si * 100))
         defs: list[StepDef] = []
 
-        def step(key, group, p=1.0, after=(), cluster=None, repeat=0.0, uid=None, title=None):
+        def step(key, group, p=1.0, after=(), cluster=None, repeat=0.0, uid=None, title=None, defs=defs, local=local):
             nonlocal next_uid
             if uid is None:
                 uid, next_uid = next_uid, next_uid + 1
@@ -331,7 +331,7 @@ def procedure_scenarios(seed: int, n_scenarios: int = 8, steps: tuple[int, int] 
                 rep = 0.3 if rng.random() < 0.12 else 0.0
                 step(f"{br}{d}", f"Branch {br.upper()}", p=p, after=prev, repeat=rep)
         pairs = [d for d in range(depth) if rng.random() < pair_fraction]
-        defs = [StepDef(**{**s.__dict__, "cluster": f"{short}{si}-twin{s.key[1:]}"})
+        defs[:] = [StepDef(**{**s.__dict__, "cluster": f"{short}{si}-twin{s.key[1:]}"})
                 if s.key[0] in "ab" and s.key[1:].isdigit() and int(s.key[1:]) in pairs else s for s in defs]
         for k in range(n_finish):
             after = (f"a{depth - 1}", f"b{depth - 1}") if k == 0 else (f"fin{k - 1}",)
