@@ -10,7 +10,7 @@ data:
   synth_size: default # default (procedure world) | small (the fast tests' world)
 augment:
   k_train: 0.25       # training negatives per take and position, shared by the families by weight
-  k_val: 1.0          # val/test negatives per take and position, per family
+  k_val: 0.5          # val/test negatives per take and position, per family
   families: {uniform: 1.0, scenario: 1.0, order: 1.0, skip: 1.0, repeat: 1.0}
   eval_families: [uniform, scenario, order, skip, repeat]
   labels: auto        # val/test labels from the task graphs where the world has them
@@ -34,11 +34,11 @@ train:
   accelerator: cpu
   devices: 1
 keystep:
-  hidden: 256
-  max_epochs: 100
-  patience: 10
+  hidden: 128
+  max_epochs: 40
+  patience: 5
   features: latent+segment
 baselines:
   enabled: true
   gru: true
-  gru_max_epochs: 5
+  gru_max_epochs: 3

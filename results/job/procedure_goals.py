@@ -97,6 +97,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tuning", action="store_true", help="tuning seeds: results go to --out only")
     ap.add_argument("--out", default="runs/procedure_goals")
     ap.add_argument("--set", dest="sets", action="append", default=[], help="config override key=value")
+    ap.add_argument("--collect", action="store_true", help="only summarise OUT/seed*/metrics.json of --seeds "
+                                                          "(seeds run as separate processes)")
+    ap.add_argument("--no-summary", action="store_true", help="run the seeds, summarise later with --collect")
     args = ap.parse_args(argv)
     seeds = tuple(args.seeds or (TUNING if args.tuning else HELD_OUT))
     if not args.tuning and set(seeds) & set(TUNING):
@@ -107,10 +110,15 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     per_seed = {}
     for s in seeds:
+        if args.collect:
+            per_seed[s] = json.loads((out / f"seed{s}" / "metrics.json").read_text())
+            continue
         cfg = load_config("demo", [f"data.synth_seed={s}", f"seed={s}", *args.sets])
         t0 = time.perf_counter()
         per_seed[s] = run_pipeline(cfg, out / f"seed{s}", progress=False)
         print(f"seed {s}: {time.perf_counter() - t0:.0f} s", flush=True)
+    if args.no_summary:
+        return 0
     summary = summarise(per_seed)
     summary["overrides"] = args.sets
     if args.tuning:
