@@ -5,8 +5,8 @@ Acceptance (a score per step, higher = accept; :func:`acceptance_baselines`):
 * ``scenario_rule`` — reject once the steps seen so far (true step ids) share no scenario of the
   training takes: the cross-scenario shortcut, no order knowledge.
 * ``style_break`` — the take-style shortcut: each segment's residual (embedding minus its step's
-  training mean) compared with the mean residual of the previous ones (cosine); the score is the
-  running minimum.
+  training mean, in the leading principal directions of the training residuals) compared with the
+  mean residual of the previous ones (cosine); the score is the running minimum.
 * ``position`` — minus the position in the sequence (late steps are rejected more often).
 * ``step_bigram`` — the single-segment head's predicted steps; the score is the running minimum of
   the smoothed log-probability of each transition under bigrams counted on the training takes
@@ -83,21 +83,44 @@ def scenario_rule_scores(step_ids: np.ndarray, offsets: np.ndarray, train_meta: 
     return np.asarray(acc[mask] != 0, dtype=np.float64)
 
 
-def style_break_scores(emb: np.ndarray, step_ids: np.ndarray, offsets: np.ndarray,
-                       class_mean: dict[int, np.ndarray], global_mean: np.ndarray) -> np.ndarray:
-    """Running minimum of cos(residual_j, mean of residuals before j); 1 at the first step."""
-    means = np.stack([class_mean.get(int(u), global_mean) for u in np.unique(step_ids)])
+def projected_residuals(emb: np.ndarray, step_ids: np.ndarray, class_mean: dict[int, np.ndarray],
+                        global_mean: np.ndarray, basis: np.ndarray) -> np.ndarray:
+    """Each row's residual (embedding minus its step's training mean) in the ``basis`` subspace."""
     uniq, inv = np.unique(step_ids, return_inverse=True)
-    r = emb.astype(np.float64) - means[inv]
-    d, mask = dense(r, offsets)
-    csum = np.cumsum(d, axis=1)
-    prev = np.concatenate([np.zeros_like(csum[:, :1]), csum[:, :-1]], axis=1)
-    num = (d * prev).sum(-1)
-    den = np.linalg.norm(d, axis=-1) * np.linalg.norm(prev, axis=-1)
-    cos = np.where(den > 0, num / np.maximum(den, 1e-12), 1.0)
-    cos[:, 0] = 1.0
-    cos[~mask] = 1.0
-    return _running_min(cos)[mask]
+    means = np.stack([class_mean.get(int(u), global_mean) for u in uniq]) if len(uniq) else np.zeros((0, emb.shape[1]))
+    return (emb.astype(np.float64) - means[inv]) @ basis
+
+
+def style_break_scores(r: np.ndarray, offsets: np.ndarray, chunk: int = 512) -> np.ndarray:
+    """Running minimum of cos(residual_j, mean of residuals before j), residuals ``r`` flat in CSR
+    order (:func:`projected_residuals`, the subspace where a take's style lives); 1 at the first
+    step. Sequences are scored in chunks (memory ``chunk x T x rank``)."""
+    lengths = np.diff(offsets)
+    out = np.empty(len(r))
+    for c0 in range(0, len(lengths), chunk):
+        c1 = min(len(lengths), c0 + chunk)
+        lo, hi = offsets[c0], offsets[c1]
+        d, mask = dense(r[lo:hi], offsets[c0:c1 + 1] - lo)
+        csum = np.cumsum(d, axis=1)
+        prev = np.concatenate([np.zeros_like(csum[:, :1]), csum[:, :-1]], axis=1)
+        num = (d * prev).sum(-1)
+        den = np.linalg.norm(d, axis=-1) * np.linalg.norm(prev, axis=-1)
+        cos = np.where(den > 0, num / np.maximum(den, 1e-12), 1.0)
+        cos[:, 0] = 1.0
+        cos[~mask] = 1.0
+        out[lo:hi] = _running_min(cos)[mask]
+    return out
+
+
+def residual_basis(emb: np.ndarray, steps: np.ndarray, class_mean: dict[int, np.ndarray], rank: int = 32,
+                   max_rows: int = 4000, seed: int = 0) -> np.ndarray:
+    """``[D, rank]`` leading principal directions of training residuals (embedding minus step mean)."""
+    rng = np.random.default_rng(seed)
+    idx = rng.permutation(len(emb))[:max_rows]
+    r = emb[idx].astype(np.float64) - np.stack([class_mean[int(u)] for u in steps[idx]])
+    r -= r.mean(0)
+    _, _, vt = np.linalg.svd(r, full_matrices=False)
+    return vt[: min(rank, len(vt))].T
 
 
 def bigram_counts(labels: np.ndarray, offsets: np.ndarray, num_classes: int) -> np.ndarray:
@@ -152,13 +175,16 @@ def acceptance_baselines(meta: pd.DataFrame, emb: np.ndarray, seqs, pred_label: 
     train = meta[meta["split"] == "train"]
     tr_rows = np.flatnonzero(meta["split"].to_numpy() == "train")
     tr_steps = steps[tr_rows]
-    class_mean = {int(u): emb[tr_rows[tr_steps == u]].astype(np.float64).mean(0) for u in np.unique(tr_steps) if u >= 0}
+    known = tr_steps >= 0
+    class_mean = {int(u): emb[tr_rows[tr_steps == u]].astype(np.float64).mean(0) for u in np.unique(tr_steps[known])}
     global_mean = emb[tr_rows].astype(np.float64).mean(0)
+    basis = residual_basis(emb[tr_rows[known]], tr_steps[known], class_mean)
+    r_rows = projected_residuals(emb, steps, class_mean, global_mean, basis)  # once per segment-table row
     step_ids = steps[seqs.rows]
     pos = ragged_arange(seqs.lengths).astype(np.float64)
     return {
         "scenario_rule": scenario_rule_scores(step_ids, seqs.offsets, train),
-        "style_break": style_break_scores(emb[seqs.rows], step_ids, seqs.offsets, class_mean, global_mean),
+        "style_break": style_break_scores(r_rows[seqs.rows], seqs.offsets),
         "position": -pos,
         "step_bigram": bigram_scores(pred_label[seqs.rows], seqs.offsets, counts, alpha),
     }
