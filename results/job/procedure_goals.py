@@ -46,7 +46,7 @@ def summarise(per_seed: dict[int, dict], split: str = "test") -> dict:
     noise = {f: {k: _mean_std([m["negatives"][split]["families"][f]["noise"].get(k, np.nan) for m in per_seed.values()])
                  for k in ("valid_negatives", "step_label_noise")}
              for f in next(iter(per_seed.values()))["negatives"][split]["families"]}
-    secs = [m["timings_seconds"]["total"] for m in per_seed.values()]
+    secs = [m.get("timings_seconds", {}).get("total", float("nan")) for m in per_seed.values()]
 
     def a(f, meth, k="auroc"):
         return table[f][meth][k][0]
@@ -123,6 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     summary["overrides"] = args.sets
     if args.tuning:
         atomic_write_json(out / "tuning_summary.json", summary)
+        atomic_write_json(HERE / f"tuning_seeds_{'_'.join(map(str, seeds))}.json", summary)
         print(_md(summary, "Tuning run"))
     else:
         atomic_write_json(HERE / "procedure.json", summary)
