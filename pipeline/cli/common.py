@@ -30,7 +30,7 @@ from typing import Any
 
 from pipeline.core.config import parse_seeds
 
-__all__ = ["positive_int", "non_negative_int", "seed_range", "add_out", "add_seed", "add_seeds", "add_epochs",
+__all__ = ["positive_int", "non_negative_int", "non_negative_float", "seed_range", "add_out", "add_seed", "add_seeds", "add_epochs",
            "add_progress", "add_json", "add_config", "add_deprecated_alias", "progress_enabled", "emit",
            "summary_lines", "config_from_args", "save_config"]
 
@@ -47,6 +47,17 @@ def _typed(name: str, check, what: str):
 
     conv.__name__ = name
     return conv
+
+
+def non_negative_float(text: str) -> float:
+    """argparse type: a real number >= 0 (e.g. negatives per take and position)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f"{text} is not >= 0")
+    return value
 
 
 positive_int = _typed("positive_int", lambda v: v >= 1, ">= 1")

@@ -23,7 +23,7 @@ from pipeline.cli.common import (
     add_seed,
     config_from_args,
     emit,
-    non_negative_int,
+    non_negative_float,
     progress_enabled,
     save_config,
 )
@@ -79,12 +79,13 @@ def _features(args: argparse.Namespace, cfg) -> str:
 def _cmd_augment(args: argparse.Namespace) -> int:
     from pipeline.job.run import augment_stage
 
-    cfg = resolve_config(args, {"seed": args.seed, "data.features": args.features, "augment.k_train": args.k_train,
-                                "augment.k_val": args.k_val, "augment.mode": args.mode,
-                                "augment.swap_prob": args.swap_prob})
+    cfg = resolve_config(args, {"seed": args.seed, "data.features": args.features, "data.root": args.root,
+                                "augment.k_train": args.k_train, "augment.k_val": args.k_val,
+                                "augment.mode": args.mode, "augment.swap_prob": args.swap_prob})
     a = cfg.augment
     res = augment_stage(_features(args, cfg), args.out, a.k_train, a.k_val, a.mode, cfg.seed, a.swap_prob,
-                        force=args.force)
+                        families=dict(a.families) or None, eval_families=list(a.eval_families) or None,
+                        labels=a.labels, train_labels=a.train_labels, truth_root=cfg.data.root, force=args.force)
     save_config(cfg, args.out)
     emit(args, res)
     return 0
@@ -112,7 +113,7 @@ def _cmd_keystep(args: argparse.Namespace) -> int:
 
     cfg = resolve_config(args, {"seed": args.seed, "data.features": args.features, "data.root": args.root})
     res = keystep_stage(_features(args, cfg), args.model, args.out, cfg.keystep, cfg.seed, root=cfg.data.root,
-                        progress=progress_enabled(args), force=args.force)
+                        progress=progress_enabled(args), baselines=cfg.baselines, force=args.force)
     save_config(cfg, args.out)
     emit(args, {k: v for k, v in res.items() if k in ("keystep", "keystep_benchmark", "keystep_benchmark_info")})
     return 0
@@ -123,7 +124,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     cfg = resolve_config(args, {"data.features": args.features})
     m = evaluate_stage(_features(args, cfg), args.model, args.augment, args.out, train_dir=args.train_dir,
-                       force=args.force)
+                       gru_model_dir=args.gru_model, baselines=cfg.baselines, force=args.force)
     if not (Path(args.out) / "config.yaml").is_file():  # a run directory keeps the config of its run
         save_config(cfg, args.out)
     emit(args, {"acceptance": m["acceptance"], **{k: m[k] for k in ("keystep", "keystep_benchmark") if k in m}})
@@ -183,9 +184,13 @@ def add_subparser(sub) -> None:
     p = sub.add_parser("augment", help="synthesize negatives → sequence tables (train/val)")
     _common(p, "output directory (train.parquet, val.parquet)", progress=False)
     p.add_argument("--features", help="segment table (key data.features)")
-    p.add_argument("--k-train", type=non_negative_int, help="negatives per take and step, train (key augment.k_train)")
-    p.add_argument("--k-val", type=non_negative_int, help="negatives per take and step, val, fixed (key augment.k_val)")
-    p.add_argument("--mode", choices=["uniform", "scenario"], help="negative draw (key augment.mode)")
+    p.add_argument("--root", help="the synthetic world's root (synth_world.json): ground-truth labels for "
+                                  "val/test (key data.root)")
+    p.add_argument("--k-train", type=non_negative_float, help="negatives per take and position, train (key augment.k_train)")
+    p.add_argument("--k-val", type=non_negative_float, help="negatives per take, position and family, val/test, fixed "
+                                                "(key augment.k_val)")
+    p.add_argument("--mode", help="training family when augment.families is empty: uniform, scenario, order, "
+                                  "skip or repeat (key augment.mode)")
     p.add_argument("--swap-prob", type=float,
                    help="training only: probability of swapping a real segment for another of the same step "
                         "(key augment.swap_prob)")
@@ -217,6 +222,7 @@ def add_subparser(sub) -> None:
     p.add_argument("--model", required=True, help="TaskModel directory (train stage's model/) or Hub repo id")
     p.add_argument("--augment", required=True, help="directory of the augment stage")
     p.add_argument("--train-dir", help="train stage directory (for curves); default OUT/train")
+    p.add_argument("--gru-model", help="a GRU-backbone TaskModel directory: the LATMOS-GRU baseline's column")
     p.set_defaults(func=_cmd_evaluate)
 
     p = sub.add_parser("run", help="every stage end to end (embedded default when --root/--features are absent)")

@@ -10,6 +10,7 @@ from typing import Any, get_type_hints
 from pipeline.core.config import load_typed
 from pipeline.core.errors import LatmosConfigError, require_int, require_real
 from pipeline.core.model import TaskModelConfig
+from pipeline.job.baselines import BaselineConfig
 from pipeline.job.keystep import KeystepConfig
 from pipeline.job.train import TrainConfig
 
@@ -22,15 +23,42 @@ class DataConfig:
     source: str = "omnivore"
     features: str | None = None  # an existing segment table (file or directory of parts)
     synth_seed: int = 0
-    synth_size: str = "default"
+    synth_size: str = "default"  # default (the procedure world) | small (the fast tests' world)
+
+    def validate(self) -> None:
+        from pipeline.core.errors import LatmosConfigError
+
+        if self.synth_size not in ("default", "small"):
+            raise LatmosConfigError(f"data.synth_size: {self.synth_size!r} is not one of default, small")
 
 
 @dataclass
 class AugmentConfig:
-    k_train: int = 2
-    k_val: int = 1
-    mode: str = "uniform"
+    """Negative synthesis (:mod:`pipeline.job.families`): the training mix and the evaluation sets."""
+
+    k_train: float = 2.0  # training negatives per take and position, shared by the families by weight
+    k_val: float = 1.0  # evaluation negatives per take and position, per family (val and test)
+    mode: str = "uniform"  # the training family when `families` is empty
     swap_prob: float = 0.5  # training only: same-step instance swapping (see pipeline.job.augment.synthesize)
+    families: dict[str, float] = field(default_factory=dict)  # training mix {family: weight}; {} = {mode: 1}
+    eval_families: list[str] = field(default_factory=list)  # [] = every family
+    labels: str = "auto"  # evaluation labels: auto (ground truth where the world has it) | truth | synthesis
+    train_labels: str = "synthesis"  # training labels: synthesis (positives only) | truth
+
+    def validate(self) -> None:
+        from pipeline.core.errors import LatmosConfigError
+        from pipeline.job.families import check_families, check_weights
+
+        if self.families:
+            check_weights(dict(self.families))
+        if self.eval_families:
+            check_families(list(self.eval_families))
+        for key, allowed in (("labels", ("auto", "truth", "synthesis")), ("train_labels", ("synthesis", "truth"))):
+            if getattr(self, key) not in allowed:
+                raise LatmosConfigError(f"augment.{key}: {getattr(self, key)!r} is not one of {', '.join(allowed)}")
+        for key in ("k_train", "k_val"):
+            if not getattr(self, key) >= 0:
+                raise LatmosConfigError(f"augment.{key}: must be >= 0, got {getattr(self, key)}")
 
 
 # Set from the data (observation shape, feature provenance, a discrete vocabulary), not from a config.
@@ -71,6 +99,7 @@ class RunConfig:
     model: ModelSection = field(default_factory=ModelSection)
     train: TrainConfig = field(default_factory=TrainConfig)
     keystep: KeystepConfig = field(default_factory=KeystepConfig)
+    baselines: BaselineConfig = field(default_factory=BaselineConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -79,12 +108,11 @@ class RunConfig:
         """The rules of the sections defined elsewhere (train, keystep) and of augment, by their keys."""
         _check_train(self.train)
         _check_keystep(self.keystep)
-        a = self.augment
-        require_int("augment.k_train", a.k_train, low=0)  # 0: positives only
-        require_int("augment.k_val", a.k_val, low=0)
+        from pipeline.job.families import check_families
+
+        a = self.augment  # its own rules (families, weights, k) in AugmentConfig.validate
         _check_fraction("augment.swap_prob", a.swap_prob, closed=True)
-        if a.mode not in ("uniform", "scenario"):
-            raise LatmosConfigError(f"augment.mode: unknown {a.mode!r}; choose uniform or scenario")
+        check_families([a.mode], where="augment.mode")
 
 
 def _check_fraction(name: str, value: object, closed: bool = False) -> None:

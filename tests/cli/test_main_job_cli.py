@@ -47,7 +47,8 @@ def test_augment_honours_the_config_section(tiny_table, tmp_path, capsys):
     assert (summary["k_train"], summary["k_val"], summary["mode"], summary["swap_prob"]) == (3, 2, "scenario", 0.0)
     assert printed["train"]["seed"] == 5 and printed["val"]["seed"] == 5 + 10007
     saved = yaml.safe_load((out / "config.yaml").read_text())
-    assert saved["augment"] == {"k_train": 3, "k_val": 2, "mode": "scenario", "swap_prob": 0.0}
+    assert {k: saved["augment"][k] for k in ("k_train", "k_val", "mode", "swap_prob")} == \
+        {"k_train": 3, "k_val": 2, "mode": "scenario", "swap_prob": 0.0}
     assert saved["data"]["features"] == str(tiny_table) and saved["seed"] == 5
     # a shortcut flag beats the file, --set beats the flag
     out2 = tmp_path / "b"

@@ -87,7 +87,7 @@ def test_model_section_is_task_model_config_minus_data_fields():
 
 
 @pytest.mark.parametrize("override, match", [
-    ("model.num_heads=3", "model.num_heads: 3 does not divide hidden_dim 128"),
+    ("model.num_heads=3", "model.num_heads: 3 does not divide hidden_dim"),
     ("model.dropout=1.0", r"model.dropout must be in \[0, 1\), got 1.0"),
     ("model.backbone=lstm", "model.backbone: unknown 'lstm'; choose attention, gru, ssm"),
     ("model.positions=learned", "model.positions: unknown 'learned'"),
@@ -98,8 +98,8 @@ def test_model_section_is_task_model_config_minus_data_fields():
     ("keystep.holdout_fraction=1.0", r"keystep.holdout_fraction must be in \[0, 1\)"),
     ("keystep.max_epochs=0", "keystep.max_epochs must be an integer >= 1"),
     ("augment.swap_prob=1.5", r"augment.swap_prob must be in \[0, 1\]"),
-    ("augment.mode=hard", "augment.mode: unknown 'hard'"),
-    ("augment.k_train=-1", "augment.k_train must be an integer >= 0"),
+    ("augment.mode=hard", "augment.mode: unknown negative family 'hard'"),
+    ("augment.k_train=-1", "augment.k_train: must be >= 0, got -1"),
 ])
 def test_run_config_rules(override, match):
     with pytest.raises(LatmosConfigError, match=match) as e:
