@@ -117,6 +117,14 @@ def _jsonable(v: Any) -> Any:
     return v if isinstance(v, (int, float, str, bool, type(None), list, dict)) else str(v)
 
 
+def _worker_rank() -> int:
+    """This process's rank in a distributed launch (Lightning's DDP launcher or torchrun); 0 otherwise."""
+    import os
+
+    ranks = [os.environ.get(k, "0") for k in ("RANK", "LOCAL_RANK", "NODE_RANK")]
+    return max(int(r) if r.isdigit() else 0 for r in ranks)
+
+
 def guarded(stage: str) -> Callable[[F], F]:
     """Decorate a stage function that has a ``force: bool = False`` argument (module docstring)."""
     out_arg, compatible, keep_nested = _STAGES[stage]
@@ -128,6 +136,8 @@ def guarded(stage: str) -> Callable[[F], F]:
         def wrapper(*args: Any, **kwargs: Any) -> Any:
             a = sig.bind(*args, **kwargs)
             a.apply_defaults()
+            if _worker_rank() > 0:  # a DDP worker process re-running the command: rank 0 holds the directory
+                return fn(*a.args, **a.kwargs)
             p = a.arguments
             inputs: dict[str, str] = {}
             paths: list[Any] = []
