@@ -9,7 +9,7 @@ concatenate states of different search nodes.
 Backbones:
 
 * ``attention`` — pre-LayerNorm causal transformer (the paper's choice: 4 layers, 4 heads) with
-  sinusoidal positions; ``step`` uses a key/value cache.
+  sinusoidal positions; ``step`` writes into a preallocated key/value cache in place.
 * ``gru`` — multi-layer GRU; the state is the hidden state.
 * ``ssm`` — a pure-PyTorch selective state-space model (Mamba-style: causal depthwise conv,
   input-dependent step size, diagonal state matrix, gated output) that runs on the CPU; the state is
@@ -39,13 +39,18 @@ class BackboneState:
     """Incremental state of a backbone for a batch of sequences.
 
     Attributes:
-        tensors: name -> tensor with the batch as its first dimension (KV caches ``[B, heads,
-            t, dh]``, hidden states ``[B, layers, H]``, ...).
+        tensors: name -> tensor with the batch as its first dimension (the attention backbone's
+            preallocated KV cache ``kv [B, layers, 2, heads, capacity, dh]``, hidden states
+            ``[B, layers, H]``, ...).
         length: number of steps consumed so far (the same for the whole batch).
+        cursor: shared by the states that use one KV buffer: how far it is written. ``step`` writes
+            in place only when the buffer ends at this state's length, so stepping one state twice
+            copies the buffer instead of overwriting the first branch.
     """
 
     tensors: dict[str, torch.Tensor] = field(default_factory=dict)
     length: int = 0
+    cursor: list[int] | None = field(default=None, repr=False, compare=False)
 
     @property
     def batch_size(self) -> int:
@@ -54,7 +59,8 @@ class BackboneState:
         return 0
 
     def index_select(self, index: torch.Tensor | list[int]) -> BackboneState:
-        """The states of the batch entries ``index`` (repeats allowed), as a new state."""
+        """The states of the batch entries ``index`` (repeats allowed), as a new state: one gather
+        per tensor (the attention backbone keeps all layers' keys and values in one tensor)."""
         idx = torch.as_tensor(index, dtype=torch.long)
         return BackboneState(
             {k: v.index_select(0, idx.to(v.device)) for k, v in self.tensors.items()}, self.length
@@ -62,15 +68,27 @@ class BackboneState:
 
     @staticmethod
     def cat(states: list[BackboneState]) -> BackboneState:
-        """Concatenate states of equal ``length`` along the batch dimension."""
+        """Concatenate states of equal ``length`` along the batch dimension (KV caches of different
+        capacities are zero-padded to the largest)."""
         lengths = {s.length for s in states}
         if len(lengths) != 1:
             raise ValueError(f"cannot concatenate states of different lengths {sorted(lengths)}")
-        keys = states[0].tensors.keys()
-        return BackboneState({k: torch.cat([s.tensors[k] for s in states]) for k in keys}, states[0].length)
+        out = {}
+        for k in states[0].tensors:
+            parts = [s.tensors[k] for s in states]
+            shape = [max(p.shape[d] for p in parts) for d in range(1, parts[0].dim())]
+            padded = []
+            for p in parts:
+                if list(p.shape[1:]) != shape:
+                    q = p.new_zeros(p.shape[0], *shape)
+                    q[tuple(slice(0, n) for n in p.shape)] = p
+                    p = q
+                padded.append(p)
+            out[k] = torch.cat(padded)
+        return BackboneState(out, states[0].length)
 
     def detach(self) -> BackboneState:
-        return BackboneState({k: v.detach() for k, v in self.tensors.items()}, self.length)
+        return BackboneState({k: v.detach() for k, v in self.tensors.items()}, self.length, self.cursor)
 
 
 def sinusoidal_positions(max_len: int, dim: int) -> torch.Tensor:
@@ -112,11 +130,15 @@ class _AttentionLayer(nn.Module):
         att = F.scaled_dot_product_attention(q, k, v, is_causal=True, dropout_p=p)
         return self._finish(x, att)
 
-    def step(self, x: torch.Tensor, k_cache: torch.Tensor, v_cache: torch.Tensor):
-        q, k, v = self._split(x)  # [B, heads, 1, dh]
-        k_all, v_all = torch.cat([k_cache, k], dim=2), torch.cat([v_cache, v], dim=2)
-        att = F.scaled_dot_product_attention(q, k_all, v_all)  # the new query sees every cached key
-        return self._finish(x, att), k_all, v_all
+    def step(self, x: torch.Tensor, kv: torch.Tensor, t: int) -> torch.Tensor:
+        """One position: ``x [B, H]``; writes its key and value into ``kv [B, 2, heads, cap, dh]``
+        at ``t`` (one copy) and attends over ``kv[..., :t + 1, :]``."""
+        b = x.shape[0]
+        z = self.qkv(self.norm1(x)).view(b, 3, self.heads, self.dh)
+        kv[:, :, :, t] = z[:, 1:]
+        att = F.scaled_dot_product_attention(z[:, 0, :, None], kv[:, 0, :, : t + 1], kv[:, 1, :, : t + 1])
+        x = x + self.drop(self.out(att.reshape(b, -1)))
+        return x + self.drop(self.ff(self.norm2(x)))
 
 
 class AttentionBackbone(nn.Module):
@@ -156,21 +178,36 @@ class AttentionBackbone(nn.Module):
             x = layer(x)
         return self.norm(x)
 
-    def init_state(self, batch_size: int, device: torch.device | str = "cpu") -> BackboneState:
-        tensors, dtype = {}, self.norm.weight.dtype
-        for i, layer in enumerate(self.layers):
-            empty = torch.zeros(batch_size, layer.heads, 0, layer.dh, device=device, dtype=dtype)
-            tensors[f"k{i}"], tensors[f"v{i}"] = empty, empty.clone()
-        return BackboneState(tensors, 0)
+    def init_state(self, batch_size: int, device: torch.device | str = "cpu", capacity: int = 16) -> BackboneState:
+        """An empty KV cache with room for ``capacity`` steps (it doubles when full, up to ``max_len``)."""
+        first = self.layers[0]
+        kv = torch.zeros(batch_size, len(self.layers), 2, first.heads, max(1, min(capacity, self.max_len)), first.dh,
+                         device=device, dtype=self.norm.weight.dtype)
+        return BackboneState({"kv": kv}, 0)
 
     def step(self, x: torch.Tensor, state: BackboneState) -> tuple[torch.Tensor, BackboneState]:
         t = state.length
         self._check_len(t + 1)
-        h = (x + self.pos[t])[:, None, :]
-        new = {}
+        kv, cursor = state.tensors["kv"], state.cursor
+        cap = kv.shape[4]
+        if t >= cap:  # full: double the capacity (one copy per doubling, not per step)
+            grown = kv.new_zeros(*kv.shape[:4], min(self.max_len, max(t + 1, 2 * cap)), kv.shape[5])
+            grown[:, :, :, :, :t] = kv[:, :, :, :, :t]
+            kv, cursor = grown, None
+        elif cursor is not None and cursor[0] != t:  # another step from this state wrote position t
+            kv, cursor = kv.clone(), None
+        h = x + self.pos[t]
+        if torch.is_grad_enabled():  # autograd saves the buffers it attends over: one fresh copy per layer
+            layers = [kv[:, i].clone() for i in range(len(self.layers))]
+            for layer, buf in zip(self.layers, layers, strict=True):
+                h = layer.step(h, buf, t)
+            return self.norm(h), BackboneState({"kv": torch.stack(layers, 1)}, t + 1)
+        if cursor is None:
+            cursor = [t]
         for i, layer in enumerate(self.layers):
-            h, new[f"k{i}"], new[f"v{i}"] = layer.step(h, state.tensors[f"k{i}"], state.tensors[f"v{i}"])
-        return self.norm(h[:, 0]), BackboneState(new, t + 1)
+            h = layer.step(h, kv[:, i], t)
+        cursor[0] = t + 1
+        return self.norm(h), BackboneState({"kv": kv}, t + 1, cursor)
 
 
 class GRUBackbone(nn.Module):

@@ -62,6 +62,95 @@ def test_state_gather_for_search():
     assert both.batch_size == 2
 
 
+def _double_model(**kw) -> TaskModel:
+    torch.manual_seed(11)
+    cfg = dict(obs_shape=[6], hidden_dim=32, num_layers=2, num_heads=4, max_len=128)
+    return TaskModel(TaskModelConfig(**{**cfg, **kw})).eval().double()
+
+
+def test_attention_step_past_growth_boundaries():
+    """Many steps through several capacity doublings (1 -> 2 -> ... -> 64) still equal forward()."""
+    m = _double_model()
+    x = torch.randn(2, 40, 6, dtype=torch.float64)
+    with torch.no_grad():
+        full = m(x).latent
+        state = m.backbone.init_state(2, capacity=1)
+        caps, lat = [], []
+        for t in range(40):
+            o, state = m.step(x[:, t], state)
+            lat.append(o.latent)
+            caps.append(state.tensors["kv"].shape[4])
+    assert sorted(set(caps)) == [1, 2, 4, 8, 16, 32, 64]
+    assert torch.allclose(torch.stack(lat, 1), full, rtol=1e-10, atol=1e-12)
+
+
+def test_attention_step_in_place_keeps_branches():
+    """step() writes in place, yet stepping one state twice (two branches) leaves the first intact."""
+    m = _double_model()
+    x = torch.randn(1, 5, 6, dtype=torch.float64)
+    a, b = torch.randn(1, 6, dtype=torch.float64), torch.randn(1, 6, dtype=torch.float64)
+    with torch.no_grad():
+        st = m.init_state(1)
+        for t in range(5):
+            _, st = m.step(x[:, t], st)
+        _, sa = m.step(a, st)
+        buf = sa.tensors["kv"]
+        _, sb = m.step(b, st)  # the buffer is already written past st.length: this one copies
+        assert sa.tensors["kv"] is buf and sb.tensors["kv"] is not buf
+        after = torch.randn(1, 6, dtype=torch.float64)
+        oa, _ = m.step(after, sa)
+        ob, _ = m.step(after, sb)
+        fa = m(torch.cat([x, a[:, None], after[:, None]], 1)).latent[:, -1]
+        fb = m(torch.cat([x, b[:, None], after[:, None]], 1)).latent[:, -1]
+    assert torch.allclose(oa.latent, fa, rtol=1e-10, atol=1e-12)
+    assert torch.allclose(ob.latent, fb, rtol=1e-10, atol=1e-12)
+
+
+def test_state_gather_and_concat_for_planner():
+    """The planner's use: a batch of parents, children gathered by parent index (batched, with
+    repeats), states of different depths' buffers concatenated; each child equals forward() on its path."""
+    m = _double_model()
+    paths = torch.randn(3, 7, 6, dtype=torch.float64)
+    with torch.no_grad():
+        st = m.init_state(3)
+        for t in range(7):
+            _, st = m.step(paths[:, t], st)
+        other = m.backbone.init_state(2, capacity=1)  # same length, smaller buffer (capacity 8 vs 16)
+        for t in range(7):
+            _, other = m.step(paths[:2, t], other)
+        assert other.tensors["kv"].shape[4] != st.tensors["kv"].shape[4]
+        both = BackboneState.cat([st, other])  # rows 0..2 = st, 3..4 = other (paths 0, 1)
+        assert both.batch_size == 5 and both.length == 7
+        parent = torch.tensor([2, 0, 0, 4, 1, 3])
+        kids = torch.randn(6, 6, dtype=torch.float64)
+        out, new = m.step(kids, both.index_select(parent))
+        src = torch.tensor([0, 1, 2, 0, 1])[parent]
+        full = m(torch.cat([paths[src], kids[:, None]], 1)).latent[:, -1]
+    assert new.length == 8 and new.batch_size == 6
+    assert torch.allclose(out.latent, full, rtol=1e-10, atol=1e-12)
+    with pytest.raises(ValueError, match="different lengths"):
+        BackboneState.cat([st, m.init_state(1)])
+
+
+def test_attention_step_with_autograd_matches_forward_gradients():
+    """With gradients on, step() copies before writing, so backward through several steps works and
+    gives forward()'s gradients."""
+    m = _double_model(dropout=0.0)
+    x = torch.randn(2, 6, 6, dtype=torch.float64)
+    m.zero_grad()
+    m(x).latent[:, -1].sum().backward()
+    g_full = [p.grad.clone() for p in m.parameters() if p.grad is not None]
+    m.zero_grad()
+    st = m.init_state(2)
+    for t in range(6):
+        o, st = m.step(x[:, t], st)
+    o.latent.sum().backward()
+    g_step = [p.grad.clone() for p in m.parameters() if p.grad is not None]
+    assert len(g_full) == len(g_step)
+    for a, b in zip(g_full, g_step, strict=True):
+        assert torch.allclose(a, b, rtol=1e-8, atol=1e-10)
+
+
 def test_image_encoder_and_roundtrip(tmp_path):
     torch.manual_seed(3)
     cfg = TaskModelConfig(obs_shape=[3, 16, 16], hidden_dim=16, num_layers=1, num_heads=2,
