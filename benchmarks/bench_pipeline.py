@@ -6,7 +6,9 @@
    file) into a contiguous float32 array and touching every value, vs reading the same bytes raw
    (``np.fromfile``), each in a fresh process, with peak RSS relative to the embeddings' size
    (goals: >= 0.5 x raw speed, peak <= 1.3 x).
-3. Training throughput (sequences/s) of the acceptance model on the embedded default's shape.
+3. Training throughput (sequences/s) of the LATMOS trainer vs a bare padded PyTorch loop on the same
+   data and the demo architecture, measured in the same run (goal: >= 3x); the machine's load
+   average is printed with it, since both figures fall when the machine is shared.
 
 Run: ``python benchmarks/bench_pipeline.py [--rows 100000] [--takes 3000]``.
 """
@@ -147,22 +149,87 @@ def bench_load(n: int, d: int = 1536) -> dict:
         return out
 
 
-def bench_train(epochs: int = 2) -> dict:
+def _bare_batches(emb, seqs, batch_size: int, rng):
+    """Random batches, each padded to its longest sequence (what a plain PyTorch loop does)."""
+    import torch
+
+    order = rng.permutation(len(seqs))
+    for i in range(0, len(order), batch_size):
+        idx = order[i: i + batch_size]
+        t = max(len(seqs.sequence(j)) for j in idx)
+        obs = torch.zeros(len(idx), t, emb.shape[1])
+        accept = torch.full((len(idx), t), -100, dtype=torch.long)
+        for b, j in enumerate(idx):
+            r = seqs.sequence(j)
+            obs[b, : len(r)] = emb[torch.from_numpy(np.asarray(r, dtype=np.int64))]
+            lab = torch.ones(len(r), dtype=torch.long)
+            if seqs.deviation[j] >= 0:
+                lab[seqs.deviation[j]:] = 0
+            accept[b, : len(r)] = lab
+        yield obs, accept != -100, accept
+
+
+def bare_loop(emb: np.ndarray, tr, va, model_config, epochs: int, batch_size: int, seed: int = 0) -> float:
+    """Training sequences/s of a bare PyTorch loop on the same data and architecture: random padded
+    batches, AdamW, gradient clipping, one validation pass per epoch, torch's default threads."""
+    import torch
+    import torch.nn.functional as F
+
+    from pipeline.core.model import TaskModel
+
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    model, e = TaskModel(model_config), torch.from_numpy(emb)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=0.01)
+    t0 = time.perf_counter()
+    for _ in range(epochs):
+        model.train()
+        for obs, mask, accept in _bare_batches(e, tr, batch_size, rng):
+            loss = F.cross_entropy(model(obs, mask).accept_logits.reshape(-1, 2), accept.reshape(-1), ignore_index=-100)
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            opt.step()
+        model.eval()
+        with torch.no_grad():
+            for obs, mask, _ in _bare_batches(e, va, batch_size * 2, rng):
+                model(obs, mask)
+    return len(tr) * epochs / (time.perf_counter() - t0)
+
+
+def bench_train(epochs: int = 2, n_takes: int = 150) -> dict:
+    """The LATMOS trainer (``fit_acceptance``: length-bucketed batches, Lightning, train.threads = 1)
+    vs :func:`bare_loop`, in the same process on the same data (demo architecture: attention,
+    H = 128, 4 layers, 4 heads, batch 64). Goal: >= 3x."""
+    import os
+
     import torch
 
     from pipeline.core.model import TaskModelConfig
     from pipeline.job.augment import synthesize
     from pipeline.job.train import TrainConfig, fit_acceptance
 
-    meta = synthetic_meta(150)
+    meta = synthetic_meta(n_takes)
     meta["split"] = np.where(meta["take_uid"].str[-1].isin(list("01")), "val", "train")
     emb = np.random.default_rng(0).standard_normal((len(meta), 1536)).astype(np.float32)
     tr, va = synthesize(meta, "train", k=2, seed=0), synthesize(meta, "val", k=1, seed=1)
+    cfg = TaskModelConfig(obs_shape=[1536], hidden_dim=128, num_layers=4, num_heads=4, dropout=0.2)
+    default_threads = torch.get_num_threads()
+    bare = bare_loop(emb, tr, va, cfg, epochs, 64)
+    torch.set_num_threads(1)  # the same loop on one thread: how much of the gain is the thread count
+    bare1 = bare_loop(emb, tr, va, cfg, epochs, 64)
+    torch.set_num_threads(default_threads)
     with tempfile.TemporaryDirectory() as tmp:
-        res = fit_acceptance(emb, tr, va, TaskModelConfig(obs_shape=[1536], hidden_dim=256), TrainConfig(
-            max_epochs=epochs, accelerator="cpu", patience=99), tmp, progress=False)
-    return {"train_sequences": len(tr), "epochs": res.epochs, "fit_s": round(res.seconds, 1),
-            "sequences_per_s": round(res.train_sequences_per_second, 1), "threads": torch.get_num_threads()}
+        res = fit_acceptance(emb, tr, va, cfg, TrainConfig(max_epochs=epochs, batch_size=64, accelerator="cpu",
+                                                           patience=99), tmp, progress=False)
+    ratio = res.train_sequences_per_second / bare
+    return {"train_sequences": len(tr), "mean_length": round(float(tr.lengths.mean()), 1),
+            "max_length": int(tr.lengths.max()), "epochs": epochs,
+            "latmos_sequences_per_s": round(res.train_sequences_per_second, 1),
+            "bare_loop_sequences_per_s": round(bare, 1), "bare_loop_threads": default_threads,
+            "bare_loop_1_thread_sequences_per_s": round(bare1, 1),
+            "ratio": round(ratio, 2), "goal": ">= 3", "met": ratio >= 3,
+            "load_average_1min": round(os.getloadavg()[0], 2), "cores": os.cpu_count()}
 
 
 def main() -> None:
@@ -170,9 +237,11 @@ def main() -> None:
     ap.add_argument("--rows", type=int, default=100_000)
     ap.add_argument("--takes", type=int, default=3000)
     ap.add_argument("--skip-train", action="store_true")
+    ap.add_argument("--train-only", action="store_true", help="only the training comparison")
     a = ap.parse_args()
-    print("negative synthesis:", json.dumps(bench_augment(a.takes)))
-    print("segment table load:", json.dumps(bench_load(a.rows)))
+    if not a.train_only:
+        print("negative synthesis:", json.dumps(bench_augment(a.takes)))
+        print("segment table load:", json.dumps(bench_load(a.rows)))
     if not a.skip_train:
         print("training throughput:", json.dumps(bench_train()))
 

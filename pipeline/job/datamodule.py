@@ -15,12 +15,14 @@ A batch is a dict::
     accept int64   [B, T]      1 before the deviation, 0 from it on, -100 on padding
     rows   int64   [B, T]      segment-table rows, -1 on padding
     seq    int64   [B]         sequence index in its set
+    n_real int                 real steps in the batch (a Python int: no device sync to read it)
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterator
+from typing import Any
 
 import lightning as L
 import numpy as np
@@ -64,22 +66,24 @@ class collate_sequences:  # noqa: N801 - used like a function
     def __init__(self, embeddings: torch.Tensor) -> None:
         self.embeddings = embeddings
 
-    def __call__(self, items: list[tuple[int, np.ndarray, int]]) -> dict[str, torch.Tensor]:
-        b = len(items)
-        t = max(len(r) for _, r, _ in items)
-        rows = torch.full((b, t), -1, dtype=torch.long)
-        accept = torch.full((b, t), IGNORE, dtype=torch.long)
-        for i, (_, r, dev) in enumerate(items):
-            n = len(r)
-            rows[i, :n] = torch.from_numpy(np.asarray(r, dtype=np.int64))
-            lab = torch.ones(n, dtype=torch.long)
-            if dev >= 0:
-                lab[dev:] = 0
-            accept[i, :n] = lab
-        mask = rows >= 0
-        obs = self.embeddings[rows.clamp(min=0)] * mask[..., None]
-        return {"obs": obs, "mask": mask, "accept": accept, "rows": rows,
-                "seq": torch.tensor([j for j, _, _ in items], dtype=torch.long)}
+    def __call__(self, items: list[tuple[int, np.ndarray, int]]) -> dict[str, Any]:
+        """Vectorised over the batch (no per-item tensor work: a batch of 4096 collates in one
+        gather); ``n_real`` is the number of real steps as a Python int, so the training step can
+        weight its logged loss without a device-to-host sync."""
+        lens = np.fromiter((len(r) for _, r, _ in items), dtype=np.int64, count=len(items))
+        dev = np.fromiter((d for _, _, d in items), dtype=np.int64, count=len(items))
+        pos = np.arange(int(lens.max()))
+        mask = pos[None, :] < lens[:, None]
+        rows = np.full(mask.shape, -1, dtype=np.int64)
+        flat = np.concatenate([np.asarray(r, dtype=np.int64) for _, r, _ in items])
+        rows[mask] = flat  # row-major order of the mask = the items' rows one after another
+        label = ((dev[:, None] < 0) | (pos[None, :] < dev[:, None])).astype(np.int64)
+        accept = np.where(mask, label, IGNORE)
+        mask_t = torch.from_numpy(mask)
+        obs = self.embeddings.new_zeros(*mask.shape, self.embeddings.shape[1])
+        obs[mask_t] = self.embeddings[torch.from_numpy(flat)]
+        return {"obs": obs, "mask": mask_t, "accept": torch.from_numpy(accept), "rows": torch.from_numpy(rows),
+                "seq": torch.tensor([j for j, _, _ in items], dtype=torch.long), "n_real": int(lens.sum())}
 
 
 class BucketBatchSampler(Sampler[list[int]]):

@@ -23,6 +23,7 @@ import pandas as pd
 import torch
 import torch.nn.functional as F
 from lightning.fabric.utilities.exceptions import MisconfigurationException
+from lightning.pytorch.accelerators import CPUAccelerator
 from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger
 from torchmetrics import MeanMetric, MetricCollection
@@ -62,6 +63,10 @@ class TrainConfig:
     # epochs the LR schedule spans (None: max_epochs). Training in parts (2 epochs, then resumed to
     # 4) equals one 4-epoch run only when the first part already used the 4-epoch schedule.
     schedule_epochs: int | None = None
+    # torch intra-op threads while training on the CPU (None: torch's default, one per core). 1 suits
+    # the small models here: threading 10^5-element ops costs more than it gains, most of all on a
+    # shared machine; raise it for wide models (H >= 512) on an idle multi-core CPU.
+    threads: int | None = 1
 
 
 @dataclass
@@ -79,10 +84,18 @@ class TrainResult:
 
 
 def _stage_metrics(prefix: str, auroc: bool = True) -> MetricCollection:
-    metrics = {"step_accuracy": BinaryAccuracy()}
+    # padding carries the IGNORE label: no boolean indexing (a host sync) per step; no per-step
+    # argument validation (it reads the labels back to the host)
+    metrics = {"step_accuracy": BinaryAccuracy(ignore_index=IGNORE, validate_args=False)}
     if auroc:  # exact AUROC keeps every prediction: validation only
         metrics["auroc"] = BinaryAUROC()
     return MetricCollection(metrics, prefix=f"{prefix}/")
+
+
+def _real_steps(batch: dict[str, Any]) -> int:
+    """Real steps of a batch: the collate's host-side count (a mask sum would sync with the device)."""
+    n = batch.get("n_real")
+    return int(n) if isinstance(n, int) else int(batch["mask"].sum())
 
 
 class AcceptanceModule(L.LightningModule):
@@ -118,9 +131,8 @@ class AcceptanceModule(L.LightningModule):
             noise = torch.randn_like(batch["obs"]) * (self.hparams.feature_noise * self.feature_std)
             batch = {**batch, "obs": batch["obs"] + noise * batch["mask"][..., None]}
         out, loss = self._shared(batch)
-        m = batch["mask"]
-        self.train_metrics.update(out.p_accept.detach()[m], batch["accept"][m])
-        self.log("train/loss", loss, on_step=True, on_epoch=True, batch_size=int(m.sum()), sync_dist=True)
+        self.train_metrics.update(out.p_accept.detach(), batch["accept"])
+        self.log("train/loss", loss, on_step=True, on_epoch=True, batch_size=_real_steps(batch), sync_dist=True)
         return loss
 
     def on_train_epoch_end(self) -> None:
@@ -134,7 +146,7 @@ class AcceptanceModule(L.LightningModule):
         self.val_metrics.update(p[m], batch["accept"][m])
         correct = ((p > 0.5).long() == batch["accept"]) | ~m
         self.val_seq_acc.update(correct.all(dim=1).float())
-        self.log("val/loss", loss, on_epoch=True, batch_size=int(m.sum()), sync_dist=True)
+        self.log("val/loss", loss, on_epoch=True, batch_size=_real_steps(batch), sync_dist=True)
 
     def on_validation_epoch_end(self) -> None:
         self.log_dict(self.val_metrics.compute())
@@ -236,6 +248,7 @@ def _check_trainer_config(config: TrainConfig) -> None:
     require_int("train.max_epochs", config.max_epochs, 1)
     require_int("train.batch_size", config.batch_size, 1)
     require_int("train.schedule_epochs", config.schedule_epochs, 1, none_ok=True)
+    require_int("train.threads", config.threads, 1, none_ok=True)
     if str(config.accelerator).lower() in ("gpu", "cuda") and not torch.cuda.is_available():
         raise LatmosConfigError(f"train.accelerator: {config.accelerator!r} asked for, but this machine has no "
                                 "CUDA GPU (torch.cuda.is_available() is False); use cpu or auto")
@@ -306,17 +319,23 @@ def fit_acceptance(embeddings: np.ndarray, train: SequenceSet, val: SequenceSet,
                             default_root_dir=out_dir, num_sanity_val_steps=0, reload_dataloaders_every_n_epochs=1)
     except (MisconfigurationException, ValueError, TypeError) as e:
         raise LatmosConfigError(f"train: invalid Trainer settings ({str(e).splitlines()[0]})") from None
-    t0 = time.perf_counter()
-    trainer.fit(module, datamodule=dm, ckpt_path=str(ckpt_path) if ckpt_path else None, weights_only=True)
-    fit_seconds = time.perf_counter() - t0
-    if trainer.is_global_zero:
-        _merge_log_parts(log_dir)
-    best = Path(ckpt_cb.best_model_path) if ckpt_cb.best_model_path else None
-    # Final validation of the best weights, outside the training logger (so curves stay per epoch).
-    evaluator = L.Trainer(accelerator=config.accelerator, devices=config.devices, strategy=config.strategy,
-                          precision=config.precision, logger=False, enable_progress_bar=False,
-                          enable_model_summary=False, use_distributed_sampler=False, default_root_dir=out_dir)
-    final = evaluator.validate(module, datamodule=dm, ckpt_path=str(best) if best else None, verbose=False)[0]
+    threads_before = torch.get_num_threads()
+    if config.threads is not None and isinstance(trainer.accelerator, CPUAccelerator):
+        torch.set_num_threads(config.threads)
+    try:
+        t0 = time.perf_counter()
+        trainer.fit(module, datamodule=dm, ckpt_path=str(ckpt_path) if ckpt_path else None, weights_only=True)
+        fit_seconds = time.perf_counter() - t0
+        if trainer.is_global_zero:
+            _merge_log_parts(log_dir)
+        best = Path(ckpt_cb.best_model_path) if ckpt_cb.best_model_path else None
+        # Final validation of the best weights, outside the training logger (so curves stay per epoch).
+        evaluator = L.Trainer(accelerator=config.accelerator, devices=config.devices, strategy=config.strategy,
+                              precision=config.precision, logger=False, enable_progress_bar=False,
+                              enable_model_summary=False, use_distributed_sampler=False, default_root_dir=out_dir)
+        final = evaluator.validate(module, datamodule=dm, ckpt_path=str(best) if best else None, verbose=False)[0]
+    finally:
+        torch.set_num_threads(threads_before)
     metrics = {k: float(v) for k, v in final.items()}
     epochs_run = trainer.current_epoch
     seq_per_s = len(train) * max(1, epochs_run) / max(fit_seconds, 1e-9)
