@@ -153,17 +153,20 @@ def bench_end_to_end(work: Path, takes: int, workers: list[int]) -> list[dict]:
     return rows
 
 
-def bench_full_size(device: str, batch: int, iters: int) -> list[dict]:
-    """Model throughput of a full-size (xclip-base-patch32 shape) randomly initialised XCLIP, fp32 vs bf16."""
+def bench_full_size(device: str, batch: int, iters: int, config=None) -> list[dict]:
+    """Model throughput of a full-size (xclip-base-patch32 shape) randomly initialised XCLIP, fp32 vs bf16
+    (``config``: another ``XCLIPConfig``, e.g. a tiny one for a smoke run)."""
     import torch
     from transformers import XCLIPConfig, XCLIPModel
 
     torch.manual_seed(0)
-    model = XCLIPModel(XCLIPConfig()).eval()
+    config = config or XCLIPConfig()
+    model = XCLIPModel(config).eval()
+    size, frames = config.vision_config.image_size, config.vision_config.num_frames
     rows = []
     for prec, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
         m = model.to(device=device, dtype=dtype)
-        x = torch.randn(batch, 8, 3, 224, 224, device=device, dtype=dtype)
+        x = torch.randn(batch, frames, 3, size, size, device=device, dtype=dtype)
         with torch.inference_mode():
             m.get_video_features(pixel_values=x)  # warm-up
             if device.startswith("cuda"):
