@@ -9,6 +9,8 @@
 3. Training throughput (sequences/s) of the LATMOS trainer vs a bare padded PyTorch loop on the same
    data and the demo architecture, measured in the same run (goal: >= 3x); the machine's load
    average is printed with it, since both figures fall when the machine is shared.
+4. The planner's per-expansion cost, cached ``step()`` vs re-running the path at depths 20 and 60
+   (``benchmarks/planning_latent_reuse.py``, goals >= 5x and >= 15x).
 
 Run: ``python benchmarks/bench_pipeline.py [--rows 100000] [--takes 3000]``.
 """
@@ -229,6 +231,7 @@ def bench_train(epochs: int = 2, n_takes: int = 150) -> dict:
             "bare_loop_sequences_per_s": round(bare, 1), "bare_loop_threads": default_threads,
             "bare_loop_1_thread_sequences_per_s": round(bare1, 1),
             "ratio": round(ratio, 2), "goal": ">= 3", "met": ratio >= 3,
+            "ratio_vs_1_thread_loop": round(res.train_sequences_per_second / bare1, 2),
             "load_average_1min": round(os.getloadavg()[0], 2), "cores": os.cpu_count()}
 
 
@@ -238,12 +241,16 @@ def main() -> None:
     ap.add_argument("--takes", type=int, default=3000)
     ap.add_argument("--skip-train", action="store_true")
     ap.add_argument("--train-only", action="store_true", help="only the training comparison")
+    ap.add_argument("--skip-planner", action="store_true")
     a = ap.parse_args()
     if not a.train_only:
         print("negative synthesis:", json.dumps(bench_augment(a.takes)))
         print("segment table load:", json.dumps(bench_load(a.rows)))
     if not a.skip_train:
         print("training throughput:", json.dumps(bench_train()))
+    if not a.train_only and not a.skip_planner:
+        subprocess.run([sys.executable, str(Path(__file__).with_name("planning_latent_reuse.py")), "--repeats", "50"],
+                       check=True)
 
 
 if __name__ == "__main__":
