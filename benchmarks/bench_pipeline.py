@@ -151,6 +151,17 @@ def bench_load(n: int, d: int = 1536) -> dict:
         return out
 
 
+def train_data(n_takes: int):
+    """Random 1536-d embeddings of a synthetic world's segments and its train / val sequence sets
+    (positives and synthesized negatives; takes ending in 0 or 1 are the val split)."""
+    from pipeline.job.augment import synthesize
+
+    meta = synthetic_meta(n_takes)
+    meta["split"] = np.where(meta["take_uid"].str[-1].isin(list("01")), "val", "train")
+    emb = np.random.default_rng(0).standard_normal((len(meta), 1536)).astype(np.float32)
+    return emb, synthesize(meta, "train", k=2, seed=0), synthesize(meta, "val", k=1, seed=1)
+
+
 def _bare_batches(emb, seqs, batch_size: int, rng):
     """Random batches, each padded to its longest sequence (what a plain PyTorch loop does)."""
     import torch
@@ -208,13 +219,9 @@ def bench_train(epochs: int = 2, n_takes: int = 150) -> dict:
     import torch
 
     from pipeline.core.model import TaskModelConfig
-    from pipeline.job.augment import synthesize
     from pipeline.job.train import TrainConfig, fit_acceptance
 
-    meta = synthetic_meta(n_takes)
-    meta["split"] = np.where(meta["take_uid"].str[-1].isin(list("01")), "val", "train")
-    emb = np.random.default_rng(0).standard_normal((len(meta), 1536)).astype(np.float32)
-    tr, va = synthesize(meta, "train", k=2, seed=0), synthesize(meta, "val", k=1, seed=1)
+    emb, tr, va = train_data(n_takes)
     cfg = TaskModelConfig(obs_shape=[1536], hidden_dim=128, num_layers=4, num_heads=4, dropout=0.2)
     default_threads = torch.get_num_threads()
     bare = bare_loop(emb, tr, va, cfg, epochs, 64)

@@ -23,24 +23,18 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling benchmarks (run as a script)
 
 
 def train_throughput(device: str, batch: int, n_takes: int, epochs: int, precision: str, hidden: int,
                      layers: int) -> dict:
     import torch
-    from bench_pipeline import synthetic_meta
+    from bench_pipeline import train_data
 
     from pipeline.core.model import TaskModelConfig
-    from pipeline.job.augment import synthesize
     from pipeline.job.train import TrainConfig, fit_acceptance
 
-    meta = synthetic_meta(n_takes)
-    meta["split"] = np.where(meta["take_uid"].str[-1].isin(list("01")), "val", "train")
-    emb = np.random.default_rng(0).standard_normal((len(meta), 1536)).astype(np.float32)
-    tr, va = synthesize(meta, "train", k=2, seed=0), synthesize(meta, "val", k=1, seed=1)
+    emb, tr, va = train_data(n_takes)
     cfg = TaskModelConfig(obs_shape=[1536], hidden_dim=hidden, num_layers=layers, num_heads=4)
     accel = "gpu" if device == "cuda" else "cpu"
     with tempfile.TemporaryDirectory() as tmp:
