@@ -1,19 +1,28 @@
-"""Model-guided A* over DoorKey task states (paper §III-C, eq. 4–5) and the baseline heuristics.
+"""Model-guided best-first search over DoorKey task states (paper §III-C, eq. 4–5) and the baselines.
 
 Search nodes are task states; each node of a model-guided search also carries the sequence model's
 incremental state (KV cache / hidden state) for the path that reached it. A node's children are
 evaluated with **one** :meth:`TaskModel.step` call: the parent's cached state is repeated for every
 child (``BackboneState.index_select``) and the children's observations are fed as one batch — the
-path is never re-run. Priorities are ``f = g + h`` with unit action costs, ties broken towards the
-larger ``g`` and then first-in-first-out.
+path is never re-run.
+
+Every heuristic runs in every search regime (``regime``), unit action costs, ties broken towards
+the larger ``g`` and then first-in-first-out:
+
+* ``astar`` — ``f = g + h``; optimal for the admissible baselines.
+* ``wastar`` — weighted A*, ``f = g + w·h`` (``weight`` w ≥ 1); with a consistent ``h`` and no
+  reopening a plan is at most w × optimal.
+* ``greedy`` — greedy best-first, ``f = h + (1 − λ)·g``; with ``h = −P_accept`` this is the paper's
+  eq. 5 priority ``g + γ``, ``γ = −λ·k − P_accept`` (λ slightly above 1, default 1.01 as the
+  reference: best-first on acceptance with a small bias towards deeper nodes).
+
+The LATMOS heuristics run greedy by default (the paper's search), the baselines A*.
 
 Heuristics (``h``):
 
-* ``latmos`` — the paper's ``γ(h_k, k) = −λ·k − P_accept(o_{0:k})`` (eq. 5), ``k`` = depth. With
-  ``g = k`` this gives ``f = (1 − λ)·k − P_accept``; λ slightly above 1 (default 1.01, as the
-  reference) is a best-first search on acceptance with a small bias towards deeper nodes.
-* ``latmos-log`` — a variant: ``h = −λ·k − log P_accept``, which separates acceptance values close to
-  1 (0.999 vs 0.99) that the linear form squeezes together.
+* ``latmos`` — ``h = −P_accept(o_{0:k})`` (the acceptance term of eq. 5).
+* ``latmos-log`` — ``h = −log P_accept`` (nats; ≥ 0): separates acceptance values close to 1 and
+  is a cost-like value for A* and weighted A*.
 * ``dijkstra`` (h = 0), ``manhattan`` (agent → goal), ``staged`` (key → door → goal lower bound,
   consistent), ``l2`` (the paper's o-l2: L2 distance between the current observation and the goal
   observation, minimised over the agent's direction at the goal), ``exact`` (h* by BFS; for tests
@@ -23,10 +32,8 @@ Counting: ``expansions`` = pops of nodes whose state was not expanded before (st
 skipped and not counted; the goal pop counts, so a perfect heuristic gives plan length + 1);
 ``generated`` = nodes created and pushed (the root included; children whose state is already
 closed, or that do not improve the best known ``g``, are dropped before evaluation). Closed states
-are never reopened: exact A* for the consistent heuristics (dijkstra, manhattan, staged, exact),
-greedy graph search for the others. The search ends when a node reached by a step that terminates
-the episode (the agent enters the goal: a real env event reported by the successor function) is
-popped.
+are never reopened. The search ends when a node reached by a step that terminates the episode (the
+agent enters the goal: a real env event reported by the successor function) is popped.
 """
 
 from __future__ import annotations
@@ -56,9 +63,33 @@ from pipeline.planning.observations import ObservationFn, goal_states
 __all__ = [
     "HEURISTICS", "Node", "SearchResult", "Heuristic", "ZeroHeuristic", "ManhattanHeuristic", "StagedHeuristic",
     "L2Heuristic", "ExactHeuristic", "LatmosHeuristic", "ModelEvaluator", "astar", "make_heuristic",
+    "REGIMES", "default_regime", "priority_fn",
 ]
 
 HEURISTICS = ("latmos", "latmos-log", "dijkstra", "l2", "manhattan", "staged", "exact")
+REGIMES = ("astar", "wastar", "greedy")
+
+
+def default_regime(heuristic: str) -> str:
+    """The regime a heuristic runs in unless told: greedy for LATMOS (the paper's search), A* otherwise."""
+    return "greedy" if heuristic.startswith("latmos") else "astar"
+
+
+def priority_fn(regime: str, weight: float = 2.0, lam: float = 1.01):
+    """``f(g, h)`` of a search regime (see the module docstring); one-line errors for bad settings."""
+    if regime == "astar":
+        return lambda g, h: g + h
+    if regime == "wastar":
+        if not (isinstance(weight, (int, float)) and math.isfinite(weight) and weight >= 1):
+            raise LatmosConfigError(f"weighted A* needs a weight w >= 1, got {weight!r}")
+        w = float(weight)
+        return lambda g, h: g + w * h
+    if regime == "greedy":
+        if not (isinstance(lam, (int, float)) and math.isfinite(lam)):
+            raise LatmosConfigError(f"lambda must be a finite number, got {lam!r}")
+        depth = 1.0 - float(lam)
+        return lambda g, h: h + depth * g
+    raise LatmosConfigError(f"unknown search regime {regime!r}; choose one of {', '.join(REGIMES)}")
 
 
 @dataclass
@@ -219,16 +250,16 @@ class L2Heuristic(Heuristic):
 
 
 class LatmosHeuristic(Heuristic):
-    """The LATMOS heuristic (eq. 5) from a :class:`ModelEvaluator`: ``−λ·k − P`` or ``−λ·k − log P``."""
+    """The LATMOS heuristic from a :class:`ModelEvaluator`: ``−P_accept`` or ``−log P_accept``; the
+    depth term ``−λ·k`` of eq. 5 is the greedy regime's (:func:`priority_fn`)."""
 
-    def __init__(self, evaluator: ModelEvaluator, lam: float = 1.01, log: bool = False) -> None:
-        self.evaluator, self.lam, self.log = evaluator, float(lam), bool(log)
+    def __init__(self, evaluator: ModelEvaluator, log: bool = False) -> None:
+        self.evaluator, self.log = evaluator, bool(log)
         self.name = "latmos-log" if log else "latmos"
 
     def _h(self, node: Node) -> float:
         p = float(node.p_accept)  # type: ignore[arg-type]
-        score = math.log(max(p, 1e-12)) if self.log else p
-        return -self.lam * node.g - score
+        return -math.log(max(p, 1e-12)) if self.log else -p
 
     def root(self, node: Node) -> float:
         self.evaluator.root(node)  # type: ignore[union-attr]
@@ -239,13 +270,13 @@ class LatmosHeuristic(Heuristic):
         return [self._h(k) for k in kids]
 
 
-def make_heuristic(name: str, layout: Layout, obs_fn: ObservationFn | None = None, model: TaskModel | None = None,
-                   lam: float = 1.01) -> Heuristic:
+def make_heuristic(name: str, layout: Layout, obs_fn: ObservationFn | None = None,
+                   model: TaskModel | None = None) -> Heuristic:
     """Heuristic ``name`` (see :data:`HEURISTICS`) for ``layout``."""
     if name in ("latmos", "latmos-log"):
         if model is None or obs_fn is None:
             raise LatmosConfigError(f"heuristic {name!r} needs a model (--model)")
-        return LatmosHeuristic(ModelEvaluator(model, obs_fn), lam, log=name == "latmos-log")
+        return LatmosHeuristic(ModelEvaluator(model, obs_fn), log=name == "latmos-log")
     if name == "dijkstra":
         return ZeroHeuristic()
     if name == "manhattan":
@@ -263,11 +294,14 @@ def make_heuristic(name: str, layout: Layout, obs_fn: ObservationFn | None = Non
 
 # -- the search -------------------------------------------------------------------------------------
 def astar(layout: Layout, heuristic: Heuristic, start: TaskState | None = None, max_expansions: int = 100_000,
-          track: ModelEvaluator | None = None, keep_tree: bool = False) -> SearchResult:
-    """A* / best-first graph search from ``start`` (default: the layout's start) to the goal.
+          track: ModelEvaluator | None = None, keep_tree: bool = False, regime: str | None = None,
+          weight: float = 2.0, lam: float = 1.01) -> SearchResult:
+    """Best-first graph search from ``start`` (default: the layout's start) to the goal.
 
     Args:
         heuristic: from :func:`make_heuristic`.
+        regime: ``astar``, ``wastar`` (with ``weight``) or ``greedy`` (with ``lam``); default
+            :func:`default_regime` of the heuristic.
         max_expansions: give up (``success=False``) after this many expansions.
         track: for a heuristic without a model, also compute the model's latents of every generated
             node (through the same cached ``step`` calls; used for the latent-tree plots).
@@ -277,6 +311,7 @@ def astar(layout: Layout, heuristic: Heuristic, start: TaskState | None = None, 
         :class:`SearchResult` (``actions``/``states`` of the plan, counts, timings).
     """
     t0 = time.perf_counter()
+    prio = priority_fn(regime or default_regime(heuristic.name), weight, lam)
     start = start if start is not None else layout.start
     ev = heuristic.evaluator or track
     root = Node(start, 0, -1, -1, is_goal(layout, start))
@@ -287,7 +322,7 @@ def astar(layout: Layout, heuristic: Heuristic, start: TaskState | None = None, 
     best_g: dict[TaskState, int] = {start: 0}
     closed: set[TaskState] = set()
     counter = 0
-    heap: list[tuple[float, int, int, int]] = [(root.g + root.h, 0, counter, 0)]
+    heap: list[tuple[float, int, int, int]] = [(prio(root.g, root.h), 0, counter, 0)]
     expansions, generated = 0, 1
     goal_id, reason = -1, "open list exhausted"
     while heap:
@@ -318,7 +353,7 @@ def astar(layout: Layout, heuristic: Heuristic, start: TaskState | None = None, 
             best_g[k.state] = g
             nodes.append(k)
             counter += 1
-            heapq.heappush(heap, (g + k.h, -g, counter, len(nodes) - 1))
+            heapq.heappush(heap, (prio(g, k.h), -g, counter, len(nodes) - 1))
         generated += len(kids)
         node.cache = None  # a closed node is never expanded again; its children hold their own states
     path_ids: list[int] = []

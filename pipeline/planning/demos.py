@@ -1,15 +1,20 @@
 """Training data from positive demonstrations on DoorKey layouts (paper §III-A, LATMOS rule).
 
-For every training layout (an env seed) we enumerate the states reachable from the env's start,
-compute the exact cost-to-go by BFS, and draw random start states. From each start:
+For every training layout (an env seed) we draw random start states among the states reachable
+from the env's start. From each start:
 
-* **positive**: an optimal plan (BFS, ties broken at random) to the goal; every prefix is labelled 1;
+* **positive**: a demonstration — a plan from a planner (BFS, ties broken at random) to the goal;
+  every prefix is labelled 1;
 * **negatives** (the LATMOS rule): keep the prefix ``s_0..s_k`` (labels 1) and continue with random
-  feasible actions (labels 0). Unlike the reference (its §8 item 18), the first deviating action is
-  drawn only among actions that are *not* optimal, so a "negative" step is never an optimal one.
-  Every later step is labelled 0 too: once a step fails to decrease the cost-to-go, no prefix that
-  contains it is a prefix of an optimal plan. So ``P(accept | prefix)`` is trained to mean "this
-  prefix is the beginning of an optimal plan", which is what the planner's heuristic needs.
+  feasible actions (labels 0). Two rules for the first deviating step (``negatives``):
+
+  - ``positive`` (default, the paper's claim): a successor of ``s_k`` that **no demonstration** of
+    this layout takes from ``s_k`` — no oracle is asked whether it is optimal (an optimal tie that no
+    demonstration took is a negative), only the demonstrations are used;
+  - ``oracle``: a successor that does *not* lower the BFS cost-to-go, so a "negative" step is never an
+    optimal one and ``P(accept | prefix)`` means "this prefix begins an optimal plan".
+
+  Every later step is labelled 0 too.
 
 Sequences are stored as indices into an observation table of unique (layout, state) pairs, so the
 image encoder only runs once per distinct frame in a batch.
@@ -21,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.core.errors import LatmosConfigError
 from pipeline.planning.env import (
     Layout,
     TaskState,
@@ -33,7 +39,9 @@ from pipeline.planning.env import (
 )
 from pipeline.planning.observations import ObservationFn
 
-__all__ = ["DemoDataset", "build_dataset", "load_layouts", "demo_paths"]
+__all__ = ["DemoDataset", "build_dataset", "load_layouts", "demo_paths", "NEGATIVE_RULES"]
+
+NEGATIVE_RULES = ("positive", "oracle")
 
 
 @dataclass
@@ -78,8 +86,24 @@ def load_layouts(env_id: str, seeds: list[int]) -> list[Layout]:
     return [load_layout(env_id, s, env) for s in seeds]
 
 
-def demo_paths(layout: Layout, num_starts: int, rng: np.random.Generator,
-               max_neg_len: int | None = None) -> list[tuple[list[TaskState], list[int], bool]]:
+def _negative(path: list[TaskState], k: int, wrong: list[TaskState], n_new: int, layout: Layout,
+              rng: np.random.Generator) -> tuple[list[TaskState], list[int], bool]:
+    """``path[:k+1]`` (labels 1), a deviating successor drawn from ``wrong``, then random feasible steps
+    up to ``n_new`` new states in all (labels 0)."""
+    neg = list(path[: k + 1])
+    cur = wrong[int(rng.integers(len(wrong)))]
+    neg.append(cur)
+    while len(neg) < k + 1 + n_new:
+        succ = successors(layout, cur)
+        if not succ:
+            break
+        cur = succ[int(rng.integers(len(succ)))][1]
+        neg.append(cur)
+    return neg, [1] * (k + 1) + [0] * (len(neg) - k - 1), False
+
+
+def demo_paths(layout: Layout, num_starts: int, rng: np.random.Generator, max_neg_len: int | None = None,
+               negatives: str = "positive") -> list[tuple[list[TaskState], list[int], bool]]:
     """Positive and negative state paths with labels for one layout.
 
     Args:
@@ -87,45 +111,56 @@ def demo_paths(layout: Layout, num_starts: int, rng: np.random.Generator,
             always included).
         max_neg_len: random continuation length after the deviation point, including the deviating
             step (default: the rest of the demonstration's length, as in the paper).
+        negatives: ``positive`` (deviate with a step no demonstration takes there) or ``oracle``
+            (deviate with a non-optimal step); see the module docstring.
 
     Returns:
-        ``(states, labels, is_positive)`` triples.
+        ``(states, labels, is_positive)`` triples: each positive, then the negatives of its prefixes.
     """
+    if negatives not in NEGATIVE_RULES:
+        raise LatmosConfigError(f"unknown negative rule {negatives!r}; choose positive or oracle")
     states = reachable_states(layout)
     dist = distances_to_goal(layout, states)
     pool = [s for s in states if s in dist and not is_goal(layout, s)]
     picks = [layout.start] + [pool[i] for i in rng.choice(len(pool), size=max(0, num_starts - 1), replace=True)]
-    out: list[tuple[list[TaskState], list[int], bool]] = []
-    for s0 in picks:
-        path = [s0]
-        s = s0
+
+    def demonstrate(s: TaskState) -> list[TaskState]:
+        path = [s]
         while not is_goal(layout, s):
             best = [n for _, n, _ in successors(layout, s) if dist.get(n, -1) == dist[s] - 1]
             s = best[int(rng.integers(len(best)))]
             path.append(s)
+        return path
+
+    def n_new(path: list[TaskState], k: int) -> int:
+        return max(1, len(path) - k - 1 if max_neg_len is None else int(rng.integers(1, max_neg_len + 1)))
+
+    out: list[tuple[list[TaskState], list[int], bool]] = []
+    if negatives == "oracle":  # one demonstration, then its negatives, start after start
+        for s0 in picks:
+            path = demonstrate(s0)
+            out.append((path, [1] * len(path), True))
+            for k, sk in enumerate(path):
+                wrong = [n for _, n, _ in successors(layout, sk) if dist.get(n, -1) != dist[sk] - 1]
+                if wrong:  # else the goal (no successors) or every action optimal
+                    out.append(_negative(path, k, wrong, n_new(path, k), layout, rng))
+        return out
+    paths = [demonstrate(s0) for s0 in picks]
+    taken: dict[TaskState, set[TaskState]] = {}  # what the demonstrations do from each state they visit
+    for path in paths:
+        for a, b in zip(path, path[1:]):
+            taken.setdefault(a, set()).add(b)
+    for path in paths:
         out.append((path, [1] * len(path), True))
-        for k in range(len(path)):
-            sk = path[int(k)]
-            wrong = [n for _, n, _ in successors(layout, sk) if dist.get(n, -1) != dist[sk] - 1]
-            if not wrong:  # the goal (no successors) or every action optimal
-                continue
-            n_new = len(path) - int(k) - 1 if max_neg_len is None else int(rng.integers(1, max_neg_len + 1))
-            n_new = max(1, n_new)
-            neg = list(path[: int(k) + 1])
-            cur = wrong[int(rng.integers(len(wrong)))]
-            neg.append(cur)
-            while len(neg) < int(k) + 1 + n_new:
-                succ = successors(layout, cur)
-                if not succ:
-                    break
-                cur = succ[int(rng.integers(len(succ)))][1]
-                neg.append(cur)
-            out.append((neg, [1] * (int(k) + 1) + [0] * (len(neg) - int(k) - 1), False))
+        for k, sk in enumerate(path):
+            wrong = [n for _, n, _ in successors(layout, sk) if n not in taken.get(sk, ())]
+            if wrong:
+                out.append(_negative(path, k, wrong, n_new(path, k), layout, rng))
     return out
 
 
 def build_dataset(layouts: list[Layout], obs_type: str, num_starts: int = 40, seed: int = 0,
-                  max_neg_len: int | None = 4, tile_size: int | None = None) -> DemoDataset:
+                  max_neg_len: int | None = 4, tile_size: int | None = None, negatives: str = "positive") -> DemoDataset:
     """The augmented demonstration set over ``layouts`` (see the module docstring)."""
     rng = np.random.default_rng(seed)
     index: dict[tuple[int, TaskState], int] = {}
@@ -136,7 +171,7 @@ def build_dataset(layouts: list[Layout], obs_type: str, num_starts: int = 40, se
         obs_fn = ObservationFn(layout, obs_type, tile_size)
         if obs_shape is None:
             obs_shape = obs_fn.shape
-        for path, labels, positive in demo_paths(layout, num_starts, rng, max_neg_len):
+        for path, labels, positive in demo_paths(layout, num_starts, rng, max_neg_len, negatives):
             ids = []
             for s in path:
                 key = (li, s)

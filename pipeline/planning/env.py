@@ -13,6 +13,7 @@ successor.
 
 from __future__ import annotations
 
+import hashlib
 from collections import deque
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -27,7 +28,7 @@ __all__ = [
     "DOOR_OPEN", "DOOR_CLOSED", "DOOR_LOCKED",
     "TaskState", "Layout", "check_env_id", "make_env", "layout_from_env", "load_layout", "read_state",
     "write_state", "step", "successors", "is_goal", "reachable_states", "distances_to_goal",
-    "optimal_plan", "optimal_length", "replay_plan", "ReplayResult",
+    "optimal_plan", "optimal_length", "replay_plan", "ReplayResult", "layout_key",
 ]
 
 # MiniGrid action indices (minigrid.core.actions.Actions): left 0, right 1, forward 2, pickup 3, toggle 5.
@@ -94,9 +95,25 @@ class Layout:
     def __eq__(self, other: object) -> bool:
         return isinstance(other, Layout) and (self.env_id, self.seed) == (other.env_id, other.seed)
 
+    @property
+    def key(self) -> str:
+        """The layout's identity (:func:`layout_key`): two seeds with equal keys pose the same task."""
+        return layout_key(self)
+
     def is_wall(self, p: tuple[int, int]) -> bool:
         x, y = p
         return not (0 <= x < self.width and 0 <= y < self.height) or bool(self.walls[x, y])
+
+
+def layout_key(layout: Layout) -> str:
+    """Identity of a layout: 16 hex digits of the sha256 of its size, walls, door, key and goal (cells
+    and colours). The start state is not part of it: one layout, many starts."""
+    h = hashlib.sha256()
+    h.update(f"{layout.width}x{layout.height}|".encode())
+    h.update(np.ascontiguousarray(layout.walls, dtype=np.uint8).tobytes())
+    h.update(f"|door{layout.door_pos}{layout.door_color}|key{layout.key_pos}{layout.key_color}"
+             f"|goal{layout.goal_pos}".encode())
+    return h.hexdigest()[:16]
 
 
 # -- env access -------------------------------------------------------------------------------------

@@ -28,8 +28,9 @@ from pipeline.core.encoders import tile_vocabulary
 from pipeline.core.errors import LatmosConfigError, is_int, require_int
 from pipeline.core.model import TaskModel, TaskModelConfig
 from pipeline.core.progress import progress_bar
-from pipeline.planning.demos import DemoDataset, build_dataset, load_layouts
+from pipeline.planning.demos import NEGATIVE_RULES, DemoDataset, build_dataset, load_layouts
 from pipeline.planning.env import check_env_id
+from pipeline.planning.layouts import distinct_seeds
 from pipeline.planning.observations import OBS_TYPES, default_tile_size
 
 __all__ = ["PlannerTrainConfig", "TrainResult", "train_planner", "build_model", "sequence_logits", "PLANNER_KIND",
@@ -45,9 +46,13 @@ class PlannerTrainConfig:
     """Everything that determines a trained planner model.
 
     Attributes:
-        env_id, obs_type (``vector`` = LATMOS-x, ``image`` = LATMOS-v), train_seeds (env seeds of
-        the training layouts; default 0-149 — the paper used 36, which generalises measurably worse
-        to held-out layouts, see docs/planning.md).
+        env_id, obs_type (``vector`` = LATMOS-x, ``image`` = LATMOS-v).
+        train_seeds: env seeds the training layouts come from (default 0-999, a pool).
+        train_layouts: train on the first this many *distinct* layouts among ``train_seeds`` (one seed
+            each; default 36, the paper's budget); None: every seed, duplicates of a layout included.
+        negatives: ``positive`` (default: negatives deviate with a step no demonstration takes there)
+            or ``oracle`` (negatives deviate with a step the BFS oracle calls non-optimal); see
+            :mod:`pipeline.planning.demos`.
         num_starts: random start states per layout (one positive demonstration each).
         max_neg_len: random steps after each deviation point (deviation included).
         image_size: target frame width in pixels (LATMOS-v); the tile size is ``image_size / width``.
@@ -74,7 +79,9 @@ class PlannerTrainConfig:
 
     env_id: str = "MiniGrid-DoorKey-8x8-v0"
     obs_type: str = "vector"
-    train_seeds: list[int] = field(default_factory=lambda: list(range(150)))
+    train_seeds: list[int] = field(default_factory=lambda: list(range(1000)))
+    train_layouts: int | None = 36
+    negatives: str = "positive"
     num_starts: int = 15
     max_neg_len: int = 4
     image_size: int = 32
@@ -114,6 +121,9 @@ class PlannerTrainConfig:
             raise LatmosConfigError("keypoints need image observations and the patch image encoder")
         if not self.train_seeds:
             raise LatmosConfigError("no training seeds")
+        if self.negatives not in NEGATIVE_RULES:
+            raise LatmosConfigError(f"unknown negatives {self.negatives!r}; choose {' or '.join(NEGATIVE_RULES)}")
+        require_int("train_layouts", self.train_layouts, none_ok=True)
         for name in ("num_starts", "max_neg_len", "hidden_dim", "num_layers", "epochs", "batch_size", "image_size"):
             require_int(name, getattr(self, name))
 
@@ -129,13 +139,16 @@ class TrainResult:
     num_steps: int
 
 
-def build_model(cfg: PlannerTrainConfig, obs_shape: list[int], tile_size: int | None) -> TaskModel:
-    """The TaskModel of ``cfg`` with planning metadata in ``config.meta``."""
+def build_model(cfg: PlannerTrainConfig, obs_shape: list[int], tile_size: int | None,
+                layouts: list | None = None) -> TaskModel:
+    """The TaskModel of ``cfg`` with planning metadata in ``config.meta`` (``layouts``: the training
+    layouts, whose seeds and keys are recorded; default: every seed of ``cfg.train_seeds``)."""
     meta: dict[str, Any] = {
         "kind": PLANNER_KIND,
         "obs_type": cfg.obs_type,
         "env_id": cfg.env_id,
-        "train_seeds": [int(s) for s in cfg.train_seeds],
+        "train_seeds": [int(la.seed) for la in layouts] if layouts is not None else [int(s) for s in cfg.train_seeds],
+        "train_layout_keys": sorted({la.key for la in layouts}) if layouts is not None else None,
         "tile_size": tile_size,
         "image_size": list(obs_shape[1:]) if cfg.obs_type == "image" else None,
         "train_config": asdict(cfg),
@@ -325,17 +338,21 @@ def train_planner(cfg: PlannerTrainConfig, out_dir: str | Path | None = None, pr
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     t0 = time.perf_counter()
-    layouts = load_layouts(cfg.env_id, list(cfg.train_seeds))
+    seeds = list(cfg.train_seeds)
+    if cfg.train_layouts is not None:
+        seeds = distinct_seeds(cfg.env_id, seeds, cfg.train_layouts)
+    layouts = load_layouts(cfg.env_id, seeds)
     widths = {la.width for la in layouts}
     tile = default_tile_size(layouts[0].width, cfg.image_size) if cfg.obs_type == "image" else None
     if len(widths) != 1:
         raise LatmosConfigError(f"training layouts have different sizes {sorted(widths)}")
-    data = build_dataset(layouts, cfg.obs_type, cfg.num_starts, cfg.seed, cfg.max_neg_len, tile_size=tile)
+    data = build_dataset(layouts, cfg.obs_type, cfg.num_starts, cfg.seed, cfg.max_neg_len, tile_size=tile,
+                         negatives=cfg.negatives)
     data_seconds = time.perf_counter() - t0
     if log:
-        log(f"data: {len(cfg.train_seeds)} layouts, {len(data)} sequences ({int(data.is_positive.sum())} positive), "
+        log(f"data: {len(layouts)} layouts ({len({la.key for la in layouts})} distinct), {cfg.negatives} negatives, {len(data)} sequences ({int(data.is_positive.sum())} positive), "
             f"{data.num_steps} steps, {len(data.table)} distinct observations ({data_seconds:.1f} s)")
-    model = build_model(cfg, data.obs_shape, tile)
+    model = build_model(cfg, data.obs_shape, tile, layouts)
     table = torch.from_numpy(data.table)
     tiles = None
     if cfg.obs_type == "image" and cfg.image_encoder == "patch":
