@@ -125,10 +125,10 @@ def test_image_observation_is_minigrid_frame(env8, layouts8):
             assert rend(s).shape == (3, la.height * tile, la.width * tile) and rend(s).dtype == np.uint8
 
 
-def test_demonstrations_follow_the_latmos_rule(layouts8):
+def test_oracle_demonstrations_follow_the_latmos_rule(layouts8):
     la = layouts8[3]
     dist = distances_to_goal(la)
-    paths = demo_paths(la, 4, np.random.default_rng(0), max_neg_len=3)
+    paths = demo_paths(la, 4, np.random.default_rng(0), max_neg_len=3, negatives="oracle")
     pos = [p for p in paths if p[2]]
     neg = [p for p in paths if not p[2]]
     assert len(pos) == 4 and len(neg) > 10

@@ -18,13 +18,14 @@ from pipeline.core.model import TaskModel, TaskModelConfig
 from pipeline.planning.astar import LatmosHeuristic, ModelEvaluator, astar, make_heuristic
 from pipeline.planning.demos import build_dataset, load_layouts
 from pipeline.planning.env import load_layout
-from pipeline.planning.evaluate import SeedOverlapWarning, evaluate, load_planner_model
+from pipeline.planning.evaluate import evaluate, load_planner_model
+from pipeline.planning.layouts import LayoutOverlapError
 from pipeline.planning.observations import ObservationFn
 from pipeline.planning.train import PlannerTrainConfig, _loss, build_model, sequence_logits, train_planner, tree_loss
 
 ENV8 = "MiniGrid-DoorKey-8x8-v0"
 LATMOS = Path(sys.executable).with_name("latmos")
-TINY = dict(train_seeds=[0, 1, 2], num_starts=2, hidden_dim=16, num_layers=1, num_heads=2, epochs=1,
+TINY = dict(train_seeds=[0, 1, 2], train_layouts=None, num_starts=2, hidden_dim=16, num_layers=1, num_heads=2, epochs=1,
             batch_size=64, cnn_channels=[4, 8], cnn_out=16)
 
 
@@ -62,14 +63,30 @@ def test_cached_step_equals_rerunning_the_path(obs_type, backbone):
 def test_latmos_heuristic_values():
     la = load_layout(ENV8, 1002)
     model, obs_fn = _random_model("vector", "gru", la)
-    h = LatmosHeuristic(ModelEvaluator(model, obs_fn), lam=1.5)
-    res = astar(la, h, keep_tree=True, max_expansions=20)
+    h = LatmosHeuristic(ModelEvaluator(model, obs_fn))
+    res = astar(la, h, keep_tree=True, max_expansions=20, lam=1.5)
     for n in res.nodes:
-        assert n.h == pytest.approx(-1.5 * n.g - n.p_accept)
-    hl = LatmosHeuristic(ModelEvaluator(model, obs_fn), lam=1.0, log=True)
+        assert n.h == -n.p_accept
+    hl = LatmosHeuristic(ModelEvaluator(model, obs_fn), log=True)
     res = astar(la, hl, keep_tree=True, max_expansions=20)
     for n in res.nodes:
-        assert n.h == pytest.approx(-n.g - np.log(n.p_accept))
+        assert n.h == pytest.approx(-np.log(n.p_accept), rel=1e-12)
+
+
+def test_greedy_regime_is_the_papers_eq5_priority():
+    """greedy with h = -P searches exactly as A* with eq. 5's gamma = -lambda*k - P as its heuristic."""
+
+    class Eq5(LatmosHeuristic):
+        def _h(self, node):
+            return -1.5 * node.g - float(node.p_accept)
+
+    la = load_layout(ENV8, 1002)
+    model, obs_fn = _random_model("vector", "gru", la)
+    greedy = astar(la, make_heuristic("latmos", la, obs_fn, model), max_expansions=300, lam=1.5)
+    h = Eq5(ModelEvaluator(model, obs_fn))
+    h.name = "eq5"  # not a latmos name: runs in the astar regime, f = g + h
+    eq5 = astar(la, h, max_expansions=300)
+    assert greedy.expansions == eq5.expansions and greedy.actions == eq5.actions and greedy.generated == eq5.generated
 
 
 def test_sequence_logits_equal_forward():
@@ -181,17 +198,19 @@ def test_training_is_seeded_and_saves_planning_meta(tmp_path):
 def test_image_model_learns_two_layouts():
     """The default LATMOS-v encoder (tile embedding + BatchNorm) fits 2 layouts far below the base-rate
     loss (~0.54, where the earlier stride-2/mean-pool encoder stayed)."""
-    base = dict(obs_type="image", train_seeds=[0, 1], num_starts=15, epochs=12, batch_size=32, hidden_dim=32)
+    base = dict(obs_type="image", train_seeds=[0, 1], train_layouts=None, num_starts=15, epochs=12, batch_size=32, hidden_dim=32)
     res = train_planner(PlannerTrainConfig(**base))
     assert res.history[-1]["loss"] < 0.3 and res.history[-1]["step_accuracy"] > 0.9
     enc = res.model.config.encoder
     assert enc["patch"] == res.model.config.meta["tile_size"] == 4 and enc["pool"] == "flatten" and enc["batch_norm"]
 
 
-def test_evaluate_replays_and_warns_on_seed_overlap(tmp_path):
+def test_evaluate_replays_and_refuses_training_layouts(tmp_path):
     res = train_planner(PlannerTrainConfig(obs_type="image", **TINY))
-    with pytest.warns(SeedOverlapWarning):
-        rep, results = evaluate(ENV8, [2, 1000], "latmos", model=res.model, max_expansions=400, keep_results=True)
+    with pytest.raises(LayoutOverlapError, match="1 of the 2 evaluation seeds .*--allow-layout-overlap"):
+        evaluate(ENV8, [2, 1000], "latmos", model=res.model, max_expansions=400)
+    rep, results = evaluate(ENV8, [2, 1000], "latmos", model=res.model, max_expansions=400, keep_results=True,
+                            allow_layout_overlap=True)
     assert [r.seed for r in rep.per_seed] == [2, 1000] and len(results) == 2
     for row, sr in zip(rep.per_seed, results):
         assert row.success == (sr.success and row.replay_reached_goal)
@@ -223,18 +242,18 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
 def test_cli_end_to_end(tmp_path, capsys):
     """``latmos plan train`` as a real console-script subprocess, then ``plan eval --json`` on its model."""
     out = tmp_path / "m"
-    r = _cli("train", "--env", ENV8, "--obs", "vector", "--train-seeds", "0-2", "--out", str(out), "--epochs", "1",
-             "--starts", "3", "--hidden-dim", "16", "--num-layers", "1", "--quiet")
+    r = _cli("train", "--env", ENV8, "--obs", "vector", "--seeds", "0-2", "--layouts", "0", "--out", str(out),
+             "--epochs", "1", "--starts", "3", "--hidden-dim", "16", "--num-layers", "1", "--no-progress")
     assert r.returncode == 0, r.stderr
     assert (out / "config.json").is_file() and "saved" in r.stdout
-    rc, so, err = _main(capsys, "eval", "--model", str(out), "--env", ENV8, "--seeds", "1000-1002", "--heuristic",
-                        "latmos", "--json", "--max-expansions", "300", "--out", str(tmp_path / "rep.json"))
+    rc, so, err = _main(capsys, "eval", "--model", str(out), "--env", ENV8, "--seeds", "1000-1002", "--layouts", "0",
+                        "--heuristic", "latmos", "--json", "--max-expansions", "300", "--out", str(tmp_path / "rep"))
     assert rc == 0, err
     d = json.loads(so)
     assert {"seed", "success", "plan_length", "optimal_length", "expansions"} <= set(d["per_seed"][0])
     assert {"success_rate", "mean_expansions", "mean_plan_length", "mean_optimal_length",
             "search_efficiency"} <= set(d["summary"])
-    assert len(d["per_seed"]) == 3 and json.loads((tmp_path / "rep.json").read_text()) == d
+    assert len(d["per_seed"]) == 3 and json.loads((tmp_path / "rep" / "report.json").read_text()) == d
 
 
 def _main(capsys, *args: str) -> tuple[int, str, str]:
@@ -249,18 +268,24 @@ def test_cli_in_process_bad_input(tmp_path, capsys):
     """The same ``latmos`` entry point in-process (subprocesses are slow on a loaded machine)."""
     out = tmp_path / "m"
     train_planner(PlannerTrainConfig(obs_type="vector", **TINY), out)
-    rc, so, _ = _main(capsys, "eval", "--env", ENV8, "--seeds", "1000-1001", "--heuristic", "staged")
-    assert rc == 0 and "success 1.000" in so
+    rc, so, _ = _main(capsys, "eval", "--env", ENV8, "--seeds", "1000-1001", "--layouts", "0", "--heuristic", "staged")
+    assert rc == 0 and "success 1.000" in so and "E/K*" in so
     rc, _, err = _main(capsys, "eval", "--model", str(out), "--env", "MiniGrid-Nope-v0", "--seeds", "1000")
     assert rc == 2 and err.strip().startswith("error: unknown env id") and len(err.strip().splitlines()) == 1
     rc, _, err = _main(capsys, "eval", "--model", str(out), "--obs", "image", "--seeds", "1000")
     assert rc == 2 and "not --obs 'image'" in err and len(err.strip().splitlines()) == 1
     rc, _, err = _main(capsys, "eval", "--model", str(tmp_path), "--seeds", "1000")
     assert rc == 2 and "not a TaskModel directory" in err and len(err.strip().splitlines()) == 1
-    rc, _, err = _main(capsys, "eval", "--model", str(out), "--seeds", "1-x")
-    assert rc == 2 and "bad seed range" in err
-    rc, so, err = _main(capsys, "eval", "--model", str(out), "--seeds", "1-2", "--max-expansions", "50", "--json")
-    assert rc == 0 and "warning:" in err and "training seeds" in err and json.loads(so)["summary"]["num_seeds"] == 2
+    with pytest.raises(SystemExit) as e:  # a usage error: argparse's one line, exit 2
+        _main(capsys, "eval", "--model", str(out), "--seeds", "1-x")
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "bad seed range" in err and len(err.strip().splitlines()) == 1
+    rc, so, err = _main(capsys, "eval", "--model", str(out), "--seeds", "1-2", "--layouts", "0", "--max-expansions",
+                        "50", "--json")
+    assert rc == 2 and "2 of the 2 evaluation seeds" in err and "--allow-layout-overlap" in err
+    rc, so, err = _main(capsys, "eval", "--model", str(out), "--seeds", "1-2", "--layouts", "0", "--max-expansions",
+                        "50", "--json", "--allow-layout-overlap")
+    assert rc == 0 and json.loads(so)["summary"]["num_seeds"] == 2
     rc, _, err = _main(capsys, "train", "--env", "MiniGrid-Nope-v0", "--obs", "vector", "--out", str(tmp_path / "x"))
     assert rc == 2 and "unknown env id" in err
     for channels, msg in (("0,4", "non-empty list of positive ints"), ("8,x", "expects comma-separated integers")):
