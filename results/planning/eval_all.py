@@ -18,7 +18,6 @@ way. ``heldout`` runs the chosen settings once on the held-out layouts. One torc
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -75,10 +74,11 @@ def trained(runs: Path, size: str, obs: str, starts: int, negatives: str = "posi
     return name, res.model
 
 
-def run(env_id: str, seeds: list[int], heuristic: str, model, regime: str, param) -> dict:
+def run(env_id: str, seeds: list[int], heuristic: str, model, regime: str, param, seen: bool = False) -> dict:
+    """One evaluation; ``seen``: on training layouts (allowed only to measure generalisation)."""
     kw = {"weight": param} if regime == "wastar" else ({"lam": param} if regime == "greedy" else {})
     rep, _ = evaluate(env_id, seeds, heuristic, model=model, obs_type=None if model is not None else "image",
-                      regime=regime, max_expansions=MAX_EXPANSIONS, **kw)
+                      regime=regime, max_expansions=MAX_EXPANSIONS, allow_layout_overlap=seen, **kw)
     return rep.to_dict()
 
 
@@ -115,11 +115,18 @@ def cmd_tune(args) -> None:
     tune = p["tune"]
     log(f"{args.size}: {len(p['train'])} training, {len(tune)} tuning, {len(p['heldout'])} held-out layouts")
     result: dict = {"env_id": env_id, "seeds": p, "baselines": {}, "models": {}, "chosen": {}}
-    for h in BASELINES if not args.no_baselines else ():
+    target = args.out / f"tune_{args.size}_{'_'.join(args.obs or ['baselines'])}.json"
+
+    def save() -> None:  # after every step: a run stopped for time keeps what it measured
+        atomic_write_json(target, result)
+
+    for h in args.baselines:
         result["baselines"][h] = sweep(env_id, tune, h, None)
-        log(f"tuned {h}: {best_per_regime(result['baselines'][h])}")
+        result["chosen"].setdefault("baselines", {})[h] = best_per_regime(result["baselines"][h])
+        log(f"tuned {h}: {result['chosen']['baselines'][h]}")
+        save()
     for obs in args.obs:
-        cands = {}
+        cands = result["models"].setdefault(obs, {})
         for starts in args.starts or STARTS[(args.size, obs)]:
             name, model = trained(args.runs, args.size, obs, starts)
             cands[name] = {h: sweep(env_id, tune, h, model) for h in LATMOS}
@@ -128,14 +135,11 @@ def cmd_tune(args) -> None:
                 f"{h} {k} E/K* {cands[name][h][k]['expansions_per_optimal_step']:.3f} "
                 f"K''/K* {cands[name][h][k]['mean_length_over_optimal']:.3f}"
                 for h in LATMOS for k in best_per_regime(cands[name][h]).values()))
-        result["models"][obs] = cands
-        best = min(cands, key=lambda n: min(score(cands[n][h][k]) for h in LATMOS for k in cands[n][h]))
-        result["chosen"][obs] = {"model": best, "starts": model_cfg_starts(best),
-                                 "regimes": {h: best_per_regime(cands[best][h]) for h in LATMOS}}
-        log(f"chosen {obs}: {result['chosen'][obs]}")
-    if result["baselines"]:
-        result["chosen"]["baselines"] = {h: best_per_regime(t) for h, t in result["baselines"].items()}
-    atomic_write_json(args.out / f"tune_{args.size}_{'_'.join(args.obs)}.json", result)
+            best = min(cands, key=lambda n: min(score(cands[n][h][k]) for h in LATMOS for k in cands[n][h]))
+            result["chosen"][obs] = {"model": best, "starts": model_cfg_starts(best),
+                                     "regimes": {h: best_per_regime(cands[best][h]) for h in LATMOS}}
+            log(f"chosen {obs} so far: {result['chosen'][obs]}")
+            save()
 
 
 def read_tuning(out: Path, size: str) -> dict:
@@ -163,28 +167,42 @@ def cmd_heldout(args) -> None:
     tuned = read_tuning(args.out, args.size)
     heldout = tuned["seeds"]["heldout"]
     rows: dict[str, dict] = {}
+    seen: dict[str, dict] = {}
     reports: dict[str, dict] = {}
-    for h in BASELINES:
-        for regime, key in tuned["chosen"]["baselines"][h].items():
+
+    def save() -> None:
+        atomic_write_json(args.out / f"heldout_{args.size}.json",
+                          {"env_id": env_id, "seeds": heldout, "summary": rows, "training_layouts": seen})
+
+    for h, chosen in tuned["chosen"].get("baselines", {}).items():
+        for key in chosen.values():
             label = f"{h} | {key}"
             rep = run(env_id, heldout, h, None, *_settings(key))
             rows[label], reports[label] = rep["summary"], rep
             log(f"held-out {label}: {_short(rep['summary'])}")
+        save()
     models = {}
     for obs in args.obs:
         chosen = tuned["chosen"][obs]
         starts = model_cfg_starts(chosen["model"])
-        for negatives in ("positive", "oracle"):
+        for negatives in args.negatives:
             name, model = trained(args.runs, args.size, obs, starts, negatives)
             models[name] = model
             for h in LATMOS:
-                for regime, key in chosen["regimes"][h].items():
+                for key in chosen["regimes"][h].values():
                     label = f"LATMOS-{obs[0]} {negatives} {h} | {key}"
                     rep = run(env_id, heldout, h, model, *_settings(key))
                     rep["training"] = model.config.meta["training"]
                     rows[label], reports[label] = rep["summary"], rep
                     log(f"held-out {label}: {_short(rep['summary'])}")
-    atomic_write_json(args.out / f"heldout_{args.size}.json", {"env_id": env_id, "seeds": heldout, "summary": rows})
+                    save()
+            # the same model on its own training layouts (greedy, latmos): seen vs unseen layouts
+            key = chosen["regimes"]["latmos"]["greedy"]
+            rep = run(env_id, tuned["seeds"]["train"], "latmos", model, *_settings(key), seen=True)
+            seen[f"LATMOS-{obs[0]} {negatives} latmos | {key}"] = rep["summary"]
+            log(f"training layouts LATMOS-{obs[0]} {negatives}: {_short(rep['summary'])}")
+            save()
+    save()
     for regime in ("astar", "wastar", "greedy"):  # Fig. 4 compares within a regime
         sel = {k.replace(" | ", "\n"): v for k, v in reports.items() if k.split(" | ")[1].split(":")[0] == regime}
         plot_search_efficiency(sel, args.out / f"fig4_search_efficiency_{args.size}_{regime}.png",
@@ -266,9 +284,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("stage", choices=["tune", "heldout", "scaling", "tables"])
     ap.add_argument("--size", choices=list(ENVS), default="8x8")
-    ap.add_argument("--obs", nargs="+", default=["vector", "image"], choices=["vector", "image"])
+    ap.add_argument("--obs", nargs="*", default=["vector", "image"], choices=["vector", "image"])
     ap.add_argument("--layouts", nargs="+", type=int, default=[36, 72, 150])
-    ap.add_argument("--no-baselines", action="store_true", help="tune: models only")
+    ap.add_argument("--negatives", nargs="+", default=["positive", "oracle"], choices=["positive", "oracle"])
+    ap.add_argument("--baselines", nargs="*", default=list(BASELINES), help="tune: baseline heuristics")
     ap.add_argument("--starts", nargs="+", type=int, default=None, help="tune: candidate starts (default STARTS)")
     ap.add_argument("--runs", type=Path, default=Path("runs/planning"), help="trained models (cache)")
     ap.add_argument("--out", type=Path, default=HERE)
