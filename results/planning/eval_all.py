@@ -171,10 +171,15 @@ def cmd_heldout(args) -> None:
     reports: dict[str, dict] = {}
 
     def save() -> None:
-        atomic_write_json(args.out / f"heldout_{args.size}.json",
-                          {"env_id": env_id, "seeds": heldout, "summary": rows, "training_layouts": seen})
+        per_seed = {k: [{f: r[f] for f in ("seed", "search_efficiency", "expansions_per_optimal_step")}
+                        for r in rep["per_seed"]] for k, rep in reports.items()}
+        atomic_write_json(args.out / f"heldout_{args.size}_{'_'.join(args.obs or ['baselines'])}.json",
+                          {"env_id": env_id, "seeds": heldout, "summary": rows, "training_layouts": seen,
+                           "per_seed": per_seed})
 
     for h, chosen in tuned["chosen"].get("baselines", {}).items():
+        if h not in args.baselines:
+            continue
         for key in chosen.values():
             label = f"{h} | {key}"
             rep = run(env_id, heldout, h, None, *_settings(key))
@@ -183,13 +188,17 @@ def cmd_heldout(args) -> None:
         save()
     models = {}
     for obs in args.obs:
-        chosen = tuned["chosen"][obs]
+        # a size without its own model tuning takes the settings chosen on the tuning layouts of another
+        chosen = tuned["chosen"].get(obs) or read_tuning(args.out, args.settings_from)["chosen"][obs]
         starts = model_cfg_starts(chosen["model"])
         for negatives in args.negatives:
             name, model = trained(args.runs, args.size, obs, starts, negatives)
             models[name] = model
             for h in LATMOS:
-                for key in chosen["regimes"][h].values():
+                # the oracle-labelled variant in the paper's regime only (compute)
+                regimes = {r: k for r, k in chosen["regimes"][h].items()
+                           if r in args.latmos_regimes and (negatives == "positive" or r == "greedy")}
+                for key in regimes.values():
                     label = f"LATMOS-{obs[0]} {negatives} {h} | {key}"
                     rep = run(env_id, heldout, h, model, *_settings(key))
                     rep["training"] = model.config.meta["training"]
@@ -203,17 +212,28 @@ def cmd_heldout(args) -> None:
             log(f"training layouts LATMOS-{obs[0]} {negatives}: {_short(rep['summary'])}")
             save()
     save()
-    for regime in ("astar", "wastar", "greedy"):  # Fig. 4 compares within a regime
-        sel = {k.replace(" | ", "\n"): v for k, v in reports.items() if k.split(" | ")[1].split(":")[0] == regime}
-        plot_search_efficiency(sel, args.out / f"fig4_search_efficiency_{args.size}_{regime}.png",
-                               title=f"{env_id}, {len(heldout)} held-out layouts, {regime}")
-    if models and args.size == "8x8":
-        name, model = next(iter(models.items()))
+    if "vector" in models_obs(models) and args.size == "8x8":
+        name, model = next((n, m) for n, m in models.items() if m.config.meta["obs_type"] == "vector")
         la = load_layout(env_id, heldout[0])
         obs_fn = obs_fn_for(la, model.config.meta["obs_type"], model)
         r1 = astar(la, make_heuristic("latmos", la, obs_fn, model), keep_tree=True)
         r2 = astar(la, ZeroHeuristic(), track=ModelEvaluator(model, obs_fn), keep_tree=True)
         plot_latent_tree({f"LATMOS ({name})": r1, "Dijkstra": r2}, la, args.out / "fig5_latent_tree_8x8.png")
+
+
+def models_obs(models: dict) -> set[str]:
+    return {m.config.meta["obs_type"] for m in models.values()}
+
+
+def read_heldout(out: Path, size: str) -> dict:
+    """The held-out results of ``size`` merged over their files (one per run)."""
+    merged: dict = {"summary": {}, "training_layouts": {}, "per_seed": {}}
+    for f in sorted(out.glob(f"heldout_{size}_*.json")):
+        d = read_json(f)
+        merged["seeds"], merged["env_id"] = d["seeds"], d["env_id"]
+        for k in ("summary", "training_layouts", "per_seed"):
+            merged[k].update(d[k])
+    return merged
 
 
 def cmd_scaling(args) -> None:
@@ -234,7 +254,7 @@ def cmd_scaling(args) -> None:
             rep = run(env_id, seeds, h, model, *_settings(key))
             rows[f"{n} | {h} | {key}"] = {**rep["summary"], "training": model.config.meta["training"]}
             log(f"scaling {n} {h}: {len(seeds)} layouts, {_short(rep['summary'])}")
-    atomic_write_json(args.out / f"scaling_{args.size}.json", {"env_id": env_id, "summary": rows})
+            atomic_write_json(args.out / f"scaling_{args.size}.json", {"env_id": env_id, "summary": rows})
 
 
 def _short(s: dict) -> str:
@@ -250,10 +270,15 @@ def _fmt(v, f=".3f") -> str:
 def cmd_tables(args) -> None:
     out = []
     for size in ENVS:
-        f = args.out / f"heldout_{size}.json"
-        if not f.is_file():
+        d = read_heldout(args.out, size)
+        if not d["summary"]:
             continue
-        d = read_json(f)
+        for regime in ("astar", "wastar", "greedy"):  # Fig. 4 compares within a regime
+            sel = {k.replace(" | ", "\n"): {"per_seed": v} for k, v in d["per_seed"].items()
+                   if k.split(" | ")[1].split(":")[0] == regime}
+            if sel:
+                plot_search_efficiency(sel, args.out / f"fig4_search_efficiency_{size}_{regime}.png",
+                                       title=f"{d['env_id']}, {len(d['seeds'])} held-out layouts, {regime}")
         out.append(f"### {size}: {len(d['seeds'])} held-out layouts\n")
         out.append("| heuristic | regime | success | E | K''/K* | plans optimal | E/K'' | E/K* |")
         out.append("|---|---|---|---|---|---|---|---|")
@@ -264,6 +289,14 @@ def cmd_tables(args) -> None:
                        f"{_fmt(s['mean_length_over_optimal'])} | {_fmt(s['optimal_plan_rate'])} | "
                        f"{_fmt(s['search_efficiency'])} | {_fmt(s['expansions_per_optimal_step'])} |")
         out.append("")
+        if d["training_layouts"]:
+            out.append(f"### {size}: the same models on their own training layouts (greedy, `latmos`)\n")
+            out.append("| model | layouts | K''/K* | plans optimal | E/K* |")
+            out.append("|---|---|---|---|---|")
+            for label, s in d["training_layouts"].items():
+                out.append(f"| {label} | {s['num_layouts']} | {_fmt(s['mean_length_over_optimal'])} | "
+                           f"{_fmt(s['optimal_plan_rate'])} | {_fmt(s['expansions_per_optimal_step'])} |")
+            out.append("")
         f = args.out / f"scaling_{size}.json"
         if f.is_file():
             out.append(f"### {size}: training layouts (LATMOS-x, positive-only, greedy)\n")
@@ -286,8 +319,12 @@ def main() -> None:
     ap.add_argument("--size", choices=list(ENVS), default="8x8")
     ap.add_argument("--obs", nargs="*", default=["vector", "image"], choices=["vector", "image"])
     ap.add_argument("--layouts", nargs="+", type=int, default=[36, 72, 150])
+    ap.add_argument("--baselines", nargs="*", default=list(BASELINES), help="tune/heldout: baseline heuristics")
+    ap.add_argument("--latmos-regimes", nargs="+", default=["astar", "wastar", "greedy"],
+                    help="heldout: regimes of the LATMOS rows (the oracle variant: greedy only)")
+    ap.add_argument("--settings-from", choices=list(ENVS), default="8x8",
+                    help="heldout: model settings from this size's tuning when the size has none")
     ap.add_argument("--negatives", nargs="+", default=["positive", "oracle"], choices=["positive", "oracle"])
-    ap.add_argument("--baselines", nargs="*", default=list(BASELINES), help="tune: baseline heuristics")
     ap.add_argument("--starts", nargs="+", type=int, default=None, help="tune: candidate starts (default STARTS)")
     ap.add_argument("--runs", type=Path, default=Path("runs/planning"), help="trained models (cache)")
     ap.add_argument("--out", type=Path, default=HERE)
