@@ -31,14 +31,16 @@ def _plt():
     return plt
 
 
-def plot_search_efficiency(reports: dict[str, Any], out: str | Path | None = None, title: str = ""):
-    """Box plot of per-seed ``E / K''`` for each heuristic; ``reports`` maps a label to an
-    :class:`~pipeline.planning.evaluate.EvalReport` (or its ``to_dict()``)."""
+def plot_search_efficiency(reports: dict[str, Any], out: str | Path | None = None, title: str = "",
+                           key: str = "search_efficiency"):
+    """Box plot of per-seed ``E / K''`` (``key="expansions_per_optimal_step"``: ``E / K*``) for each
+    heuristic; ``reports`` maps a label to an :class:`~pipeline.planning.evaluate.EvalReport` (or its
+    ``to_dict()``)."""
     plt = _plt()
     labels, data = [], []
     for label, rep in reports.items():
         rows = rep["per_seed"] if isinstance(rep, dict) else [r.__dict__ for r in rep.per_seed]
-        vals = [r["search_efficiency"] for r in rows if r["search_efficiency"] is not None]
+        vals = [r[key] for r in rows if r.get(key) is not None]
         labels.append(label)
         data.append(vals if vals else [np.nan])
     fig, ax = plt.subplots(figsize=(1.4 * len(labels) + 2, 3.6))
@@ -50,7 +52,7 @@ def plot_search_efficiency(reports: dict[str, Any], out: str | Path | None = Non
         ax.annotate(f"{m:.2f}", (i, m), textcoords="offset points", xytext=(8, 0), fontsize=8, color="r")
     ax.axhline(1.0, color="grey", lw=0.8, ls="--")
     ax.set_yscale("log")
-    ax.set_ylabel("search efficiency E / K''")
+    ax.set_ylabel("search efficiency E / K''" if key == "search_efficiency" else "expansions per optimal step E / K*")
     ax.set_title(title or "DoorKey: search efficiency per heuristic")
     ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()

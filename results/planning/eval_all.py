@@ -36,6 +36,7 @@ HERE = Path(__file__).resolve().parent
 ENVS = {"8x8": "MiniGrid-DoorKey-8x8-v0", "16x16": "MiniGrid-DoorKey-16x16-v0"}
 BASELINES = ("staged", "manhattan", "l2", "dijkstra")
 LATMOS = ("latmos", "latmos-log")
+VARIANT = {"vector": "x", "image": "v"}
 # the regime grid searched on the tuning layouts: (regime, parameter)
 GRID = [("astar", None)] + [("wastar", w) for w in (1.5, 2.0, 3.0, 5.0)] + [("greedy", lam) for lam in (1.0, 1.01, 1.1)]
 # a smaller grid for the model heuristics (each node costs a model step)
@@ -199,7 +200,7 @@ def cmd_heldout(args) -> None:
                 regimes = {r: k for r, k in chosen["regimes"][h].items()
                            if r in args.latmos_regimes and (negatives == "positive" or r == "greedy")}
                 for key in regimes.values():
-                    label = f"LATMOS-{obs[0]} {negatives} {h} | {key}"
+                    label = f"LATMOS-{VARIANT[obs]} {negatives} {h} | {key}"
                     rep = run(env_id, heldout, h, model, *_settings(key))
                     rep["training"] = model.config.meta["training"]
                     rows[label], reports[label] = rep["summary"], rep
@@ -208,8 +209,8 @@ def cmd_heldout(args) -> None:
             # the same model on its own training layouts (greedy, latmos): seen vs unseen layouts
             key = chosen["regimes"]["latmos"]["greedy"]
             rep = run(env_id, tuned["seeds"]["train"], "latmos", model, *_settings(key), seen=True)
-            seen[f"LATMOS-{obs[0]} {negatives} latmos | {key}"] = rep["summary"]
-            log(f"training layouts LATMOS-{obs[0]} {negatives}: {_short(rep['summary'])}")
+            seen[f"LATMOS-{VARIANT[obs]} {negatives} latmos | {key}"] = rep["summary"]
+            log(f"training layouts LATMOS-{VARIANT[obs]} {negatives}: {_short(rep['summary'])}")
             save()
     save()
     if "vector" in models_obs(models) and args.size == "8x8":
@@ -278,7 +279,8 @@ def cmd_tables(args) -> None:
                    if k.split(" | ")[1].split(":")[0] == regime}
             if sel:
                 plot_search_efficiency(sel, args.out / f"fig4_search_efficiency_{size}_{regime}.png",
-                                       title=f"{d['env_id']}, {len(d['seeds'])} held-out layouts, {regime}")
+                                       title=f"{d['env_id']}, {len(d['seeds'])} held-out layouts, {regime}",
+                                       key="expansions_per_optimal_step")
         out.append(f"### {size}: {len(d['seeds'])} held-out layouts\n")
         out.append("| heuristic | regime | success | E | K''/K* | plans optimal | E/K'' | E/K* |")
         out.append("|---|---|---|---|---|---|---|---|")

@@ -214,3 +214,12 @@ def test_cli_config_out_dir_layouts_and_aliases(tmp_path, capsys):
     rc, _, err = _main(capsys, "eval", "--heuristic", "staged", "--regime", "wastar", "--weight", "0.5", "--seeds",
                        "1000", "--layouts", "0")
     assert rc == 2 and "weight w >= 1" in err
+
+
+@pytest.mark.parametrize("name", ["latmos-x-8x8", "latmos-v-8x8", "latmos-v-16x16"])
+def test_packaged_planner_configs_load(name):
+    from pipeline.core.config import load_typed
+    from pipeline.planning.train import PlannerTrainConfig
+
+    cfg = load_typed(PlannerTrainConfig, name, folder="configs/planning", overrides=["seed=3"])
+    assert cfg.train_layouts == 36 and cfg.negatives == "positive" and cfg.seed == 3
