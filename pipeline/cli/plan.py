@@ -49,7 +49,7 @@ def add_subparser(subparsers) -> None:
 
     tr = sub.add_parser("train", help="train a LATMOS-x (vector) or LATMOS-v (image) planner model")
     add_config(tr, None, help="planner config: a packaged name (pipeline/configs/planning) or a YAML path; "
-                              "flags and --set override it")
+                              "flags and --set override it; the resolved config is saved as OUT/config.yaml")
     tr.add_argument("--env", default=None, help="MiniGrid DoorKey env id (default MiniGrid-DoorKey-8x8-v0)")
     tr.add_argument("--obs", choices=["vector", "image"], default=None, help="vector = LATMOS-x, image = LATMOS-v")
     add_seeds(tr, None, dest="train_seeds",
@@ -85,6 +85,7 @@ def add_subparser(subparsers) -> None:
     tr.add_argument("--max-neg-len", type=positive_int, default=None, help="random steps after each deviation point")
     add_seed(tr, default=None, help="random seed (default 0)")
     tr.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads (default 1)")
+    add_json(tr, help="print one JSON object (output, sizes, training times)")
     add_progress(tr, old="--quiet")
     tr.set_defaults(func=_train)
 
@@ -159,11 +160,16 @@ def _train(args: argparse.Namespace) -> int:
     quiet = not progress_enabled(args)
     log = None if quiet else (lambda m: print(m, file=sys.stderr))
     res = train_planner(cfg, args.out, progress=not quiet, log=log, threads=args.threads)
-    atomic_write_text(Path(args.out) / "train_config.yaml", to_yaml(cfg))
+    atomic_write_text(Path(args.out) / "config.yaml", to_yaml(cfg))  # the resolved config beside the model
     final = res.history[-1] if res.history else {}
-    print(f"saved {args.out} ({res.model.num_parameters()} parameters; {res.num_sequences} sequences; "
-          f"train {res.train_seconds:.1f} s; final loss {final.get('loss', float('nan')):.4f}, "
-          f"step accuracy {final.get('step_accuracy', float('nan')):.4f})")
+    if args.json:
+        print(json.dumps({"out": str(args.out), "num_parameters": res.model.num_parameters(),
+                          "num_sequences": res.num_sequences, "train_layout_keys": res.model.config.meta[
+                              "train_layout_keys"], "training": res.model.config.meta["training"]}))
+    else:
+        print(f"saved {args.out} ({res.model.num_parameters()} parameters; {res.num_sequences} sequences; "
+              f"train {res.train_seconds:.1f} s; final loss {final.get('loss', float('nan')):.4f}, "
+              f"step accuracy {final.get('step_accuracy', float('nan')):.4f})")
     return 0
 
 

@@ -191,7 +191,7 @@ def cmd_heldout(args) -> None:
     for obs in args.obs:
         # a size without its own model tuning takes the settings chosen on the tuning layouts of another
         chosen = tuned["chosen"].get(obs) or read_tuning(args.out, args.settings_from)["chosen"][obs]
-        starts = model_cfg_starts(chosen["model"])
+        starts = args.starts[0] if args.starts else model_cfg_starts(chosen["model"])
         for negatives in args.negatives:
             name, model = trained(args.runs, args.size, obs, starts, negatives)
             models[name] = model
@@ -293,10 +293,11 @@ def cmd_tables(args) -> None:
         out.append("")
         if d["training_layouts"]:
             out.append(f"### {size}: the same models on their own training layouts (greedy, `latmos`)\n")
-            out.append("| model | layouts | K''/K* | plans optimal | E/K* |")
-            out.append("|---|---|---|---|---|")
+            out.append("| model | regime | layouts | K''/K* | plans optimal | E/K* |")
+            out.append("|---|---|---|---|---|---|")
             for label, s in d["training_layouts"].items():
-                out.append(f"| {label} | {s['num_layouts']} | {_fmt(s['mean_length_over_optimal'])} | "
+                name, key = label.split(" | ")
+                out.append(f"| {name} | {key} | {s['num_layouts']} | {_fmt(s['mean_length_over_optimal'])} | "
                            f"{_fmt(s['optimal_plan_rate'])} | {_fmt(s['expansions_per_optimal_step'])} |")
             out.append("")
         f = args.out / f"scaling_{size}.json"
@@ -327,7 +328,7 @@ def main() -> None:
     ap.add_argument("--settings-from", choices=list(ENVS), default="8x8",
                     help="heldout: model settings from this size's tuning when the size has none")
     ap.add_argument("--negatives", nargs="+", default=["positive", "oracle"], choices=["positive", "oracle"])
-    ap.add_argument("--starts", nargs="+", type=int, default=None, help="tune: candidate starts (default STARTS)")
+    ap.add_argument("--starts", nargs="+", type=int, default=None, help="tune: candidate starts (default STARTS); heldout: the starts (default: the tuned)")
     ap.add_argument("--runs", type=Path, default=Path("runs/planning"), help="trained models (cache)")
     ap.add_argument("--out", type=Path, default=HERE)
     args = ap.parse_args()

@@ -189,11 +189,12 @@ def test_cli_config_out_dir_layouts_and_aliases(tmp_path, capsys):
     cfg.write_text("num_starts: 2\nhidden_dim: 8\nnum_layers: 1\nepochs: 1\ntrain_layouts: 3\n")
     m = tmp_path / "m"
     rc, so, err = _main(capsys, "train", "--config", str(cfg), "--set", "lr=0.01", "--obs", "vector", "--seeds",
-                        "0-9", "--out", str(m), "--no-progress")
+                        "0-9", "--out", str(m), "--no-progress", "--json")
     assert rc == 0, err
+    assert json.loads(so)["num_sequences"] > 0
     meta = json.loads((m / "config.json").read_text())["meta"]
     assert len(meta["train_layout_keys"]) == 3 and meta["train_config"]["lr"] == 0.01
-    assert "lr: 0.01" in (m / "train_config.yaml").read_text()
+    assert "lr: 0.01" in (m / "config.yaml").read_text()
     rc, _, err = _main(capsys, "eval", "--model", str(m), "--seeds", "0-9", "--layouts", "0")
     assert rc == 2 and err.startswith("error: ") and "--allow-layout-overlap" in err and len(err.splitlines()) == 1
     out = tmp_path / "ev"
