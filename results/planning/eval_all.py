@@ -255,7 +255,7 @@ def cmd_scaling(args) -> None:
             rep = run(env_id, seeds, h, model, *_settings(key))
             rows[f"{n} | {h} | {key}"] = {**rep["summary"], "training": model.config.meta["training"]}
             log(f"scaling {n} {h}: {len(seeds)} layouts, {_short(rep['summary'])}")
-            atomic_write_json(args.out / f"scaling_{args.size}.json", {"env_id": env_id, "summary": rows})
+            atomic_write_json(args.out / f"scaling_{args.size}_s{starts}.json", {"env_id": env_id, "summary": rows})
 
 
 def _short(s: dict) -> str:
@@ -300,9 +300,9 @@ def cmd_tables(args) -> None:
                 out.append(f"| {name} | {key} | {s['num_layouts']} | {_fmt(s['mean_length_over_optimal'])} | "
                            f"{_fmt(s['optimal_plan_rate'])} | {_fmt(s['expansions_per_optimal_step'])} |")
             out.append("")
-        f = args.out / f"scaling_{size}.json"
-        if f.is_file():
-            out.append(f"### {size}: training layouts (LATMOS-x, positive-only, greedy)\n")
+        for f in sorted(args.out.glob(f"scaling_{size}_s*.json")):
+            starts = f.stem.rsplit("_s", 1)[1]
+            out.append(f"### {size}: training layouts (LATMOS-x, positive-only, greedy, {starts} starts)\n")
             out.append("| layouts | heuristic | held-out layouts | E/K* | K''/K* | plans optimal | train s (wall, under load) |")
             out.append("|---|---|---|---|---|---|---|")
             for label, s in read_json(f)["summary"].items():
