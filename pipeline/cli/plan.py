@@ -62,6 +62,8 @@ def add_subparser(subparsers) -> None:
                     help="positive (default): negatives deviate with a step no demonstration takes there; "
                          "oracle: with a step the BFS oracle calls non-optimal")
     tr.add_argument("--out", required=True, type=Path, help="output model directory")
+    tr.add_argument("--force", action="store_true",
+                    help="clear an output directory that holds another stage's or config's output")
     add_epochs(tr, old=None)
     tr.add_argument("--starts", type=positive_int, default=None, help="random start states per layout")
     tr.add_argument("--hidden-dim", type=positive_int, default=None)
@@ -143,8 +145,9 @@ def _threads(n: int | None) -> None:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from pipeline.core.config import load_typed, to_yaml
+    from pipeline.core.config import load_typed, to_dict, to_yaml
     from pipeline.core.io import atomic_write_text
+    from pipeline.core.outdir import stage_output
     from pipeline.planning.train import PlannerTrainConfig, train_planner
 
     flags = {field: getattr(args, dest) for dest, field in _TRAIN_FLAGS.items() if getattr(args, dest, None) is not None}
@@ -159,8 +162,10 @@ def _train(args: argparse.Namespace) -> int:
         raise LatmosConfigError("--cnn-channels needs --obs image and the patch or cnn image encoder")
     quiet = not progress_enabled(args)
     log = None if quiet else (lambda m: print(m, file=sys.stderr))
-    res = train_planner(cfg, args.out, progress=not quiet, log=log, threads=args.threads)
-    atomic_write_text(Path(args.out) / "config.yaml", to_yaml(cfg))  # the resolved config beside the model
+    # a manifest and a lock as the main job's stages have: never over another stage's output
+    with stage_output(args.out, "plan-train", {}, to_dict(cfg), force=args.force):
+        res = train_planner(cfg, args.out, progress=not quiet, log=log, threads=args.threads)
+        atomic_write_text(Path(args.out) / "config.yaml", to_yaml(cfg))  # the resolved config beside the model
     final = res.history[-1] if res.history else {}
     if args.json:
         print(json.dumps({"out": str(args.out), "num_parameters": res.model.num_parameters(),

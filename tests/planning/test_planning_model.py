@@ -295,3 +295,20 @@ def test_cli_in_process_bad_input(tmp_path, capsys):
     assert rc == 2 and "--cnn-channels needs --obs image" in err and len(err.strip().splitlines()) == 1
     with pytest.raises(LatmosConfigError, match="non-empty list of positive ints"):  # a JSON/YAML 2.5 is not cut to 2
         PlannerTrainConfig(obs_type="image", cnn_channels=[8, 2.5]).validate()
+
+
+def test_plan_train_never_over_another_stage_output(tmp_path, capsys):
+    """A directory holding the main job's training output (its MANIFEST) is refused, untouched; --force clears it."""
+    out = tmp_path / "m"
+    out.mkdir()
+    (out / "MANIFEST.json").write_text(json.dumps({"stage": "train", "status": "complete", "inputs": {},
+                                                   "config_digest": "x"}))
+    (out / "model.safetensors").write_bytes(b"acceptance model")
+    args = ("train", "--env", ENV8, "--obs", "vector", "--seeds", "0-1", "--layouts", "0", "--out", str(out),
+            "--epochs", "1", "--starts", "2", "--hidden-dim", "16", "--num-layers", "1", "--no-progress")
+    rc, _, err = _main(capsys, *args)
+    assert rc == 2 and err.count("\n") == 1 and str(out) in err and "--force" in err
+    assert (out / "model.safetensors").read_bytes() == b"acceptance model"
+    rc, _, err = _main(capsys, *args, "--force")
+    assert rc == 0, err
+    assert json.loads((out / "MANIFEST.json").read_text())["stage"] == "plan-train" and (out / "config.json").is_file()
