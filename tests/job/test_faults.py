@@ -121,6 +121,16 @@ def _foreign_dir(w: World) -> Path:
     return d
 
 
+def _model_with_bad_config(w: World) -> Path:
+    d = w.path("model_badcfg")
+    if not d.exists():
+        shutil.copytree(w.train / "model", d)
+        cfg = json.loads((d / "config.json").read_text())
+        cfg["hidden_dim"] = "wide"
+        (d / "config.json").write_text(json.dumps(cfg))
+    return d
+
+
 def _bad_manifest(w: World) -> Path:
     d = w.path("badman")
     d.mkdir(exist_ok=True)
@@ -130,6 +140,12 @@ def _bad_manifest(w: World) -> Path:
 
 # (id, argv builder, text the one-line error must hold: the file or flag and the problem)
 CASES: list[tuple[str, Callable[[World], list[str]], str]] = [
+    ("config-wrong-type", lambda w: _train(w, w.path("t20"), "--set", "train.lr=fast"), "train.lr"),
+    ("heads-do-not-divide", lambda w: _train(w, w.path("t21"), "--set", "model.num_heads=3"),
+     "model.num_heads: 3 does not divide hidden_dim"),
+    ("model-config-wrong-type", lambda w: ["keystep", "--features", str(w.table), "--model",
+                                          str(_model_with_bad_config(w)), "--out", str(w.path("k20"))],
+     "model_badcfg"),
     ("train-epochs-0", lambda w: _train(w, w.path("t1"), "--max-epochs", "0"), "--max-epochs: 0 is not >= 1"),
     ("train-epochs-neg", lambda w: _train(w, w.path("t1"), "--max-epochs", "-1"), "--max-epochs: -1 is not >= 1"),
     ("run-epochs-0", lambda w: ["run", "--out", str(w.path("r1")), "--max-epochs", "0"], "--max-epochs: 0 is not >= 1"),
