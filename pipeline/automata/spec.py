@@ -82,13 +82,17 @@ class CellSpec:
 
 
 def resolve_task(task: str | DFA | None = None, task_file: str | Path | None = None) -> DFA:
-    """A DFA from a shipped/random task name, a task file, or a DFA object."""
+    """A DFA from a shipped/random/pattern task name, a task file, or a DFA object."""
     if isinstance(task, DFA):
         return task
     if task_file is not None:
         return load_dfa(task_file)
     if task is None:
         raise LatmosConfigError("give a task name or a task file")
+    if task.startswith("pattern-"):  # a suite's LTLf pattern task (translated with mona)
+        from pipeline.automata.suites import pattern_dfa
+
+        return pattern_dfa(task)
     return load_task(task)
 
 

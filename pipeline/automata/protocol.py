@@ -1,0 +1,182 @@
+"""The frozen benchmark protocol: a versioned YAML file (``pipeline/automata/protocols/<name>.yaml``)
+that fixes every learner's and baseline's settings, the data sizes and variants, the epoch budgets,
+the seeds and how the tuning and held-out suites are drawn (:class:`Protocol`, :func:`load_protocol`).
+
+Every learner setting is mandatory (no default): a protocol that leaves one out is refused, naming
+the key, so a new default in the code never changes a frozen protocol silently. A run records the
+protocol's :func:`protocol_digest`; :func:`protocol_preset` turns the protocol and one suite into the
+grid :func:`~pipeline.automata.grid.run_benchmark` runs (each cell cached by its spec hash).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from omegaconf import MISSING
+
+from pipeline.automata import settings as S
+from pipeline.automata.data import parse_variant
+from pipeline.automata.suites import Suite, SuiteDraw, draw_suites
+from pipeline.automata.train import BACKBONES, OBJECTIVES
+from pipeline.core.config import config_digest, load_typed, packaged_names
+from pipeline.core.errors import LatmosConfigError
+
+__all__ = ["SUITES", "LatmosLearner", "Baselines", "ProtocolData", "Suites", "Protocol", "load_protocol",
+           "protocol_names", "protocol_digest", "protocol_suites", "protocol_preset", "describe"]
+
+#: the suites a protocol draws
+SUITES = ("tuning", "heldout")
+
+
+def _no_wall_clock(name: str, train: S.TrainOverrides) -> None:
+    """A budget in epochs, never in seconds: results must not depend on the machine's load."""
+    if train.epochs is None:
+        raise LatmosConfigError(f"{name}.epochs: the epoch budget must be set")
+    if train.max_seconds is None or not math.isinf(train.max_seconds):
+        raise LatmosConfigError(f"{name}.max_seconds: must be .inf (budgets are in epochs, not seconds)")
+
+
+@dataclass(frozen=True)
+class LatmosLearner:
+    """The LATMOS cells: backbones, sizes (hidden size = factor × the task's states), learners of the
+    positive protocol, the paper-protocol training budget (``train``) and whether cells extract."""
+
+    backbones: list[str] = MISSING
+    hidden_factor: float = MISSING
+    positive_hidden_factor: float = MISSING
+    positive_objectives: list[str] = MISSING
+    extract: bool = MISSING
+    train: S.TrainOverrides = MISSING
+
+    def validate(self) -> None:
+        for name, values, allowed in (("backbones", self.backbones, BACKBONES),
+                                      ("positive_objectives", self.positive_objectives, OBJECTIVES)):
+            bad = [v for v in values if v not in allowed]
+            if bad or not values:
+                raise LatmosConfigError(f"{name}: {bad[0]!r} is not one of {', '.join(allowed)}" if bad
+                                        else f"{name}: empty")
+        if self.hidden_factor <= 0 or self.positive_hidden_factor <= 0:
+            raise LatmosConfigError("hidden_factor: must be > 0")
+        _no_wall_clock("train", self.train)
+
+
+@dataclass(frozen=True)
+class Baselines:
+    """The baselines, on every cell's data: which run, ALERGIA's merge tolerance, Sp-Learn's rank
+    (factor × the task's states) and Hankel basis length; RPNI has no parameter."""
+
+    methods: list[str] = MISSING
+    alergia_eps: float = MISSING
+    spectral_rank_factor: float = MISSING
+    spectral_basis: int = MISSING
+
+    def validate(self) -> None:
+        bad = [m for m in self.methods if m not in S.BASELINE_METHODS]
+        if bad:
+            raise LatmosConfigError(f"methods: {bad[0]!r} is not one of {', '.join(S.BASELINE_METHODS)}")
+        if self.alergia_eps <= 0 or self.spectral_rank_factor <= 0 or self.spectral_basis < 1:
+            raise LatmosConfigError("alergia_eps / spectral_rank_factor / spectral_basis: must be > 0")
+
+
+@dataclass(frozen=True)
+class ProtocolData:
+    """Every cell's data: sizes and the paper-protocol variants beside ``base``; ``positive``: also
+    run the positive-only protocol on every task."""
+
+    n_train: int = MISSING
+    n_test: int = MISSING
+    max_len: int = MISSING
+    variants: list[str] = MISSING
+    positive: bool = MISSING
+
+    def validate(self) -> None:
+        for name in ("n_train", "n_test", "max_len"):
+            if getattr(self, name) < 1:
+                raise LatmosConfigError(f"{name}: must be >= 1")
+        for v in self.variants:
+            parse_variant(v)
+
+
+@dataclass(frozen=True)
+class Suites:
+    tuning: SuiteDraw = MISSING
+    heldout: SuiteDraw = MISSING
+
+    def validate(self) -> None:
+        if self.tuning.seed == self.heldout.seed:
+            raise LatmosConfigError(f"heldout.seed: {self.heldout.seed} is also tuning.seed (the suites must "
+                                    "be drawn from different seeds)")
+        if self.heldout.n_random + self.heldout.n_patterns < 30:
+            raise LatmosConfigError("heldout.n_random: the held-out suite needs at least 30 tasks")
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """A frozen protocol (``protocols/<name>.yaml``): every key is mandatory but ``settings``, the
+    remaining tuned constants of :class:`~pipeline.automata.settings.Settings` (ALERGIA's eps and
+    Sp-Learn's basis there are taken from ``baselines``; the positive learners' budgets must be in
+    epochs too)."""
+
+    version: int = MISSING
+    seeds: list[int] = MISSING
+    data: ProtocolData = MISSING
+    latmos: LatmosLearner = MISSING
+    baselines: Baselines = MISSING
+    suites: Suites = MISSING
+    settings: S.Settings = field(default_factory=S.Settings)
+
+    def validate(self) -> None:
+        if self.version < 1:
+            raise LatmosConfigError("version: must be >= 1")
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds) or min(self.seeds) < 0:
+            raise LatmosConfigError("seeds: distinct non-negative run seeds, at least one")
+        _no_wall_clock("settings.positive_train", self.settings.positive_train)
+        _no_wall_clock("settings.next_train", self.settings.next_train)
+
+
+def protocol_names() -> list[str]:
+    """The packaged protocols (``pipeline/automata/protocols/*.yaml``)."""
+    return packaged_names("pipeline.automata", "protocols")
+
+
+def load_protocol(name_or_path: str = "v1") -> Protocol:
+    """A packaged protocol name or a YAML path, checked (one-line :class:`LatmosConfigError` naming the key)."""
+    return load_typed(Protocol, name_or_path, package="pipeline.automata", folder="protocols")
+
+
+def protocol_digest(p: Protocol) -> str:
+    """sha256 of the protocol's canonical JSON: what a run records and the held-out marker holds."""
+    return config_digest(p)
+
+
+def protocol_suites(p: Protocol) -> dict[str, Suite]:
+    """The protocol's tuning and held-out suites."""
+    return draw_suites(p.suites.tuning, p.suites.heldout)
+
+
+def protocol_preset(p: Protocol, tasks: list[str]) -> S.Preset:
+    """The grid of protocol ``p`` on ``tasks`` (one suite's): every backbone on every task, base and
+    the variants at ``latmos.hidden_factor``, the positive protocol (if ``data.positive``) with every
+    learner, the baselines on every cell's data, with the protocol's settings."""
+    lt, bl, d = p.latmos, p.baselines, p.data
+    settings = dataclasses.replace(p.settings, alergia_eps=bl.alergia_eps, spectral_basis=bl.spectral_basis)
+    preset = S.Preset(
+        tasks=list(tasks), backbones=list(lt.backbones), hidden_factors=[lt.hidden_factor],
+        rank_factors=[bl.spectral_rank_factor], table2_variants=list(d.variants),
+        table2_hidden_factor=lt.hidden_factor, table2_rank_factor=bl.spectral_rank_factor,
+        positive_tasks=list(tasks) if d.positive else [], positive_backbones=list(lt.backbones),
+        positive_hidden_factor=lt.positive_hidden_factor, positive_objectives=list(lt.positive_objectives),
+        positive_baselines=list(bl.methods), extract=lt.extract,
+        data=S.DataOverrides(n_train=d.n_train, n_test=d.n_test, max_len=d.max_len), train=lt.train,
+        settings=settings)
+    preset.validate()
+    return preset
+
+
+def describe(p: Protocol) -> dict[str, Any]:
+    """The protocol as plain data with its digest (what a run records)."""
+    return {"version": p.version, "digest": protocol_digest(p), "protocol": dataclasses.asdict(p)}
+

@@ -1,0 +1,188 @@
+"""The benchmark's task suites: a *tuning* suite (every setting is chosen on it) and a *held-out*
+suite (run once per protocol version), drawn from seeds fixed in the protocol file.
+
+A suite holds random minimal DFAs (each named ``random-<states>-<atoms>-s<seed>``, so the name
+alone rebuilds it, :func:`~pipeline.automata.dfa.load_task`) and LTLf specification patterns (Dwyer,
+Avrunin & Corbett, 1999: absence, existence, universality, precedence, response, each in the
+global / before-``r`` / after-``q`` scope), named ``pattern-<kind>-<scope>`` and translated with
+ltlf2dfa + mona; where mona is not installed the patterns are skipped and counted. Every task is
+checked: minimal, every state reachable, accepts and rejects some word; and no two tasks of the
+two suites (nor a paper task) share a language (canonical form: the minimal DFA's table).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from pipeline.automata.dfa import DFA, load_task, shipped_tasks
+from pipeline.automata.ltlf import formula_to_dfa, mona_available
+from pipeline.core.errors import LatmosConfigError
+
+__all__ = ["PATTERNS", "SuiteDraw", "Suite", "SuiteTask", "pattern_dfa", "canonical", "check_task", "draw_suites"]
+
+#: Dwyer et al.'s patterns in LTLf (Spot syntax); P = p, S = s, scope delimiters Q = q (after), R = r (before)
+PATTERNS: dict[str, str] = {
+    "absence-global": "G !p",
+    "absence-before": "F r -> (!p U r)",
+    "absence-after": "G(q -> G !p)",
+    "existence-global": "F p",
+    "existence-before": "!r W (p & !r)",
+    "existence-after": "G !q | F(q & F p)",
+    "universality-global": "G p",
+    "universality-before": "F r -> (p U r)",
+    "universality-after": "G(q -> G p)",
+    "precedence-global": "!p W s",
+    "precedence-before": "F r -> (!p U (s | r))",
+    "precedence-after": "G !q | F(q & (!p W s))",
+    "response-global": "G(p -> F s)",
+    "response-before": "F r -> ((p -> (!r U (s & !r))) U r)",
+    "response-after": "G(q -> G(p -> F s))",
+}
+
+
+@dataclass(frozen=True)
+class SuiteDraw:
+    """How one suite is drawn: ``seed`` draws the random DFAs (``n_random`` of them, states and atoms
+    uniform in the ranges) and ``n_patterns`` of :data:`PATTERNS` (see :func:`draw_suites`)."""
+
+    seed: int
+    n_random: int
+    n_patterns: int
+    min_states: int = 3
+    max_states: int = 16
+    min_atoms: int = 1
+    max_atoms: int = 3
+
+    def validate(self) -> None:
+        if self.seed < 0:
+            raise LatmosConfigError("seed: must be >= 0")
+        if self.n_random < 0 or self.n_patterns < 0:
+            raise LatmosConfigError("n_random / n_patterns: must be >= 0")
+        if not 3 <= self.min_states <= self.max_states:
+            raise LatmosConfigError(f"min_states: need 3 <= min_states <= max_states, got {self.min_states}..{self.max_states}")
+        if not 1 <= self.min_atoms <= self.max_atoms <= 3:
+            raise LatmosConfigError(f"min_atoms: need 1 <= min_atoms <= max_atoms <= 3, got {self.min_atoms}..{self.max_atoms}")
+
+
+@dataclass(frozen=True)
+class SuiteTask:
+    name: str
+    kind: str  # "random" or "pattern"
+    n_states: int
+    n_atoms: int
+    formula: str | None = None
+
+
+@dataclass
+class Suite:
+    """A drawn suite: its tasks (names resolve with :func:`pipeline.automata.spec.resolve_task`),
+    their automata, and the counted skips and rejected draws."""
+
+    name: str
+    tasks: list[SuiteTask]
+    dfas: dict[str, DFA] = field(repr=False)
+    skipped: dict[str, int] = field(default_factory=dict)
+
+    def names(self) -> list[str]:
+        return [t.name for t in self.tasks]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"suite": self.name, "skipped": dict(self.skipped),
+                "tasks": [asdict(t) for t in self.tasks]}
+
+
+def pattern_dfa(name: str) -> DFA:
+    """The DFA of pattern task ``pattern-<kind>-<scope>`` (needs mona)."""
+    key = name.removeprefix("pattern-")
+    if key not in PATTERNS:
+        raise LatmosConfigError(f"unknown pattern task {name!r}; patterns: {', '.join(PATTERNS)}")
+    return formula_to_dfa(PATTERNS[key], name=name)
+
+
+def canonical(dfa: DFA) -> bytes:
+    """The language's canonical form: the minimal DFA's atoms, table and accepting states (BFS order)."""
+    m = dfa.minimize()
+    return b"|".join([",".join(m.atoms).encode(), m.delta.tobytes(), m.accepting.tobytes()])
+
+
+def check_task(dfa: DFA) -> str | None:
+    """Why ``dfa`` is not a valid suite task (None = valid): not minimal, a state unreachable, or it
+    accepts every reachable word or none (valid means it accepts and rejects some word)."""
+    if not dfa.reachable().all():
+        return "unreachable state"
+    if dfa.minimize().n_states != dfa.n_states:
+        return "not minimal"
+    if not dfa.accepting.any() or dfa.accepting.all():
+        return "trivial (accepts every word or none)"
+    return None
+
+
+def _draw_random(draw: SuiteDraw, taken: set[bytes], skipped: dict[str, int]) -> list[tuple[SuiteTask, DFA]]:
+    rng = np.random.default_rng([draw.seed, 0])
+    out: list[tuple[SuiteTask, DFA]] = []
+    tries = 0
+    while len(out) < draw.n_random:
+        tries += 1
+        if tries > 100 * max(1, draw.n_random):
+            raise LatmosConfigError(f"suite seed {draw.seed}: could not draw {draw.n_random} distinct random DFAs")
+        n = int(rng.integers(draw.min_states, draw.max_states + 1))
+        a = int(rng.integers(draw.min_atoms, draw.max_atoms + 1))
+        s = int(rng.integers(0, 2**31 - 1))
+        name = f"random-{n}-{a}-s{s}"
+        try:
+            dfa = load_task(name)
+        except LatmosConfigError:  # no minimal DFA of that size from that seed
+            skipped["random: no minimal DFA"] = skipped.get("random: no minimal DFA", 0) + 1
+            continue
+        key = canonical(dfa)
+        if check_task(dfa) is not None or key in taken:
+            skipped["random: invalid or duplicate"] = skipped.get("random: invalid or duplicate", 0) + 1
+            continue
+        taken.add(key)
+        out.append((SuiteTask(name, "random", dfa.n_states, dfa.n_atoms), dfa))
+    return out
+
+
+def _draw_patterns(names: list[str], taken: set[bytes], skipped: dict[str, int]) -> list[tuple[SuiteTask, DFA]]:
+    out: list[tuple[SuiteTask, DFA]] = []
+    if names and not mona_available():
+        skipped["pattern: mona not installed"] = len(names)
+        return out
+    for name in names:
+        dfa = pattern_dfa(name)
+        key = canonical(dfa)
+        if check_task(dfa) is not None or key in taken:
+            skipped["pattern: invalid or duplicate"] = skipped.get("pattern: invalid or duplicate", 0) + 1
+            continue
+        taken.add(key)
+        out.append((SuiteTask(name, "pattern", dfa.n_states, dfa.n_atoms, PATTERNS[name.removeprefix("pattern-")]),
+                    dfa))
+    return out
+
+
+def draw_suites(tuning: SuiteDraw, heldout: SuiteDraw) -> dict[str, Suite]:
+    """Draw both suites, tuning first; a held-out task never shares a language with a tuning task or
+    a shipped (paper) task. The patterns are split between the suites by the two seeds: the list is
+    shuffled with ``[tuning.seed, heldout.seed]``, tuning takes the first ``tuning.n_patterns``, held-out
+    the next ``heldout.n_patterns``. Equal draws give equal suites."""
+    if tuning.seed == heldout.seed:
+        raise LatmosConfigError(f"suites.heldout.seed: {heldout.seed} is also suites.tuning.seed")
+    if tuning.n_patterns + heldout.n_patterns > len(PATTERNS):
+        raise LatmosConfigError(f"suites: n_patterns {tuning.n_patterns} + {heldout.n_patterns} exceed the "
+                                f"{len(PATTERNS)} patterns")
+    order = list(PATTERNS)
+    np.random.default_rng([tuning.seed, heldout.seed]).shuffle(order)
+    split = {"tuning": order[:tuning.n_patterns],
+             "heldout": order[tuning.n_patterns:tuning.n_patterns + heldout.n_patterns]}
+    taken = {canonical(load_task(t)) for t in shipped_tasks()}
+    suites: dict[str, Suite] = {}
+    for name, draw in (("tuning", tuning), ("heldout", heldout)):
+        skipped: dict[str, int] = {}
+        got = _draw_random(draw, taken, skipped)
+        got += _draw_patterns([f"pattern-{p}" for p in split[name]], taken, skipped)
+        suites[name] = Suite(name, [t for t, _ in got], {t.name: d for t, d in got}, skipped)
+    return suites
+
