@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from omegaconf import MISSING
@@ -23,9 +24,11 @@ from pipeline.automata.suites import Suite, SuiteDraw, draw_suites
 from pipeline.automata.train import BACKBONES, OBJECTIVES
 from pipeline.core.config import config_digest, load_typed, packaged_names
 from pipeline.core.errors import LatmosConfigError
+from pipeline.core.io import atomic_write_json, read_json
 
 __all__ = ["SUITES", "LatmosLearner", "Baselines", "ProtocolData", "Suites", "Protocol", "load_protocol",
-           "protocol_names", "protocol_digest", "protocol_suites", "protocol_preset", "describe"]
+           "protocol_names", "protocol_digest", "protocol_suites", "protocol_preset", "describe",
+           "HELDOUT_MARKER", "SUITE_RECORD", "save_suite", "run_protocol"]
 
 #: the suites a protocol draws
 SUITES = ("tuning", "heldout")
@@ -116,9 +119,10 @@ class Suites:
 @dataclass(frozen=True)
 class Protocol:
     """A frozen protocol (``protocols/<name>.yaml``): every key is mandatory but ``settings``, the
-    remaining tuned constants of :class:`~pipeline.automata.settings.Settings` (ALERGIA's eps and
-    Sp-Learn's basis there are taken from ``baselines``; the positive learners' budgets must be in
-    epochs too)."""
+    remaining tuned constants of :class:`~pipeline.automata.settings.Settings`; a key left out there
+    is the code's constant, and the digest is over the resolved values, so a changed constant is a
+    changed digest (a results directory of the old one is then refused). ALERGIA's eps and
+    Sp-Learn's basis come from ``baselines``; the positive learners' budgets must be in epochs too."""
 
     version: int = MISSING
     seeds: list[int] = MISSING
@@ -180,3 +184,66 @@ def describe(p: Protocol) -> dict[str, Any]:
     """The protocol as plain data with its digest (what a run records)."""
     return {"version": p.version, "digest": protocol_digest(p), "protocol": dataclasses.asdict(p)}
 
+
+
+#: the held-out marker in a results directory: which protocol's held-out suite was run there
+HELDOUT_MARKER = "HELDOUT_RUN.json"
+#: which suite of which protocol a results directory holds (a directory holds one suite's results)
+SUITE_RECORD = "suite.json"
+
+
+def save_suite(suite: Suite, out: str | Path, p: Protocol) -> Path:
+    """Write ``suite``'s task list (``suite.json``) and every task's DFA (``tasks/<name>.json``) into ``out``."""
+    out = Path(out)
+    for t in suite.tasks:
+        suite.dfas[t.name].save_json(out / "tasks" / f"{t.name}.json")
+    return atomic_write_json(out / SUITE_RECORD, {**suite.to_dict(), "protocol_version": p.version,
+                                                  "protocol_digest": protocol_digest(p)})
+
+
+def _claim(out: Path, suite: str, p: Protocol, force: bool) -> None:
+    """Refuse a directory that holds another suite's or protocol's results, and a second held-out run
+    of the same protocol version (unless ``force``); an interrupted held-out run may be resumed."""
+    digest = protocol_digest(p)
+    rec = out / SUITE_RECORD
+    if rec.is_file():
+        got = read_json(rec)
+        if got.get("suite") != suite or got.get("protocol_digest") != digest:
+            raise LatmosConfigError(f"{out}: holds the {got.get('suite')!r} suite of protocol "
+                                    f"{str(got.get('protocol_digest'))[:12]}; use another --out")
+    marker = out / HELDOUT_MARKER
+    if suite == "heldout" and marker.is_file():
+        m = read_json(marker)
+        if m.get("complete") and m.get("version") == p.version and not force:
+            raise LatmosConfigError(f"{marker}: the held-out suite of protocol version {p.version} was already run "
+                                    "here (run held-out once per protocol version; --force to run it again)")
+
+
+def run_protocol(protocol: str | Protocol, suite: str, out: str | Path, force: bool = False, progress: bool = True,
+                 only: str | list[str] | None = None) -> dict[str, Any]:
+    """Run protocol ``protocol``'s grid on suite ``suite`` (``tuning`` | ``heldout``) into ``out``
+    through :func:`~pipeline.automata.grid.run_benchmark` (cells cached by their spec hash). The
+    results (``results.json``) record the protocol, its digest and the suite; a held-out run writes
+    :data:`HELDOUT_MARKER` (started, then complete) and refuses to run again into ``out`` unless
+    ``force``. ``only`` as in :func:`run_benchmark` (a partial run is not marked complete)."""
+    from pipeline.automata.grid import run_benchmark
+
+    if suite not in SUITES:
+        raise LatmosConfigError(f"--suite {suite!r}: choose {' or '.join(SUITES)}")
+    p = protocol if isinstance(protocol, Protocol) else load_protocol(protocol)
+    out = Path(out)
+    _claim(out, suite, p, force)
+    s = protocol_suites(p)[suite]
+    if not s.tasks:
+        raise LatmosConfigError(f"suite {suite}: no task (skipped: {s.skipped})")
+    save_suite(s, out, p)
+    digest = protocol_digest(p)
+    marker = {"version": p.version, "protocol_digest": digest, "suite": suite, "complete": False}
+    if suite == "heldout":
+        atomic_write_json(out / HELDOUT_MARKER, marker)
+    res = run_benchmark(protocol_preset(p, s.names()), p.seeds, out, progress=progress, only=only)
+    res.update({"preset": f"protocol-v{p.version}-{suite}", "protocol": describe(p), "suite": s.to_dict()})
+    atomic_write_json(out / "results.json", res)
+    if suite == "heldout" and not only and res["missing_cells"] == 0:
+        atomic_write_json(out / HELDOUT_MARKER, {**marker, "complete": True})
+    return res

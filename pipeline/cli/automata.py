@@ -40,7 +40,7 @@ from pipeline.cli.common import (
 
 __all__ = ["add_subparser", "legacy_argv"]
 
-VERBS = ("run", "cell", "baselines", "tasks")
+VERBS = ("run", "suite", "cell", "baselines", "tasks")
 
 
 def _task_source(p: argparse.ArgumentParser, required: bool) -> None:
@@ -81,11 +81,14 @@ def add_subparser(subparsers) -> None:
         "automata", help="automata benchmark: LATMOS vs ALERGIA / spectral / RPNI (paper Tables I, II)",
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     base = p.__class__
-    sub = p.add_subparsers(dest="verb", required=True, metavar="{run,cell,baselines,tasks}", parser_class=base)
+    sub = p.add_subparsers(dest="verb", required=True, metavar="{run,suite,cell,baselines,tasks}", parser_class=base)
     p.__class__ = type("AutomataParser", (_LegacyForm, base), {})  # the flat form, rewritten on parsing
 
-    r = sub.add_parser("run", help="run a preset grid into --out (cells cached by their spec) and write the tables")
-    add_config(r, None, help="preset name (paper, quick) or YAML path (required)")
+    r = sub.add_parser("run", help="run a preset grid or a protocol's suite into --out (cells cached by their spec) "
+                                   "and write the tables")
+    add_config(r, None, help="preset name (paper, quick) or YAML path (this or --protocol)")
+    _protocol_flags(r)
+    r.add_argument("--suite", choices=["tuning", "heldout"], help="with --protocol: the suite to run")
     add_seeds(r, "0", help="seeds, a range: 0-2 or 0,3 (default 0)")
     add_out(r, help="output directory (cells, models, results.json, tables)")
     r.add_argument("--only", action="append",
@@ -93,11 +96,20 @@ def add_subparser(subparsers) -> None:
                         "protocol=positive or backbone=attention,hidden_factor=12; the tables still cover the "
                         "whole preset, from the cells already in --out")
     r.add_argument("--cached-only", action="store_true", help="compute nothing, build the tables from --out's cells")
-    r.add_argument("--force", action="store_true", help="recompute cached cells")
+    r.add_argument("--force", action="store_true", help="recompute cached cells; with --protocol --suite heldout: "
+                                                        "run the held-out suite again into an --out that has it")
     _train_flags(r)
     add_progress(r)
     add_json(r, help="print {out, preset, seeds, missing_cells, tables} as JSON")
     r.set_defaults(func=_run)
+
+    su = sub.add_parser("suite", help="list (--list) or save (--out DIR) a protocol's tuning or held-out suite")
+    _protocol_flags(su, required=True)
+    su.add_argument("--suite", choices=["tuning", "heldout"], required=True)
+    su.add_argument("--list", action="store_true", help="print the suite's tasks (the default without --out)")
+    add_out(su, help="write suite.json and tasks/<name>.json here", required=False)
+    add_json(su, help="print the suite as JSON")
+    su.set_defaults(func=_suite)
 
     c = sub.add_parser("cell", help="train and test LATMOS on one cell")
     _task_source(c, required=True)
@@ -129,6 +141,11 @@ def add_subparser(subparsers) -> None:
     _task_source(t, required=False)
     t.add_argument("--save", type=Path, help="write the selected task (--formula, --task or --task-file) as JSON")
     t.set_defaults(func=_tasks)
+
+
+def _protocol_flags(p: argparse.ArgumentParser, required: bool = False) -> None:
+    p.add_argument("--protocol", dest="protocol_file", required=required, metavar="NAME|PATH",
+                   help="a packaged benchmark protocol (v1) or a YAML file of that shape")
 
 
 # ---- the flat form of earlier releases -------------------------------------------------------------
@@ -228,8 +245,13 @@ def _run(args) -> int:
     from pipeline.automata import benchmark
     from pipeline.core.errors import LatmosConfigError
 
+    if args.protocol_file is not None:
+        return _run_protocol(args)
+    if args.suite is not None:
+        raise LatmosConfigError("--suite: needs --protocol NAME|PATH")
     if args.config is None:
-        raise LatmosConfigError(f"automata run: give --config {'|'.join(benchmark.preset_names())}|PATH")
+        raise LatmosConfigError(f"automata run: give --config {'|'.join(benchmark.preset_names())}|PATH "
+                                "or --protocol NAME --suite tuning|heldout")
     res = benchmark.run_benchmark(args.config, args.seeds, args.out, force=args.force,
                                   progress=progress_enabled(args) and not args.json, only=args.only,
                                   train=_train_kw(args) or None, cached_only=args.cached_only,
@@ -240,6 +262,50 @@ def _run(args) -> int:
     for name in ("table1", "table2", "table_positive", "table_extraction"):
         print(res["tables"][name])
     print(f"wrote {args.out}/results.json, table*.md and accuracy_vs_hidden.png")
+    return 0
+
+
+def _run_protocol(args) -> int:
+    from pipeline.automata.protocol import run_protocol
+    from pipeline.core.errors import LatmosConfigError
+
+    if args.suite is None:
+        raise LatmosConfigError("--protocol: give --suite tuning|heldout")
+    for flag, given in (("--config", args.config), ("--set", args.overrides), ("--cached-only", args.cached_only),
+                        ("--epochs", getattr(args, "epochs", None)),
+                        ("--max-seconds", getattr(args, "max_seconds", None))):
+        if given:
+            raise LatmosConfigError(f"{flag}: a protocol is frozen; write a new protocol file instead")
+    if args.seeds != [0]:
+        raise LatmosConfigError("--seeds: a protocol fixes its seeds")
+    res = run_protocol(args.protocol_file, args.suite, args.out, force=args.force,
+                       progress=progress_enabled(args) and not args.json, only=args.only)
+    if args.json:
+        print(json.dumps({"out": str(args.out), "suite": args.suite, "protocol_digest": res["protocol"]["digest"],
+                          "seeds": res["seeds"], "missing_cells": res["missing_cells"], "tables": res["tables"]}))
+        return 0
+    for name in ("table1", "table2", "table_positive"):
+        print(res["tables"][name])
+    print(f"wrote {args.out}/results.json (protocol {res['protocol']['digest'][:12]}, suite {args.suite})")
+    return 0
+
+
+def _suite(args) -> int:
+    from pipeline.automata.protocol import load_protocol, protocol_digest, protocol_suites, save_suite
+
+    p = load_protocol(args.protocol_file)
+    s = protocol_suites(p)[args.suite]
+    if args.out is not None:
+        save_suite(s, args.out, p)
+    if args.json:
+        print(json.dumps({**s.to_dict(), "protocol_digest": protocol_digest(p)}))
+    elif args.list or args.out is None:
+        for t in s.tasks:
+            print(f"{t.name}\t{t.kind}\tstates={t.n_states}\tatoms={t.n_atoms}" + (f"\t{t.formula}" if t.formula else ""))
+        for why, n in s.skipped.items():
+            print(f"skipped {n}: {why}")
+    if args.out is not None:
+        print(f"wrote {args.out}/suite.json and {len(s.tasks)} task files", file=sys.stderr)
     return 0
 
 

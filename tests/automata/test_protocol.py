@@ -1,0 +1,141 @@
+"""The benchmark protocol file: loading, its checks (one-line errors naming the key), the grid it
+makes, and `latmos automata suite|run --protocol` (tiny cells: every run here trains a few words)."""
+
+from __future__ import annotations
+
+import json
+import math
+from importlib import resources
+
+import pytest
+import yaml
+
+from pipeline.automata.protocol import (
+    HELDOUT_MARKER,
+    load_protocol,
+    protocol_digest,
+    protocol_preset,
+    run_protocol,
+)
+from pipeline.core.errors import LatmosConfigError
+
+
+def _v1() -> dict:
+    return yaml.safe_load((resources.files("pipeline.automata") / "protocols" / "v1.yaml").read_text())
+
+
+def _write(tmp_path, raw: dict, name: str = "p.yaml"):
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump(raw))
+    return path
+
+
+def _tiny(n_heldout_states: int = 4) -> dict:
+    """v1 cut down to tiny cells: one backbone, one epoch, 24 words, paper protocol base only."""
+    raw = _v1()
+    raw["seeds"] = [0]
+    raw["data"] = {"n_train": 24, "n_test": 24, "max_len": 5, "variants": [], "positive": False}
+    raw["latmos"].update(backbones=["gru"], hidden_factor=1, train={"epochs": 1, "max_seconds": math.inf})
+    raw["baselines"]["methods"] = ["alergia", "rpni"]
+    raw["suites"] = {"tuning": {"seed": 5, "n_random": 2, "n_patterns": 0, "max_states": 4},
+                     "heldout": {"seed": 6, "n_random": 30, "n_patterns": 0, "max_states": n_heldout_states}}
+    return raw
+
+
+def test_v1_loads_with_epoch_budgets_and_a_stable_digest():
+    p = load_protocol("v1")
+    assert p.version == 1 and p.latmos.backbones == ["attention", "gru", "ssm"]
+    assert protocol_digest(p) == protocol_digest(load_protocol("v1"))
+    for train in (p.latmos.train, p.settings.positive_train, p.settings.next_train):
+        assert train.epochs >= 1 and math.isinf(train.max_seconds)
+    preset = protocol_preset(p, ["random-5-2-s0"])
+    assert preset.settings.alergia_eps == p.baselines.alergia_eps and preset.backbones == p.latmos.backbones
+    assert preset.positive_tasks == ["random-5-2-s0"]
+
+
+def test_digest_changes_with_any_setting(tmp_path):
+    raw = _v1()
+    raw["baselines"]["alergia_eps"] = 0.5
+    assert protocol_digest(load_protocol(str(_write(tmp_path, raw)))) != protocol_digest(load_protocol("v1"))
+
+
+@pytest.mark.parametrize("edit, key", [
+    (lambda r: r["latmos"].update(hidden_size=3), "hidden_size"),                     # unknown key
+    (lambda r: r.update(extra=1), "extra"),
+    (lambda r: r["latmos"].pop("hidden_factor"), "hidden_factor"),                    # a missing learner setting
+    (lambda r: r["baselines"].pop("alergia_eps"), "alergia_eps"),
+    (lambda r: r["baselines"].pop("spectral_rank_factor"), "spectral_rank_factor"),
+    (lambda r: r["suites"]["heldout"].update(seed=r["suites"]["tuning"]["seed"]), "heldout.seed"),  # seed reused
+    (lambda r: r["latmos"]["train"].update(max_seconds=55.0), "train.max_seconds"),   # a wall-clock budget
+    (lambda r: r["settings"]["positive_train"].update(max_seconds=600.0), "positive_train.max_seconds"),
+    (lambda r: r["suites"]["heldout"].update(n_random=5), "heldout.n_random"),         # under 30 held-out tasks
+    (lambda r: r["latmos"].update(backbones=["lstm"]), "backbones"),
+])
+def test_bad_protocol_is_one_line_naming_the_key(tmp_path, edit, key):
+    raw = _v1()
+    edit(raw)
+    with pytest.raises(LatmosConfigError) as e:
+        load_protocol(str(_write(tmp_path, raw)))
+    msg = str(e.value)
+    assert key in msg and "\n" not in msg and "p.yaml" in msg, msg
+
+
+def test_suite_verb_lists_and_saves(tmp_path, capsys):
+    from pipeline.automata.dfa import load_dfa, load_task
+    from pipeline.cli import main
+
+    path = _write(tmp_path, _tiny())
+    assert main(["automata", "suite", "--protocol", str(path), "--suite", "tuning", "--json"]) == 0
+    got = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert len(got["tasks"]) == 2 and got["protocol_digest"] == protocol_digest(load_protocol(str(path)))
+    assert main(["automata", "suite", "--protocol", str(path), "--suite", "tuning", "--out", str(tmp_path / "s")]) == 0
+    name = got["tasks"][0]["name"]
+    assert load_dfa(tmp_path / "s" / "tasks" / f"{name}.json").equivalent(load_task(name))
+
+
+def test_heldout_run_is_marked_and_not_repeated(tmp_path, capsys):
+    from pipeline.cli import main
+
+    path = _write(tmp_path, _tiny())
+    out = tmp_path / "heldout"
+    first = run_protocol(str(path), "heldout", out, progress=False, only="task=" + _first_task(path, "heldout"))
+    assert first["protocol"]["digest"] == protocol_digest(load_protocol(str(path)))
+    assert first["missing_cells"] > 0 and any(c.get("model") == "rpni" for c in first["cells"])
+    marker = json.loads((out / HELDOUT_MARKER).read_text())
+    assert marker["complete"] is False  # a partial run (--only) may be resumed
+    marker["complete"] = True  # as a finished run leaves it
+    (out / HELDOUT_MARKER).write_text(json.dumps(marker))
+    argv = ["automata", "run", "--protocol", str(path), "--suite", "heldout", "--out", str(out), "--no-progress",
+            "--only", "task=" + _first_task(path, "heldout"), "--json"]
+    try:
+        rc = main(argv)
+    except SystemExit as e:
+        rc = e.code
+    err = capsys.readouterr().err
+    assert rc == 2 and "already run" in err and err.count("\n") == 1, err
+    assert main([*argv, "--force"]) == 0  # the cells come from the cache
+    # the same directory never takes another suite's results
+    with pytest.raises(LatmosConfigError, match="holds the 'heldout' suite"):
+        run_protocol(str(path), "tuning", out, progress=False)
+
+
+def test_run_refuses_what_a_protocol_fixes(tmp_path, capsys):
+    from pipeline.cli import main
+
+    path = _write(tmp_path, _tiny())
+    for extra, needle in ((["--epochs", "3"], "--epochs"), (["--seeds", "0-2"], "--seeds"), ([], "--suite")):
+        argv = ["automata", "run", "--protocol", str(path), "--out", str(tmp_path / "o"), *extra]
+        if extra:
+            argv += ["--suite", "tuning"]
+        try:
+            rc = main(argv)
+        except SystemExit as e:
+            rc = e.code
+        err = capsys.readouterr().err
+        assert rc == 2 and needle in err and err.count("\n") == 1, err
+
+
+def _first_task(path, suite: str) -> str:
+    from pipeline.automata.protocol import protocol_suites
+
+    return protocol_suites(load_protocol(str(path)))[suite].names()[0]

@@ -1,0 +1,78 @@
+"""Suite drawing: disjoint by language, minimal, reachable, not trivial, determined by the seeds."""
+
+from __future__ import annotations
+
+import pytest
+
+from pipeline.automata import suites as SU
+from pipeline.automata.dfa import load_task, shipped_tasks
+from pipeline.automata.ltlf import mona_available
+from pipeline.core.errors import LatmosConfigError
+
+TUNING = SU.SuiteDraw(seed=11, n_random=8, n_patterns=0)
+HELDOUT = SU.SuiteDraw(seed=12, n_random=12, n_patterns=0)
+
+
+def _keys(suite):
+    return {SU.canonical(d) for d in suite.dfas.values()}
+
+
+def test_random_suites_are_valid_disjoint_and_seeded():
+    a = SU.draw_suites(TUNING, HELDOUT)
+    assert [len(a[s].tasks) for s in ("tuning", "heldout")] == [8, 12]
+    for suite in a.values():
+        assert len(_keys(suite)) == len(suite.tasks)  # no two tasks share a language
+        for t in suite.tasks:
+            d = suite.dfas[t.name]
+            assert d.reachable().all() and d.minimize().n_states == d.n_states == t.n_states
+            assert d.accepting.any() and not d.accepting.all()
+            assert 3 <= t.n_states <= 16 and 1 <= t.n_atoms <= 3
+            assert SU.canonical(load_task(t.name)) == SU.canonical(d)  # the name rebuilds the task
+    assert not _keys(a["tuning"]) & _keys(a["heldout"])
+    assert not {SU.canonical(load_task(t)) for t in shipped_tasks()} & (_keys(a["tuning"]) | _keys(a["heldout"]))
+    b = SU.draw_suites(TUNING, HELDOUT)
+    assert a["tuning"].names() == b["tuning"].names() and a["heldout"].names() == b["heldout"].names()
+    c = SU.draw_suites(SU.SuiteDraw(seed=13, n_random=8, n_patterns=0), HELDOUT)
+    assert c["tuning"].names() != a["tuning"].names()
+
+
+def test_check_task_rejects_what_a_suite_must_not_hold():
+    from pipeline.automata.dfa import DFA
+
+    assert SU.check_task(DFA(["p"], [[1, 1], [1, 1]], 0, [True, True])) is not None          # accepts all
+    assert SU.check_task(DFA(["p"], [[0, 0], [1, 1]], 0, [False, True])) == "unreachable state"
+    assert SU.check_task(DFA(["p"], [[1, 1], [0, 0]], 0, [False, False])) is not None         # accepts none
+    assert SU.check_task(DFA(["p"], [[1, 2], [1, 2], [1, 2]], 0, [False, True, True])) == "not minimal"
+    assert SU.check_task(load_task("random-6-2-s0")) is None
+
+
+def test_same_seed_for_both_suites_is_refused():
+    with pytest.raises(LatmosConfigError, match="heldout.seed"):
+        SU.draw_suites(TUNING, SU.SuiteDraw(seed=TUNING.seed, n_random=1, n_patterns=0))
+
+
+def test_patterns_are_skipped_and_counted_without_mona(monkeypatch):
+    monkeypatch.setattr(SU, "mona_available", lambda: False)
+    s = SU.draw_suites(SU.SuiteDraw(seed=1, n_random=1, n_patterns=3), SU.SuiteDraw(seed=2, n_random=1, n_patterns=4))
+    assert s["tuning"].skipped == {"pattern: mona not installed": 3}
+    assert s["heldout"].skipped == {"pattern: mona not installed": 4} and len(s["heldout"].tasks) == 1
+
+
+@pytest.mark.skipif(not mona_available(), reason="mona is not installed")
+def test_pattern_suites_split_the_patterns_disjointly():
+    from pipeline.automata.spec import resolve_task
+
+    s = SU.draw_suites(SU.SuiteDraw(seed=1, n_random=0, n_patterns=7), SU.SuiteDraw(seed=2, n_random=0, n_patterns=8))
+    tune, held = s["tuning"], s["heldout"]
+    assert not set(tune.names()) & set(held.names()) and not _keys(tune) & _keys(held)
+    assert len(tune.tasks) + len(held.tasks) + sum(tune.skipped.values()) + sum(held.skipped.values()) == 15
+    for t in tune.tasks + held.tasks:
+        assert t.kind == "pattern" and t.formula == SU.PATTERNS[t.name.removeprefix("pattern-")]
+        assert SU.check_task(resolve_task(t.name)) is None
+
+
+def test_v1_heldout_suite_has_at_least_30_tasks():
+    from pipeline.automata.protocol import load_protocol, protocol_suites
+
+    s = protocol_suites(load_protocol("v1"))
+    assert len(s["heldout"].tasks) >= 30 and not _keys(s["tuning"]) & _keys(s["heldout"])
