@@ -13,7 +13,7 @@ two suites (nor a paper task) share a language (canonical form: the minimal DFA'
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from functools import lru_cache
+from functools import cache
 from typing import Any
 
 import numpy as np
@@ -95,7 +95,7 @@ class Suite:
                 "tasks": [asdict(t) for t in self.tasks]}
 
 
-@lru_cache(maxsize=None)
+@cache
 def pattern_dfa(name: str) -> DFA:
     """The DFA of pattern task ``pattern-<kind>-<scope>`` (needs mona; translated once per process,
     the result is shared: do not modify it)."""
