@@ -18,6 +18,7 @@ from pipeline.automata.data import (
     make_dataset,
     not_in,
     observations,
+    prefix_of_any,
     random_sequences,
     sequence_keys,
     walks_off_seen,
@@ -38,7 +39,7 @@ from pipeline.automata.spec import (
 from pipeline.automata.train import TrainConfig, build_model, model_config, predict_proba, train_model
 from pipeline.core.errors import LatmosConfigError
 
-__all__ = ["run_cell", "run_spec", "run_baselines", "run_baselines_spec", "distil_guards", "positives",
+__all__ = ["run_cell", "run_spec", "run_baselines", "run_baselines_spec", "distil_guards", "positives", "overlap_metrics",
            "extraction_probes", "extract", "reference_sequences", "CellSpec", "resolve_cell", "resolve_baselines",
            "resolve_task", "cell_data", "cell_data_kw"]
 
@@ -128,6 +129,7 @@ def run_spec(spec: CellSpec, dfa: DFA, out_dir: str | Path | None = None, progre
         walk_info = {"test_walk_prefix_share": float(seen.sum() / max(1, int(bd.test.mask.sum())))}
     pred = prefix_closed(p, bd.test.mask) > spec.threshold if spec.protocol == "positive" else p > spec.threshold
     metrics = sequence_metrics(pred, bd.test.labels, bd.test.mask)
+    metrics.update(overlap_metrics(pred, train_split.symbols, bd))
     data_field = "splits passed in" if spec.data is None else {
         k: spec.data[k] for k in ("n_train", "n_test", "max_len")} | (
         {"train_max_len": spec.data["train_max_len"]}
@@ -190,6 +192,19 @@ def distil_guards(model, guarded: DFA, bd: BenchmarkData, cfg: TrainConfig, seed
     if out_dir is not None:
         model.save_pretrained(Path(out_dir) / "model_distilled")
     return res
+
+
+def overlap_metrics(pred: np.ndarray, train_symbols: np.ndarray, bd: BenchmarkData) -> dict[str, Any]:
+    """The test set's overlap with the training walks ``train_symbols`` (those the learner saw):
+    ``test_prefix_of_train``, the share of test sequences that are a prefix of one (their labels
+    were seen), and the sequence ``accuracy_unseen_prefix`` on the others (None if there is none)."""
+    seen = prefix_of_any(train_symbols, bd.test.symbols)
+    rest = ~seen
+    pred = np.asarray(pred)
+    return {"test_prefix_of_train": float(seen.mean()) if len(seen) else 0.0,
+            "n_test_unseen_prefix": int(rest.sum()),
+            "accuracy_unseen_prefix": sequence_metrics(pred[rest], bd.test.labels[rest], bd.test.mask[rest])["accuracy"]
+            if rest.any() else None}
 
 
 def positives(bd: BenchmarkData) -> Split:
@@ -345,6 +360,7 @@ def run_baselines_spec(spec: CellSpec, dfa: DFA) -> list[dict[str, Any]]:
                                               "decision": "prefix-closed"}, r))
         for name, extra, r in runs:
             m = sequence_metrics(r["pred"], bd.test.labels, bd.test.mask)
+            m.update(overlap_metrics(r["pred"], bd.train.symbols, bd))
             row = {**base, "model": name, **extra, **m, "train_seconds": r["fit_seconds"], "spec_digest": digest}
             for k in ("n_states", "note", "threshold"):
                 if r.get(k) is not None:

@@ -30,7 +30,8 @@ from pipeline.automata.dfa import DFA
 from pipeline.core.errors import LatmosConfigError
 
 __all__ = ["Split", "BenchmarkData", "not_in", "parse_variant", "random_walks", "random_sequences", "novel_holdout",
-           "synthesize_negatives", "make_dataset", "sequence_keys", "walks_off_seen", "observations"]
+           "synthesize_negatives", "make_dataset", "sequence_keys", "walks_off_seen", "observations",
+           "prefix_of_any"]
 
 PROTOCOLS = ("paper", "positive")
 
@@ -134,6 +135,17 @@ def sequence_keys(symbols: np.ndarray) -> list[bytes]:
     arr = np.ascontiguousarray(np.asarray(symbols, dtype=np.int16))
     lengths = (arr >= 0).sum(1)
     return [row[:n].tobytes() for row, n in zip(arr, lengths)]
+
+
+def prefix_of_any(train_symbols: np.ndarray, test_symbols: np.ndarray) -> np.ndarray:
+    """``[n_test]`` bool: the test sequence is a prefix of (or equal to) some training sequence, so
+    every step label it is scored on was a training label (test sets are deduplicated against
+    whole training sequences only)."""
+    seen: set[bytes] = set()
+    arr = np.ascontiguousarray(np.asarray(train_symbols, dtype=np.int16))
+    for row, n in zip(arr, (arr >= 0).sum(1)):
+        seen.update(row[:k].tobytes() for k in range(1, int(n) + 1))
+    return np.fromiter((k in seen for k in sequence_keys(test_symbols)), dtype=bool, count=len(test_symbols))
 
 
 def synthesize_negatives(seqs: np.ndarray, pool_size: int, rng: np.random.Generator, k: int = 1,

@@ -101,6 +101,8 @@ def test_heldout_run_is_marked_and_not_repeated(tmp_path, capsys):
     first = run_protocol(str(path), "heldout", out, progress=False, only="task=" + _first_task(path, "heldout"))
     assert first["protocol"]["digest"] == protocol_digest(load_protocol(str(path)))
     assert first["missing_cells"] > 0 and any(c.get("model") == "rpni" for c in first["cells"])
+    assert all("test_prefix_of_train" in c and "accuracy_unseen_prefix" in c for c in first["cells"])
+    assert {c["model"] for c in first["cells"]} >= {"latmos-gru", "alergia", "rpni"}
     marker = json.loads((out / HELDOUT_MARKER).read_text())
     assert marker["complete"] is False  # a partial run (--only) may be resumed
     marker["complete"] = True  # as a finished run leaves it

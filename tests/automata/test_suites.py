@@ -76,3 +76,24 @@ def test_v1_heldout_suite_has_at_least_30_tasks():
 
     s = protocol_suites(load_protocol("v1"))
     assert len(s["heldout"].tasks) >= 30 and not _keys(s["tuning"]) & _keys(s["heldout"])
+
+
+def test_prefix_overlap_and_accuracy_on_the_rest():
+    import numpy as np
+
+    from pipeline.automata.cell import overlap_metrics
+    from pipeline.automata.data import make_dataset, prefix_of_any
+
+    train = np.array([[0, 1, 2, -1], [3, 3, -1, -1]])
+    test = np.array([[0, 1, -1], [0, 2, -1], [3, 3, -1], [0, 1, 2]])
+    assert prefix_of_any(train, test).tolist() == [True, False, True, True]
+    bd = make_dataset(load_task("random-6-2-s0"), "base", "paper", n_train=40, n_test=40, max_len=6, seed=0)
+    truth = bd.test.labels > 0.5
+    seen = prefix_of_any(bd.train.symbols, bd.test.symbols)
+    assert 0 < seen.mean() < 1  # this draw has both kinds
+    wrong = truth.copy()
+    wrong[~seen, 0] = ~wrong[~seen, 0]  # wrong on every test sequence the training walks do not cover
+    m = overlap_metrics(wrong, bd.train.symbols, bd)
+    assert m["test_prefix_of_train"] == seen.mean() and m["n_test_unseen_prefix"] == int((~seen).sum())
+    assert m["accuracy_unseen_prefix"] == 0.0
+    assert overlap_metrics(truth, bd.train.symbols, bd)["accuracy_unseen_prefix"] == 1.0
