@@ -68,7 +68,8 @@ class LatmosLearner:
 
 @dataclass(frozen=True)
 class Baselines:
-    """The baselines, on every cell's data: which run, ALERGIA's merge tolerance, Sp-Learn's rank
+    """The baselines, on every cell's data: which run on the positive protocol (the paper protocol
+    runs ALERGIA, Sp-Learn and RPNI, as the grid does), ALERGIA's merge tolerance, Sp-Learn's rank
     (factor × the task's states) and Hankel basis length; RPNI has no parameter."""
 
     methods: list[str] = MISSING
@@ -112,8 +113,8 @@ class Suites:
         if self.tuning.seed == self.heldout.seed:
             raise LatmosConfigError(f"heldout.seed: {self.heldout.seed} is also tuning.seed (the suites must "
                                     "be drawn from different seeds)")
-        if self.heldout.n_random + self.heldout.n_patterns < 30:
-            raise LatmosConfigError("heldout.n_random: the held-out suite needs at least 30 tasks")
+        if self.heldout.n_random < 30:
+            raise LatmosConfigError("heldout.n_random: the held-out suite needs at least 30 random DFAs")
 
 
 @dataclass(frozen=True)

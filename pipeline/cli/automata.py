@@ -1,10 +1,13 @@
-"""``latmos automata run|cell|baselines|tasks``: the automata benchmark from the command line (a thin
+"""``latmos automata run|suite|cell|baselines|tasks``: the automata benchmark from the command line (a thin
 layer over :mod:`pipeline.automata.benchmark`).
 
 Examples::
 
     latmos automata run --config paper --seeds 0-2 --out runs/automata    # Tables I, II + results.json + plot
     latmos automata run --config quick --out /tmp/q                         # CI-sized
+    latmos automata suite --protocol v1 --suite tuning --list              # a frozen protocol's suites
+    latmos automata run --protocol v1 --suite tuning --out runs/tune       # choose settings on tuning only
+    latmos automata run --protocol v1 --suite heldout --out runs/heldout   # once per protocol version
     latmos automata run --config paper --set train.epochs=5 --out /tmp/p5  # an override is part of every cell's spec
     latmos automata cell --task ltl0 --variant noisy-0.1 --backbone attention --hidden-factor 12 --seed 0 --json
     latmos automata cell --task-file my_dfa.json --protocol positive --objective next --json
@@ -96,8 +99,8 @@ def add_subparser(subparsers) -> None:
                         "protocol=positive or backbone=attention,hidden_factor=12; the tables still cover the "
                         "whole preset, from the cells already in --out")
     r.add_argument("--cached-only", action="store_true", help="compute nothing, build the tables from --out's cells")
-    r.add_argument("--force", action="store_true", help="recompute cached cells; with --protocol --suite heldout: "
-                                                        "run the held-out suite again into an --out that has it")
+    r.add_argument("--force", action="store_true", help="recompute cached cells; with --protocol (cells still come "
+                                                        "from the cache): allow a second held-out run into --out")
     _train_flags(r)
     add_progress(r)
     add_json(r, help="print {out, preset, seeds, missing_cells, tables} as JSON")
