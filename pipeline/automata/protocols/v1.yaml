@@ -1,5 +1,7 @@
-# Benchmark protocol v1. Frozen: a changed value is a new protocol file (v2.yaml), never an edit of
-# this one, because the held-out suite is run once per protocol version (docs/automata.md#protocol).
+# Benchmark protocol v1. The suite seeds are fixed; the learner settings below are the current
+# constants until they are chosen on the tuning suite. Once the held-out suite has been run with
+# it, the file is frozen: a changed value is a new protocol file (v2.yaml), never an edit, because
+# the held-out suite is run once per protocol version (docs/automata.md, "Protocol and suites").
 # Every key below is mandatory but `settings`; budgets are in epochs (max_seconds: .inf), so a
 # result does not depend on the machine's load.
 version: 1
