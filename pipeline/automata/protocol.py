@@ -186,7 +186,6 @@ def describe(p: Protocol) -> dict[str, Any]:
     return {"version": p.version, "digest": protocol_digest(p), "protocol": dataclasses.asdict(p)}
 
 
-
 #: the held-out marker in a results directory: which protocol's held-out suite was run there
 HELDOUT_MARKER = "HELDOUT_RUN.json"
 #: which suite of which protocol a results directory holds (a directory holds one suite's results)
@@ -225,8 +224,8 @@ def run_protocol(protocol: str | Protocol, suite: str, out: str | Path, force: b
     """Run protocol ``protocol``'s grid on suite ``suite`` (``tuning`` | ``heldout``) into ``out``
     through :func:`~pipeline.automata.grid.run_benchmark` (cells cached by their spec hash). The
     results (``results.json``) record the protocol, its digest and the suite; a held-out run writes
-    :data:`HELDOUT_MARKER` (started, then complete) and refuses to run again into ``out`` unless
-    ``force``. ``only`` as in :func:`run_benchmark` (a partial run is not marked complete)."""
+    :data:`HELDOUT_MARKER` (started, then complete; a forced rerun is counted and leaves it
+    complete) and refuses to run again into ``out`` unless ``force``. ``only`` as in :func:`run_benchmark` (a partial run is not marked complete)."""
     from pipeline.automata.grid import run_benchmark
 
     if suite not in SUITES:
@@ -239,8 +238,11 @@ def run_protocol(protocol: str | Protocol, suite: str, out: str | Path, force: b
         raise LatmosConfigError(f"suite {suite}: no task (skipped: {s.skipped})")
     save_suite(s, out, p)
     digest = protocol_digest(p)
-    marker = {"version": p.version, "protocol_digest": digest, "suite": suite, "complete": False}
+    marker = {"version": p.version, "protocol_digest": digest, "suite": suite, "complete": False, "forced_reruns": 0}
     if suite == "heldout":
+        prev = read_json(out / HELDOUT_MARKER) if (out / HELDOUT_MARKER).is_file() else {}
+        if prev.get("complete"):  # a forced rerun: the suite stays marked as run
+            marker.update(complete=True, forced_reruns=int(prev.get("forced_reruns", 0)) + 1)
         atomic_write_json(out / HELDOUT_MARKER, marker)
     res = run_benchmark(protocol_preset(p, s.names()), p.seeds, out, progress=progress, only=only)
     res.update({"preset": f"protocol-v{p.version}-{suite}", "protocol": describe(p), "suite": s.to_dict()})

@@ -116,6 +116,10 @@ def test_heldout_run_is_marked_and_not_repeated(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and "already run" in err and err.count("\n") == 1, err
     assert main([*argv, "--force"]) == 0  # the cells come from the cache
+    marker = json.loads((out / HELDOUT_MARKER).read_text())
+    assert marker["complete"] is True and marker["forced_reruns"] == 1  # a forced partial rerun unmarks nothing
+    with pytest.raises(LatmosConfigError, match="already run"):
+        run_protocol(str(path), "heldout", out, progress=False)
     # the same directory never takes another suite's results
     with pytest.raises(LatmosConfigError, match="holds the 'heldout' suite"):
         run_protocol(str(path), "tuning", out, progress=False)
