@@ -145,7 +145,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
         if key in m:
             short[f"{key}.val.top1_latent"] = m[key]["val"]["top1_latent"]
             short[f"{key}.val.top1_single"] = m[key]["val"]["top1_single"]
-    short["skipped"] = {stage: sk for stage, sk in m.get("skips", {}).items() if sk}
+    # counted skips per stage and reason (examples are in metrics.json)
+    short["skipped"] = {stage: {why: (v.get("count", v) if isinstance(v, dict) else v) for why, v in sk.items()}
+                        for stage, sk in m.get("skips", {}).items() if sk}
     short["report"] = str(Path(args.out) / "report.md")
     short["seconds"] = m["timings_seconds"]["total"]
     emit(args, short)
