@@ -2,11 +2,13 @@
 config) once per world seed, numbers from the test split.
 
 Protocol (fixed before any number was looked at): tuning world seeds 100, 101, 102; held-out world
-seeds 0, 1, 2. Settings are chosen with ``--tuning`` runs only; the held-out seeds run once with the
-frozen demo config and this script writes ``procedure.json`` and ``README.md`` next to it.
+seeds 0, 1, 2. Settings are chosen with ``--tuning`` runs only; the held-out seeds run once per frozen
+protocol (a named config) and this script writes ``procedure.json`` (v1) or ``procedure_<protocol>.json``
+and the protocol's section of ``README.md`` next to it.
 
-    python results/job/procedure_goals.py                       # held-out seeds 0 1 2 -> results/job/
-    python results/job/procedure_goals.py --tuning --seeds 100 --set train.max_epochs=10
+    python results/job/procedure_goals.py                       # v1: demo config, held-out seeds 0 1 2
+    python results/job/procedure_goals.py --config procedure-v2 --protocol v2
+    python results/job/procedure_goals.py --tuning --seeds 100 --set train.max_epochs=10 --split val
 """
 
 from __future__ import annotations
@@ -72,8 +74,20 @@ def summarise(per_seed: dict[int, dict], split: str = "test") -> dict:
             "seconds": secs, "goals": goals}
 
 
-def _md(summary: dict, title: str) -> str:
-    lines = [f"# {title}", "", f"World seeds {summary['seeds']}, {summary['split']} split, mean ± std over seeds. "
+def _write_section(readme: Path, protocol: str, text: str) -> None:
+    """Replace (or append) the protocol's section of the README, between its two marker lines."""
+    begin, end = f"<!-- protocol {protocol} -->", f"<!-- end protocol {protocol} -->"
+    old = readme.read_text() if readme.exists() else ""
+    block = f"{begin}\n{text}{end}\n"
+    if begin in old and end in old:
+        new = old[:old.index(begin)] + block + old[old.index(end) + len(end) + 1:]
+    else:
+        new = old.rstrip("\n") + "\n\n" + block
+    atomic_write_text(readme, new)
+
+
+def _md(summary: dict, title: str, level: int = 1) -> str:
+    lines = [f"{'#' * level} {title}", "", f"World seeds {summary['seeds']}, {summary['split']} split, mean ± std over seeds. "
              "Machine: 2 shared CPU cores under load (other jobs running), torch threads = 1.", "",
              "| family | method | step acc. | AUROC | detected | delay |", "|---|---|---|---|---|---|"]
     for f, per in summary["acceptance"].items():
@@ -100,6 +114,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--collect", action="store_true", help="only summarise OUT/seed*/metrics.json of --seeds "
                                                           "(seeds run as separate processes)")
     ap.add_argument("--no-summary", action="store_true", help="run the seeds, summarise later with --collect")
+    ap.add_argument("--config", default="demo", help="packaged config name or YAML path (the frozen protocol)")
+    ap.add_argument("--protocol", default="v1", help="protocol name: v1 writes procedure.json and README.md as "
+                                                       "before, another name its own JSON and README section")
+    ap.add_argument("--split", default="test", choices=("val", "test"), help="split summarised")
     args = ap.parse_args(argv)
     seeds = tuple(args.seeds or (TUNING if args.tuning else HELD_OUT))
     if not args.tuning and set(seeds) & set(TUNING):
@@ -113,18 +131,26 @@ def main(argv: list[str] | None = None) -> int:
         if args.collect:
             per_seed[s] = json.loads((out / f"seed{s}" / "metrics.json").read_text())
             continue
-        cfg = load_config("demo", [f"data.synth_seed={s}", f"seed={s}", *args.sets])
+        cfg = load_config(args.config, [f"data.synth_seed={s}", f"seed={s}", *args.sets])
         t0 = time.perf_counter()
         per_seed[s] = run_pipeline(cfg, out / f"seed{s}", progress=False)
         print(f"seed {s}: {time.perf_counter() - t0:.0f} s", flush=True)
     if args.no_summary:
         return 0
-    summary = summarise(per_seed)
-    summary["overrides"] = args.sets
+    summary = summarise(per_seed, args.split)
+    summary.update(overrides=args.sets, config=args.config, protocol=args.protocol)
+    suffix = "" if args.protocol == "v1" else f"_{args.protocol}"
     if args.tuning:
         atomic_write_json(out / "tuning_summary.json", summary)
-        atomic_write_json(HERE / f"tuning_seeds_{'_'.join(map(str, seeds))}.json", summary)
+        atomic_write_json(HERE / f"tuning_seeds_{'_'.join(map(str, seeds))}{suffix}.json", summary)
         print(_md(summary, "Tuning run"))
+    elif args.protocol != "v1":
+        atomic_write_json(HERE / f"procedure{suffix}.json", summary)
+        _write_section(HERE / "README.md", args.protocol,
+                       _md(summary, f"Protocol {args.protocol} (`{args.config}`): held-out world seeds", level=2) +
+                       f"\nRegenerate: `PYTHONPATH=$PWD python results/job/procedure_goals.py --config {args.config} "
+                       f"--protocol {args.protocol}`.\n")
+        print(json.dumps(summary["goals"], indent=1))
     else:
         atomic_write_json(HERE / "procedure.json", summary)
         atomic_write_text(HERE / "README.md", _md(summary, "Main job on the procedure world: held-out world seeds") +
