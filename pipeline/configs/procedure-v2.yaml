@@ -1,5 +1,5 @@
-# Protocol v2 of issue 22 (results/job/tuning_v2.md): the demo config, frozen on tuning world seeds
-# 100-102, trained on ground-truth labels. Needs a world with synth_world.json (the embedded default).
+# Protocol v2 of issue 22 (results/job/tuning_v2.md): the demo config trained on ground-truth labels,
+# chosen on tuning world seed 100. Needs a world with synth_world.json (the embedded default).
 name: procedure-v2
 seed: 0
 data:
