@@ -132,8 +132,10 @@ def load_typed(schema: type[T], source: str | Path | None = None, *, package: st
     if given:
         layers.append((_nested(given), "flags"))
     if overrides:
-        dotted = parse_set(overrides) if not isinstance(overrides, Mapping) else dict(overrides)
-        dotted = {k: v for k, v in dotted.items() if v is not None} if isinstance(overrides, Mapping) else dotted
+        if isinstance(overrides, Mapping):  # a mapping skips None values; --set strings keep them
+            dotted = {k: v for k, v in overrides.items() if v is not None}
+        else:
+            dotted = parse_set(overrides)
         if dotted:
             layers.append((_nested(dotted), "--set"))
     cfg = base

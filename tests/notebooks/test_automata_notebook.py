@@ -3,20 +3,13 @@
 from __future__ import annotations
 
 import re
-from pathlib import Path
 
-import nbformat
 import pytest
-from nbclient import NotebookClient
-
-NB = Path(__file__).resolve().parents[2] / "notebooks" / "02_automata.ipynb"
 
 
 @pytest.mark.slow
-def test_automata_notebook_executes(tmp_path):
-    nb = nbformat.read(NB, as_version=4)
-    NotebookClient(nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}).execute()
-    text = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
+def test_automata_notebook_executes(run_notebook):
+    text = run_notebook("02_automata.ipynb", timeout=600)
     # the numbers, not just the lines: LATMOS learns the task (1.000 on an idle 2-core box, 30 epochs,
     # no time cap reached), the extracted DFA agrees with the truth and aalpy reads every state back
     latmos = float(re.search(r"LATMOS test: \{'accuracy': ([0-9.]+)", text).group(1))

@@ -3,20 +3,13 @@
 from __future__ import annotations
 
 import re
-from pathlib import Path
 
-import nbformat
 import pytest
-from nbclient import NotebookClient
-
-NB = Path(__file__).resolve().parents[2] / "notebooks" / "01_pipeline.ipynb"
 
 
 @pytest.mark.slow
-def test_pipeline_notebook_executes(tmp_path):
-    nb = nbformat.read(NB, as_version=4)
-    NotebookClient(nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}).execute()
-    text = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
+def test_pipeline_notebook_executes(run_notebook):
+    text = run_notebook("01_pipeline.ipynb", timeout=600)
     assert "val top-1" in text and "deviation" in text
     nums = {m.group(1): float(m.group(2)) for m in re.finditer(r"^(\S+) val top-1 ([0-9.]+)$", text, re.M)}
     assert set(nums) == {"latent+segment", "single", "prev_mean"} and all(0.0 <= v <= 1.0 for v in nums.values())
