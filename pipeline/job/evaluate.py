@@ -3,7 +3,12 @@
 * ``step_accuracy`` — over every step of every sequence (positives and negatives) of the set,
   prediction ``P(accept) > 0.5`` vs the label (1 before the deviation, 0 from it on).
 * ``sequence_accuracy`` — fraction of sequences whose every step is predicted correctly.
-* ``auroc`` — ROC AUC of ``P(accept)`` over all steps.
+* ``auroc`` — ROC AUC of ``P(accept)`` over all steps. Pooled over positions, so it rewards a
+  position prior: late steps are mostly label 0 (every negative is wrong from its deviation on).
+* ``matched_auroc`` — ROC AUC of ``P(accept)`` at each negative's first wrong step against the
+  same take's intact execution at the same step (``matched_pairs`` such pairs; a negative whose
+  intact take is shorter is left out). Both classes have the same positions, takes and style, so
+  position, scenario and style shortcuts score 0.5: it measures only what the step itself breaks.
 * ``positive_step_accuracy`` / ``negative_step_accuracy`` — accuracy on label-1 / label-0 steps.
 * ``detection_delay`` — mean number of steps after the deviation until the first rejection
   (over negatives that are rejected at all), and ``detected`` — the fraction rejected by the end.
@@ -22,7 +27,7 @@ from pipeline.core.negatives import step_labels
 from pipeline.job.augment import SequenceSet
 from pipeline.job.datamodule import as_tensor_readonly, collate_sequences
 
-__all__ = ["acceptance_scores", "acceptance_metrics", "family_subset", "by_family"]
+__all__ = ["acceptance_scores", "acceptance_metrics", "matched_auroc", "family_subset", "by_family"]
 
 
 @torch.no_grad()
@@ -71,7 +76,27 @@ def acceptance_metrics(p: np.ndarray, seqs: SequenceSet, threshold: float = 0.5)
         det = first[neg] >= 0
         m["detected"] = float(det.mean())
         m["detection_delay"] = float((first[neg][det] - seqs.deviation[neg][det]).mean()) if det.any() else float("nan")
+    m["matched_auroc"], m["matched_pairs"] = matched_auroc(p, seqs)
     return m
+
+
+def matched_auroc(p: np.ndarray, seqs: SequenceSet) -> tuple[float, int]:
+    """ROC AUC of flat scores ``p`` at each negative's deviation vs its take's positive at the same
+    step, and the number of such pairs (module docstring); NaN when there is none."""
+    neg, pos = np.flatnonzero(seqs.deviation >= 0), np.flatnonzero(seqs.deviation < 0)
+    if not len(neg) or not len(pos):
+        return float("nan"), 0
+    positive_of = np.full(int(seqs.take.max()) + 1, -1, dtype=np.int64)
+    positive_of[seqs.take[pos]] = pos
+    twin = positive_of[seqs.take[neg]]
+    d = seqs.deviation[neg].astype(np.int64)
+    ok = (twin >= 0) & (d < seqs.lengths[np.maximum(twin, 0)])
+    if not ok.any():
+        return float("nan"), 0
+    s_pos, s_neg = p[seqs.offsets[twin[ok]] + d[ok]], p[seqs.offsets[neg[ok]] + d[ok]]
+    n = int(ok.sum())
+    y = np.concatenate([np.ones(n), np.zeros(n)])
+    return float(roc_auc_score(y, np.concatenate([s_pos, s_neg]))), n
 
 
 def family_subset(seqs: SequenceSet, code: int) -> np.ndarray:

@@ -118,8 +118,11 @@ def _procedure_sections(metrics: dict[str, Any]) -> list[str]:
             continue
         lines += ["", f"## Acceptance by negative family and method ({split})", "",
                   "Each row: the positives of the split plus one family's negatives. LATMOS accepts above 0.5; "
-                  "a baseline's threshold is the one that maximises val step accuracy.", "",
-                  "| family | method | step acc. | AUROC | detected | delay | sequences |", "|---|---|---|---|---|---|---|"]
+                  "a baseline's threshold is the one that maximises val step accuracy. Matched AUROC: at each "
+                  "negative's first wrong step against the same take's intact execution at the same step "
+                  "(position, scenario and style shortcuts score 0.5 there).", "",
+                  "| family | method | step acc. | AUROC | matched AUROC | detected | delay | sequences |",
+                  "|---|---|---|---|---|---|---|---|"]
         methods = fam[split]
         families = list(next(iter(methods.values())).keys()) if methods else []
         for f in families:
@@ -127,6 +130,7 @@ def _procedure_sections(metrics: dict[str, Any]) -> list[str]:
                 m = per.get(f)
                 if m:
                     lines.append(f"| {f} | {name} | {_fmt(m['step_accuracy'])} | {_fmt(m['auroc'])} | "
+                                 f"{_fmt(m.get('matched_auroc', float('nan')))} | "
                                  f"{_fmt(m.get('detected', float('nan')))} | {_fmt(m.get('detection_delay', float('nan')))} | "
                                  f"{m['num_sequences']} |")
     ks = metrics.get("keystep", {})

@@ -2,9 +2,10 @@
 config) once per world seed, numbers from the test split.
 
 Protocol (fixed before any number was looked at): tuning world seeds 100, 101, 102; held-out world
-seeds 0, 1, 2. Settings are chosen with ``--tuning`` runs only; the held-out seeds run once per frozen
-protocol (a named config) and this script writes ``procedure.json`` (v1) or ``procedure_<protocol>.json``
-and the protocol's section of ``README.md`` next to it.
+seeds per protocol in ``HELD_OUT`` (v1, v2: 0, 1, 2; v3: 300, 301, 302). Settings are chosen with
+``--tuning`` runs only; the held-out seeds run once per frozen protocol (a named config) and this
+script writes ``procedure.json`` (v1) or ``procedure_<protocol>.json`` and the protocol's section of
+``README.md`` next to it.
 
     python results/job/procedure_goals.py                       # v1: demo config, held-out seeds 0 1 2
     python results/job/procedure_goals.py --config procedure-v2 --protocol v2
@@ -26,10 +27,13 @@ from pipeline.core.io import atomic_write_json, atomic_write_text
 from pipeline.job.run import load_config, run_pipeline
 
 HERE = Path(__file__).resolve().parent
-HELD_OUT, TUNING = (0, 1, 2), (100, 101, 102)
+TUNING = (100, 101, 102)
+# held-out world seeds per protocol, fixed before its run; once a protocol's held-out run has been
+# looked at, its seeds count as tuning data for every later protocol
+HELD_OUT = {"v1": (0, 1, 2), "v2": (0, 1, 2), "v3": (300, 301, 302)}
 SHORTCUTS = ("style_break", "scenario_rule", "position")
 CONTEXT_BASELINES = ("position", "prev_mean", "viterbi")
-FIELDS = ("step_accuracy", "auroc", "detected", "detection_delay")
+FIELDS = ("step_accuracy", "auroc", "matched_auroc", "detected", "detection_delay")
 
 
 def _mean_std(values: list[float]) -> list[float]:
@@ -55,12 +59,20 @@ def summarise(per_seed: dict[int, dict], split: str = "test") -> dict:
 
     best_shortcut = max(SHORTCUTS, key=lambda b: a("order", b))
     best_context = max(CONTEXT_BASELINES, key=lambda b: ks[b][0])
+    best_matched = max(SHORTCUTS, key=lambda b: np.nan_to_num(a("order", b, "matched_auroc")))
     goals = {
         "order_auroc>=0.95": [a("order", "latmos"), a("order", "latmos") >= 0.95],
         "order_step_accuracy>=0.90": [a("order", "latmos", "step_accuracy"),
                                       a("order", "latmos", "step_accuracy") >= 0.90],
         "order_best_shortcut_auroc<=0.75": [best_shortcut, a("order", best_shortcut), a("order", best_shortcut) <= 0.75],
+        "order_matched_auroc>=0.95": [a("order", "latmos", "matched_auroc"),
+                                      a("order", "latmos", "matched_auroc") >= 0.95],
+        "order_best_shortcut_matched_auroc<=0.75": [best_matched, a("order", best_matched, "matched_auroc"),
+                                                    a("order", best_matched, "matched_auroc") <= 0.75],
         "skip_auroc>=0.90": [a("skip", "latmos"), a("skip", "latmos") >= 0.90],
+        "skip_matched_auroc>=0.90": [a("skip", "latmos", "matched_auroc"), a("skip", "latmos", "matched_auroc") >= 0.90],
+        "repeat_matched_auroc>=0.90": [a("repeat", "latmos", "matched_auroc"),
+                                       a("repeat", "latmos", "matched_auroc") >= 0.90],
         "repeat_auroc>=0.90": [a("repeat", "latmos"), a("repeat", "latmos") >= 0.90],
         "uniform_step_accuracy>=0.95": [a("uniform", "latmos", "step_accuracy"),
                                         a("uniform", "latmos", "step_accuracy") >= 0.95],
@@ -89,7 +101,7 @@ def _write_section(readme: Path, protocol: str, text: str) -> None:
 def _md(summary: dict, title: str, level: int = 1) -> str:
     lines = [f"{'#' * level} {title}", "", f"World seeds {summary['seeds']}, {summary['split']} split, mean ± std over seeds. "
              "Machine: 2 shared CPU cores under load (other jobs running), torch threads = 1.", "",
-             "| family | method | step acc. | AUROC | detected | delay |", "|---|---|---|---|---|---|"]
+             "| family | method | step acc. | AUROC | matched AUROC | detected | delay |", "|---|---|---|---|---|---|---|"]
     for f, per in summary["acceptance"].items():
         for meth, m in per.items():
             lines.append(f"| {f} | {meth} | " + " | ".join(f"{m[k][0]:.3f} ± {m[k][1]:.3f}" for k in FIELDS) + " |")
@@ -119,10 +131,13 @@ def main(argv: list[str] | None = None) -> int:
                                                        "before, another name its own JSON and README section")
     ap.add_argument("--split", default="test", choices=("val", "test"), help="split summarised")
     args = ap.parse_args(argv)
-    seeds = tuple(args.seeds or (TUNING if args.tuning else HELD_OUT))
-    if not args.tuning and set(seeds) & set(TUNING):
-        sys.exit("error: --seeds: tuning seeds belong to --tuning runs")
-    if args.tuning and set(seeds) & set(HELD_OUT):
+    if args.protocol not in HELD_OUT:
+        sys.exit(f"error: --protocol: {args.protocol!r} has no held-out seeds (HELD_OUT: {', '.join(HELD_OUT)})")
+    held_out = HELD_OUT[args.protocol]
+    seeds = tuple(args.seeds or (TUNING if args.tuning else held_out))
+    if not args.tuning and set(seeds) - set(held_out):
+        sys.exit(f"error: --seeds: protocol {args.protocol}'s held-out seeds are {held_out}; others are --tuning runs")
+    if args.tuning and set(seeds) & set(held_out):
         sys.exit("error: --seeds: held-out seeds never run with --tuning")
     torch.set_num_threads(1)
     out = Path(args.out)
