@@ -85,7 +85,8 @@ def _cmd_augment(args: argparse.Namespace) -> int:
     a = cfg.augment
     res = augment_stage(_features(args, cfg), args.out, a.k_train, a.k_val, a.mode, cfg.seed, a.swap_prob,
                         families=dict(a.families) or None, eval_families=list(a.eval_families) or None,
-                        labels=a.labels, train_labels=a.train_labels, truth_root=cfg.data.root, force=args.force)
+                        labels=a.labels, train_labels=a.train_labels, neg_tail=a.neg_tail, truth_root=cfg.data.root,
+                        force=args.force)
     save_config(cfg, args.out)
     emit(args, res)
     return 0

@@ -77,6 +77,10 @@ class TaskModelConfig:
         input_norm: LayerNorm the (encoded) observation before the input projection; evens out the
             scale differences between feature sources. Turn it off for tiny observations (a
             LayerNorm over a 2-atom valuation maps ``00`` and ``11`` to the same vector).
+        step_classes: width of an optional *step head* (a linear read-out of the latent state over
+            the training split's key-step classes), trained alongside the acceptance head when
+            ``TrainConfig.step_loss_weight > 0`` so that the state keeps which step each segment is
+            (0: no step head; set from the data by the main job).
         next_vocab: optional discrete observation vocabulary ``[V, *obs_shape]`` (nested lists): adds
             the next-observation head (``V`` logits per latent state plus a learned start
             distribution); an observation is read as its nearest vocabulary entry.
@@ -96,6 +100,7 @@ class TaskModelConfig:
     encoder: dict[str, Any] | None = None
     encoder_concat: bool = True
     input_norm: bool = True
+    step_classes: int = 0
     next_vocab: list[Any] | None = None
     meta: dict[str, Any] = field(default_factory=dict)
 
@@ -110,6 +115,7 @@ class TaskModelConfig:
         for name in ("hidden_dim", "num_layers", "num_heads", "max_len", "ssm_state"):
             require_int(name, getattr(self, name))
         require_int("ff_dim", self.ff_dim, none_ok=True)
+        require_int("step_classes", self.step_classes, low=0)
         if self.backbone == "attention" and self.hidden_dim % self.num_heads:
             raise LatmosConfigError(f"num_heads: {self.num_heads} does not divide hidden_dim {self.hidden_dim}")
         require_real("dropout", self.dropout, 0.0, strict=False)
@@ -196,6 +202,7 @@ class TaskModel(nn.Module, PyTorchModelHubMixin, library_name="latmos", tags=["l
         h = c.hidden_dim
         self.accept_head = nn.Sequential(nn.Linear(h, max(1, h // 2)), nn.LeakyReLU(), nn.Dropout(c.dropout),
                                          nn.Linear(max(1, h // 2), 2))
+        self.step_head = nn.Linear(h, c.step_classes) if c.step_classes else None
         self.next_head: nn.Linear | None = None
         if c.next_vocab is not None:
             vocab = torch.as_tensor(np.asarray(c.next_vocab, dtype=np.float32))
@@ -259,6 +266,12 @@ class TaskModel(nn.Module, PyTorchModelHubMixin, library_name="latmos", tags=["l
         if mask is not None:
             latent = latent * mask[..., None].to(latent.dtype)
         return TaskOutput(latent, self.accept_head(latent))
+
+    def step_logits(self, latent: torch.Tensor) -> torch.Tensor:
+        """Step-head logits of latent states ``[..., H]`` → ``[..., step_classes]``."""
+        if self.step_head is None:
+            raise LatmosModelError("this model has no step head (TaskModelConfig.step_classes = 0)")
+        return self.step_head(latent)
 
     # -- next-observation head ------------------------------------------------------------------
     def _need_next_head(self) -> nn.Linear:

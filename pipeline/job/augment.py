@@ -32,7 +32,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline.core.errors import LatmosConfigError, LatmosDataError
+from pipeline.core.errors import LatmosConfigError, LatmosDataError, require_int
 from pipeline.core.io import atomic_path
 from pipeline.core.negatives import plan_negatives, ragged_arange, step_labels
 
@@ -96,6 +96,15 @@ class SequenceSet:
         return SequenceSet(self.rows[gather], offsets, self.deviation[idx], self.take[idx], self.take_uids, self.split,
                            None if self.family is None else self.family[idx],
                            None if self.synthesis_deviation is None else self.synthesis_deviation[idx])
+
+    def truncate_negatives(self, tail: int) -> SequenceSet:
+        """Each negative cut ``tail`` steps after its first wrong step (positives unchanged)."""
+        keep = np.where(self.deviation >= 0, np.minimum(self.lengths, self.deviation.astype(np.int64) + 1 + tail),
+                        self.lengths)
+        offsets = np.concatenate([[0], np.cumsum(keep)]).astype(np.int64)
+        gather = np.repeat(self.offsets[:-1], keep) + ragged_arange(keep)
+        return SequenceSet(self.rows[gather], offsets, self.deviation, self.take, self.take_uids, self.split,
+                           self.family, self.synthesis_deviation)
 
     def families(self) -> np.ndarray:
         """Family index per sequence (-1 for positives), also for sets made without families."""
@@ -228,13 +237,15 @@ def synthesize(meta: pd.DataFrame, split: str, k: int = 1, mode: str = "uniform"
 
 
 def build_split_set(meta: pd.DataFrame, split: str, weights: dict[str, float], k: float, seed: int,
-                    truth=None, swap_prob: float = 0.0, share: bool = True) -> tuple[SequenceSet, dict[str, dict]]:
+                    truth=None, swap_prob: float = 0.0, share: bool = True,
+                    neg_tail: int | None = None) -> tuple[SequenceSet, dict[str, dict]]:
     """Positives of ``split`` plus negatives of the weighted families (:mod:`pipeline.job.families`).
 
     With ``share`` (training mix) family ``f`` gets about ``k * w_f / sum(w)`` negatives per take and
     position; without it (evaluation sets) ``k * w_f`` each. ``truth`` (task graphs) labels every
-    prefix from the ground truth; ``swap_prob`` swaps real segments as :func:`synthesize` does.
-    Returns the set and per-family :class:`~pipeline.job.families.FamilyStats` dicts.
+    prefix from the ground truth; ``swap_prob`` swaps real segments as :func:`synthesize` does;
+    ``neg_tail`` cuts every negative that many steps after its first wrong step (training: the steps
+    further on are all label 0 and teach only that late steps are rejected). Returns the set and per-family :class:`~pipeline.job.families.FamilyStats` dicts.
     """
     from pipeline.job.families import FAMILIES, FamilyStats, check_weights, family_negatives
 
@@ -256,6 +267,9 @@ def build_split_set(meta: pd.DataFrame, split: str, weights: dict[str, float], k
         if not 0.0 <= swap_prob <= 1.0:
             raise LatmosConfigError(f"swap_prob must be in [0, 1], got {swap_prob}")
         out = swap_instances(meta, out, swap_prob, np.random.default_rng([seed, 99]))
+    if neg_tail is not None:
+        require_int("augment.neg_tail", neg_tail, 0)
+        out = out.truncate_negatives(neg_tail)
     return out, stats
 
 

@@ -44,6 +44,7 @@ class AugmentConfig:
     eval_families: list[str] = field(default_factory=list)  # [] = every family
     labels: str = "auto"  # evaluation labels: auto (ground truth where the world has it) | truth | synthesis
     train_labels: str = "synthesis"  # training labels: synthesis (positives only) | truth
+    neg_tail: int | None = None  # training negatives end this many steps after their first wrong step (None: whole)
 
     def validate(self) -> None:
         from pipeline.core.errors import LatmosConfigError
@@ -56,13 +57,15 @@ class AugmentConfig:
         for key, allowed in (("labels", ("auto", "truth", "synthesis")), ("train_labels", ("synthesis", "truth"))):
             if getattr(self, key) not in allowed:
                 raise LatmosConfigError(f"augment.{key}: {getattr(self, key)!r} is not one of {', '.join(allowed)}")
+        if self.neg_tail is not None:
+            require_int("augment.neg_tail", self.neg_tail, 0)
         for key in ("k_train", "k_val"):
             if not getattr(self, key) >= 0:
                 raise LatmosConfigError(f"augment.{key}: must be >= 0, got {getattr(self, key)}")
 
 
 # Set from the data (observation shape, feature provenance, a discrete vocabulary), not from a config.
-_FROM_DATA = ("obs_shape", "meta", "next_vocab")
+_FROM_DATA = ("obs_shape", "meta", "next_vocab", "step_classes")
 
 
 def _model_section() -> type:

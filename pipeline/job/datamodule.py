@@ -14,6 +14,8 @@ A batch is a dict::
     mask   bool    [B, T]      True on real steps
     accept int64   [B, T]      1 before the deviation, 0 from it on, -100 on padding
     rows   int64   [B, T]      segment-table rows, -1 on padding
+    step   int64   [B, T]      key-step class of each row, -100 on padding and unlabelled rows
+                               (only with ``row_labels``)
     seq    int64   [B]         sequence index in its set
     n_real int                 real steps in the batch (a Python int: no device sync to read it)
 """
@@ -61,10 +63,13 @@ class SequenceDataset(Dataset):
 
 
 class collate_sequences:  # noqa: N801 - used like a function
-    """Collate ``(j, rows, deviation)`` items into a padded batch, gathering ``embeddings``."""
+    """Collate ``(j, rows, deviation)`` items into a padded batch, gathering ``embeddings`` (and the
+    rows' key-step classes from ``row_labels``, ``int64 [N]`` with -1 for unlabelled rows)."""
 
-    def __init__(self, embeddings: torch.Tensor) -> None:
+    def __init__(self, embeddings: torch.Tensor, row_labels: np.ndarray | None = None) -> None:
         self.embeddings = embeddings
+        self.row_labels = None if row_labels is None else np.where(np.asarray(row_labels) < 0, IGNORE,
+                                                                   np.asarray(row_labels, dtype=np.int64))
 
     def __call__(self, items: list[tuple[int, np.ndarray, int]]) -> dict[str, Any]:
         """Vectorised over the batch (no per-item tensor work: a batch of 4096 collates in one
@@ -82,8 +87,11 @@ class collate_sequences:  # noqa: N801 - used like a function
         mask_t = torch.from_numpy(mask)
         obs = self.embeddings.new_zeros(*mask.shape, self.embeddings.shape[1])
         obs[mask_t] = self.embeddings[torch.from_numpy(flat)]
-        return {"obs": obs, "mask": mask_t, "accept": torch.from_numpy(accept), "rows": torch.from_numpy(rows),
-                "seq": torch.tensor([j for j, _, _ in items], dtype=torch.long), "n_real": int(lens.sum())}
+        batch = {"obs": obs, "mask": mask_t, "accept": torch.from_numpy(accept), "rows": torch.from_numpy(rows),
+                 "seq": torch.tensor([j for j, _, _ in items], dtype=torch.long), "n_real": int(lens.sum())}
+        if self.row_labels is not None:
+            batch["step"] = torch.from_numpy(np.where(mask, self.row_labels[np.maximum(rows, 0)], IGNORE))
+        return batch
 
 
 class BucketBatchSampler(Sampler[list[int]]):
@@ -151,13 +159,16 @@ class SequenceDataModule(L.LightningDataModule):
         batch_size: sequences per batch.
         seed: seed of the batch order.
         num_workers: DataLoader workers (0 = in-process; gathering is cheap).
+        row_labels: optional key-step class per embedding row (-1: none), for the step head's loss.
     """
 
     def __init__(self, embeddings: np.ndarray | torch.Tensor, train: SequenceSet, val: SequenceSet,
                  batch_size: int = 64, seed: int = 0, num_workers: int = 0,
-                 resample_train: Callable[[int], SequenceSet] | None = None) -> None:
+                 resample_train: Callable[[int], SequenceSet] | None = None,
+                 row_labels: np.ndarray | None = None) -> None:
         super().__init__()
         self.embeddings = as_tensor_readonly(embeddings)
+        self.row_labels = row_labels
         self.train_set, self.val_set = train, val
         self.batch_size, self.seed, self.num_workers = batch_size, seed, num_workers
         self.resample_train = resample_train
@@ -165,7 +176,8 @@ class SequenceDataModule(L.LightningDataModule):
     def _loader(self, seqs: SequenceSet, train: bool, epoch: int = 0) -> DataLoader:
         sampler = BucketBatchSampler(seqs.lengths, self.batch_size if train else self.batch_size * 2, shuffle=train,
                                      seed=self.seed + 7919 * epoch, pad_to_equal=train)
-        return DataLoader(SequenceDataset(seqs), batch_sampler=sampler, collate_fn=collate_sequences(self.embeddings),
+        return DataLoader(SequenceDataset(seqs), batch_sampler=sampler,
+                          collate_fn=collate_sequences(self.embeddings, self.row_labels),
                           num_workers=self.num_workers, persistent_workers=False)
 
     def train_dataloader(self) -> DataLoader:

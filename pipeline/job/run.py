@@ -88,7 +88,7 @@ def _truth(truth_root: str | Path | None, labels: str, where: str):
 def augment_stage(features: str | Path, out_dir: str | Path, k_train: float = 2, k_val: float = 1,
                   mode: str = "uniform", seed: int = 0, swap_prob: float = 0.5, *,
                   families: dict[str, float] | None = None, eval_families: list[str] | None = None,
-                  labels: str = "auto", train_labels: str = "synthesis",
+                  labels: str = "auto", train_labels: str = "synthesis", neg_tail: int | None = None,
                   truth_root: str | Path | None = None, force: bool = False) -> dict[str, Any]:
     """Synthesize negatives: the training mix, and fixed val / test sets with every evaluation family.
 
@@ -98,7 +98,8 @@ def augment_stage(features: str | Path, out_dir: str | Path, k_train: float = 2,
     ``k_val`` negatives per take and position of each family in ``eval_families`` (default: all),
     with fixed derived seeds, labelled from the task graphs when ``truth_root`` holds a synthetic
     world's ``synth_world.json`` (``labels``: auto / truth / synthesis). Each split draws only from
-    its own takes. ``swap_prob`` (same-step instance swapping) applies to training only.
+    its own takes. ``swap_prob`` (same-step instance swapping) and ``neg_tail`` (negatives cut that
+    many steps after their first wrong step) apply to training only.
     """
     table = read_segment_table(features)
     out_dir = Path(out_dir)
@@ -106,14 +107,14 @@ def augment_stage(features: str | Path, out_dir: str | Path, k_train: float = 2,
     evalf = check_families(eval_families or list(FAMILIES))
     truth = _truth(truth_root, labels, "augment.labels")
     train_truth = _truth(truth_root, train_labels, "augment.train_labels")
-    splits = [("train", weights, k_train, seed, swap_prob, train_truth, True),
-              ("val", dict.fromkeys(evalf, 1.0), k_val, seed + 10007, 0.0, truth, False)]
+    splits = [("train", weights, k_train, seed, swap_prob, train_truth, True, neg_tail),
+              ("val", dict.fromkeys(evalf, 1.0), k_val, seed + 10007, 0.0, truth, False, None)]
     test = table.meta["split"] == "test"
     if test.any() and table.meta.loc[test, "step_unique_id"].notna().all():
-        splits.append(("test", dict.fromkeys(evalf, 1.0), k_val, seed + 20011, 0.0, truth, False))
+        splits.append(("test", dict.fromkeys(evalf, 1.0), k_val, seed + 20011, 0.0, truth, False, None))
     stats: dict[str, Any] = {}
-    for split, w, k, s, swap, tr, share in splits:
-        seqs, fam = build_split_set(table.meta, split, w, k, s, tr, swap, share=share)
+    for split, w, k, s, swap, tr, share, tail in splits:
+        seqs, fam = build_split_set(table.meta, split, w, k, s, tr, swap, share=share, neg_tail=tail)
         write_sequences(out_dir / f"{split}.parquet", seqs, {"k": str(k), "families": json.dumps(w), "seed": str(s),
                                                              "swap_prob": str(swap)})
         stats[split] = {"sequences": len(seqs), "positives": int((seqs.deviation < 0).sum()),
@@ -121,7 +122,7 @@ def augment_stage(features: str | Path, out_dir: str | Path, k_train: float = 2,
                         "families": fam}
     atomic_write_json(out_dir / "augment_summary.json", {
         "k_train": k_train, "k_val": k_val, "mode": mode, "swap_prob": swap_prob, "families": weights,
-        "eval_families": evalf, "labels": labels, "train_labels": train_labels,
+        "eval_families": evalf, "labels": labels, "train_labels": train_labels, "neg_tail": neg_tail,
         "truth_root": str(truth_root) if truth_root is not None else None, **stats})
     return stats
 
@@ -157,12 +158,21 @@ def train_stage(features: str | Path, augment_dir: str | Path, out_dir: str | Pa
         k, weights, swap = float(aug["k_train"]), dict(aug["families"]), float(aug["swap_prob"])
         truth = _truth(aug.get("truth_root"), aug.get("train_labels", "synthesis"), "augment.train_labels")
 
+        tail = aug.get("neg_tail")
+
         def resample(epoch: int):
-            return build_split_set(table.meta, "train", weights, k, seed + 1_000_003 * epoch, truth, swap)[0]
+            return build_split_set(table.meta, "train", weights, k, seed + 1_000_003 * epoch, truth, swap,
+                                   neg_tail=tail)[0]
 
     prov = {**table.provenance, "features_sha256": features_digest(features)}
-    res = fit_acceptance(table.embeddings, tr, va, _model_config(model, table.dim, prov), train,
-                         out_dir, seed=seed, ckpt_path=ckpt_path, progress=progress, resample_train=resample)
+    model_config, row_labels = _model_config(model, table.dim, prov), None
+    if train.step_loss_weight > 0:  # the step head reads the training split's key-step classes
+        space = LabelSpace.from_training(table.meta)
+        row_labels = space.encode(table.meta["step_unique_id"])
+        model_config = replace(model_config, step_classes=space.num_classes,
+                               meta={**model_config.meta, "step_ids": space.frame["step_unique_id"].tolist()})
+    res = fit_acceptance(table.embeddings, tr, va, model_config, train, out_dir, seed=seed, ckpt_path=ckpt_path,
+                         progress=progress, resample_train=resample, row_labels=row_labels)
     return {"model_dir": str(res.model_dir), "val": res.val_metrics, "epochs": res.epochs,
             "resampled_negatives": resample is not None,
             "fit_seconds": round(res.seconds, 1), "train_sequences_per_second": round(res.train_sequences_per_second, 1)}
@@ -445,7 +455,7 @@ def run_pipeline(config: RunConfig, out: str | Path, progress: bool = True,
     ag = cfg.augment
     augment_stage(features, out / "augment", ag.k_train, ag.k_val, ag.mode, cfg.seed, ag.swap_prob,
                   families=dict(ag.families) or None, eval_families=list(ag.eval_families) or None, labels=ag.labels,
-                  train_labels=ag.train_labels, truth_root=root)
+                  train_labels=ag.train_labels, neg_tail=ag.neg_tail, truth_root=root)
     timings["augment"] = time.perf_counter() - t
     t = time.perf_counter()
     tr = train_stage(features, out / "augment", out / "train", cfg.model, cfg.train, cfg.seed, progress=progress)

@@ -29,7 +29,7 @@ from lightning.pytorch.loggers import CSVLogger
 from torchmetrics import MeanMetric, MetricCollection
 from torchmetrics.classification import BinaryAccuracy, BinaryAUROC
 
-from pipeline.core.errors import LatmosConfigError, LatmosModelError, require_int
+from pipeline.core.errors import LatmosConfigError, LatmosModelError, require_int, require_real
 from pipeline.core.io import atomic_path, atomic_write_json
 from pipeline.core.model import TaskModel, TaskModelConfig
 from pipeline.core.optim import lr_factor
@@ -67,6 +67,9 @@ class TrainConfig:
     # the small models here: threading 10^5-element ops costs more than it gains, most of all on a
     # shared machine; raise it for wide models (H >= 512) on an idle multi-core CPU.
     threads: int | None = 1
+    # weight of the step head's cross-entropy (key-step class of every segment, read from the latent
+    # state) added to the acceptance loss; 0: acceptance only. Needs the rows' labels (train_stage).
+    step_loss_weight: float = 0.0
 
 
 @dataclass
@@ -110,7 +113,7 @@ class AcceptanceModule(L.LightningModule):
 
     def __init__(self, model_config: dict[str, Any], lr: float = 1e-3, weight_decay: float = 0.01,
                  warmup_steps: int = 100, total_steps: int = 1000, feature_noise: float = 0.0,
-                 feature_std: list[float] | None = None) -> None:
+                 feature_std: list[float] | None = None, step_loss_weight: float = 0.0) -> None:
         super().__init__()
         self.save_hyperparameters(ignore=["feature_std"])
         dim = int(TaskModelConfig.from_dict(model_config).obs_shape[-1])
@@ -120,17 +123,24 @@ class AcceptanceModule(L.LightningModule):
         self.val_metrics = _stage_metrics("val")
         self.val_seq_acc = MeanMetric()
 
-    def _shared(self, batch: dict[str, torch.Tensor]):
+    def _shared(self, batch: dict[str, torch.Tensor], stage: str):
         out = self.model(batch["obs"], batch["mask"])
         logits = out.accept_logits
         loss = F.cross_entropy(logits.reshape(-1, 2), batch["accept"].reshape(-1), ignore_index=IGNORE)
+        w = self.hparams.get("step_loss_weight", 0.0)
+        if w > 0 and "step" in batch:
+            step_logits = self.model.step_logits(out.latent)
+            step_loss = F.cross_entropy(step_logits.reshape(-1, step_logits.shape[-1]), batch["step"].reshape(-1),
+                                        ignore_index=IGNORE)
+            self.log(f"{stage}/step_loss", step_loss, on_epoch=True, batch_size=_real_steps(batch), sync_dist=True)
+            loss = loss + w * step_loss
         return out, loss
 
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
         if self.hparams.feature_noise > 0 and batch["obs"].dim() == 3:
             noise = torch.randn_like(batch["obs"]) * (self.hparams.feature_noise * self.feature_std)
             batch = {**batch, "obs": batch["obs"] + noise * batch["mask"][..., None]}
-        out, loss = self._shared(batch)
+        out, loss = self._shared(batch, "train")
         self.train_metrics.update(out.p_accept.detach(), batch["accept"])
         self.log("train/loss", loss, on_step=True, on_epoch=True, batch_size=_real_steps(batch), sync_dist=True)
         return loss
@@ -140,7 +150,7 @@ class AcceptanceModule(L.LightningModule):
         self.train_metrics.reset()
 
     def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
-        out, loss = self._shared(batch)
+        out, loss = self._shared(batch, "val")
         m = batch["mask"]
         p = out.p_accept
         self.val_metrics.update(p[m], batch["accept"][m])
@@ -249,6 +259,7 @@ def _check_trainer_config(config: TrainConfig) -> None:
     require_int("train.batch_size", config.batch_size, 1)
     require_int("train.schedule_epochs", config.schedule_epochs, 1, none_ok=True)
     require_int("train.threads", config.threads, 1, none_ok=True)
+    require_real("train.step_loss_weight", config.step_loss_weight, 0.0, strict=False)
     if str(config.accelerator).lower() in ("gpu", "cuda") and not torch.cuda.is_available():
         raise LatmosConfigError(f"train.accelerator: {config.accelerator!r} asked for, but this machine has no "
                                 "CUDA GPU (torch.cuda.is_available() is False); use cpu or auto")
@@ -265,7 +276,8 @@ def train_feature_std(embeddings: np.ndarray, train: SequenceSet) -> list[float]
 
 def fit_acceptance(embeddings: np.ndarray, train: SequenceSet, val: SequenceSet, model_config: TaskModelConfig,
                    config: TrainConfig, out_dir: str | Path, seed: int = 0, ckpt_path: str | Path | None = None,
-                   progress: bool = True, resample_train: Callable[[int], SequenceSet] | None = None) -> TrainResult:
+                   progress: bool = True, resample_train: Callable[[int], SequenceSet] | None = None,
+                   row_labels: np.ndarray | None = None) -> TrainResult:
     """Train the acceptance model and write it to ``out_dir/model`` (``save_pretrained``).
 
     Args:
@@ -279,6 +291,8 @@ def fit_acceptance(embeddings: np.ndarray, train: SequenceSet, val: SequenceSet,
         progress: show Lightning's progress bar.
         resample_train: ``epoch -> SequenceSet`` drawing fresh training negatives for epochs ≥ 1
             (used when ``config.resample_negatives``); ``train`` serves epoch 0.
+        row_labels: key-step class per embedding row (-1: unlabelled), for the step head's loss
+            (``config.step_loss_weight > 0``; ``model_config.step_classes`` classes).
 
     Returns:
         :class:`TrainResult` (on every rank; only rank 0 writes the model).
@@ -288,17 +302,25 @@ def fit_acceptance(embeddings: np.ndarray, train: SequenceSet, val: SequenceSet,
     if len(train) == 0 or len(val) == 0:
         raise LatmosConfigError("training needs non-empty train and val sequence sets")
     _check_trainer_config(config)
+    if config.step_loss_weight > 0:
+        if row_labels is None or model_config.step_classes < 1:
+            raise LatmosConfigError("train.step_loss_weight > 0 needs the rows' key-step labels and a model with a "
+                                    "step head (step_classes)")
+        if len(row_labels) != len(embeddings) or int(np.max(row_labels)) >= model_config.step_classes:
+            raise LatmosConfigError(f"row_labels: {len(row_labels)} labels in 0..{int(np.max(row_labels))} for "
+                                    f"{len(embeddings)} rows and {model_config.step_classes} step classes")
     out_dir = Path(out_dir)
     L.seed_everything(seed, workers=True, verbose=False)
     resample = resample_train if config.resample_negatives else None
-    dm = SequenceDataModule(embeddings, train, val, config.batch_size, seed, config.num_workers, resample)
+    dm = SequenceDataModule(embeddings, train, val, config.batch_size, seed, config.num_workers, resample,
+                            row_labels if config.step_loss_weight > 0 else None)
     world = config.devices if isinstance(config.devices, int) else 1
     steps_per_epoch = math.ceil(math.ceil(len(train) / config.batch_size) / max(1, world))
     feature_std = train_feature_std(embeddings, train) if config.feature_noise > 0 else None
     module = AcceptanceModule(model_config.__dict__ | {"meta": dict(model_config.meta)}, config.lr,
                               config.weight_decay, config.warmup_steps,
                               steps_per_epoch * (config.schedule_epochs or config.max_epochs),
-                              config.feature_noise, feature_std)
+                              config.feature_noise, feature_std, config.step_loss_weight)
     if ckpt_path:
         check_checkpoint(ckpt_path, module)
     ckpt_cb = ModelCheckpoint(dirpath=out_dir / "checkpoints", filename="best", monitor=config.monitor,

@@ -406,3 +406,19 @@ def test_next_observation_head(tmp_path):
         plain.obs_likelihood(obs, mask)
     with pytest.raises(LatmosModelError, match=r"next_vocab must hold >= 2 observations of shape \[2\]"):
         TaskModel(TaskModelConfig(obs_shape=[2], hidden_dim=8, num_layers=1, num_heads=2, next_vocab=[[0.0, 1.0, 1.0]]))
+
+
+def test_step_head_roundtrip_and_absence(tmp_path):
+    torch.manual_seed(0)
+    m = TaskModel(TaskModelConfig(obs_shape=[5], hidden_dim=8, num_layers=1, num_heads=2, step_classes=7)).eval()
+    x = torch.randn(2, 4, 5, dtype=torch.float64)
+    m = m.double()
+    with torch.no_grad():
+        logits = m.step_logits(m(x).latent)
+    assert logits.shape == (2, 4, 7)
+    m.save_pretrained(tmp_path / "m")
+    m2 = TaskModel.from_pretrained(tmp_path / "m").double()
+    with torch.no_grad():
+        assert torch.equal(m2.step_logits(m2(x).latent), logits)
+    with pytest.raises(LatmosModelError, match="no step head"):
+        TaskModel(TaskModelConfig(obs_shape=[5], hidden_dim=8, num_layers=1, num_heads=2)).step_logits(torch.zeros(8))

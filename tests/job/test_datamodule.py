@@ -48,3 +48,16 @@ def test_threads_setting_is_checked():
         with pytest.raises(LatmosConfigError, match="train.threads"):
             _check_trainer_config(TrainConfig(threads=bad))
     _check_trainer_config(TrainConfig(threads=None))
+
+
+def test_collate_gathers_row_labels_for_the_step_head():
+    emb = torch.zeros(6, 2)
+    labels = np.array([3, -1, 0, 2, 1, 4])  # row 1 unlabelled
+    batch = collate_sequences(emb, labels)([(0, np.array([5, 1, 2]), -1), (1, np.array([3]), 0)])
+    assert batch["step"].tolist() == [[4, IGNORE, 0], [2, IGNORE, IGNORE]]
+    assert "step" not in collate_sequences(emb)([(0, np.array([5]), -1)])
+
+
+def test_step_loss_weight_is_checked():
+    with pytest.raises(LatmosConfigError, match="train.step_loss_weight"):
+        _check_trainer_config(TrainConfig(step_loss_weight=-1.0))

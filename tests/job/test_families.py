@@ -132,3 +132,18 @@ def test_truth_required_but_absent(tiny_table, tmp_path):
 def test_label_noise_by_hand():
     n = label_noise(np.array([4, 4]), np.array([1, 2]), np.array([1, -1]))
     assert n["valid_negatives"] == 0.5 and n["step_label_noise"] == pytest.approx(2 / 8)
+
+
+def test_neg_tail_cuts_negatives_after_their_first_wrong_step(table, truth):
+    full, _ = build_split_set(table.meta, "train", ALL, 1.0, 5, truth)
+    cut, _ = build_split_set(table.meta, "train", ALL, 1.0, 5, truth, neg_tail=2)
+    assert np.array_equal(cut.deviation, full.deviation) and np.array_equal(cut.take, full.take)
+    for j in range(len(full)):
+        a, b, d = full.sequence(j), cut.sequence(j), int(full.deviation[j])
+        want = a if d < 0 else a[: d + 3]
+        assert np.array_equal(b, want), j
+    assert cut.lengths.sum() < full.lengths.sum()
+    with pytest.raises(LatmosConfigError, match="augment.neg_tail"):
+        build_split_set(table.meta, "train", ALL, 1.0, 5, truth, neg_tail=-1)
+    with pytest.raises(LatmosConfigError, match="augment.neg_tail"):
+        load_config("demo", ["augment.neg_tail=-2"])

@@ -164,3 +164,40 @@ def test_run_on_a_small_procedure_world(tmp_path, tiny_config_yaml):
     assert {"val", "test"} <= set(m["acceptance"]) and {"val", "test"} <= set(m["keystep"])
     assert m["negatives"]["test"]["labels"] == "truth" and "test" in m["acceptance_by_family"]
     assert "Acceptance by negative family and method (test)" in (run / "report.md").read_text()
+
+
+def test_step_head_trains_alongside_acceptance(tiny_table, tmp_path):
+    """train.step_loss_weight > 0: the model gets a step head over the training split's classes and
+    its logged step loss falls; the latent state then names the step of most training segments."""
+    import csv
+
+    import torch
+
+    from pipeline.core.model import TaskModel
+    from pipeline.egoexo.store import read_segment_table
+    from pipeline.job.augment import take_sequences
+    from pipeline.job.config import ModelSection
+    from pipeline.job.keystep import LabelSpace, latent_features
+    from pipeline.job.run import augment_stage, train_stage
+    from pipeline.job.train import TrainConfig
+
+    augment_stage(tiny_table, tmp_path / "aug", k_train=1, k_val=1)
+    cfg = TrainConfig(max_epochs=4, batch_size=16, lr=3e-3, warmup_steps=5, accelerator="cpu", patience=9,
+                      step_loss_weight=1.0)
+    res = train_stage(tiny_table, tmp_path / "aug", tmp_path / "tr", ModelSection(hidden_dim=32, num_layers=1,
+                                                                                  num_heads=2, dropout=0.0), cfg,
+                      progress=False)
+    model = TaskModel.from_pretrained(res["model_dir"]).eval()
+    table = read_segment_table(tiny_table)
+    space = LabelSpace.from_training(table.meta)
+    assert model.config.step_classes == space.num_classes
+    assert model.config.meta["step_ids"] == space.frame["step_unique_id"].tolist()
+    rows = [r for r in csv.DictReader(open(tmp_path / "tr" / "logs" / "metrics.csv")) if r.get("train/step_loss_epoch")]
+    losses = [float(r["train/step_loss_epoch"]) for r in rows]
+    assert len(losses) == 4 and losses[-1] < 0.7 * losses[0]
+    pos = take_sequences(table.meta, "train")
+    latent = latent_features(model, np.asarray(table.embeddings), pos)[pos.rows]
+    with torch.no_grad():
+        pred = model.step_logits(torch.from_numpy(latent)).argmax(-1).numpy()
+    y = space.encode(table.meta["step_unique_id"].iloc[pos.rows])
+    assert (pred == y).mean() > 0.5  # chance is 1 / num_classes
