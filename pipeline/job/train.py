@@ -127,30 +127,31 @@ class AcceptanceModule(L.LightningModule):
         out = self.model(batch["obs"], batch["mask"])
         logits = out.accept_logits
         loss = F.cross_entropy(logits.reshape(-1, 2), batch["accept"].reshape(-1), ignore_index=IGNORE)
+        total = loss
         w = self.hparams.get("step_loss_weight", 0.0)
         if w > 0 and "step" in batch:
             step_logits = self.model.step_logits(out.latent)
             step_loss = F.cross_entropy(step_logits.reshape(-1, step_logits.shape[-1]), batch["step"].reshape(-1),
                                         ignore_index=IGNORE)
             self.log(f"{stage}/step_loss", step_loss, on_epoch=True, batch_size=_real_steps(batch), sync_dist=True)
-            loss = loss + w * step_loss
-        return out, loss
+            total = loss + w * step_loss
+        return out, loss, total
 
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
         if self.hparams.feature_noise > 0 and batch["obs"].dim() == 3:
             noise = torch.randn_like(batch["obs"]) * (self.hparams.feature_noise * self.feature_std)
             batch = {**batch, "obs": batch["obs"] + noise * batch["mask"][..., None]}
-        out, loss = self._shared(batch, "train")
+        out, loss, total = self._shared(batch, "train")
         self.train_metrics.update(out.p_accept.detach(), batch["accept"])
         self.log("train/loss", loss, on_step=True, on_epoch=True, batch_size=_real_steps(batch), sync_dist=True)
-        return loss
+        return total
 
     def on_train_epoch_end(self) -> None:
         self.log_dict(self.train_metrics.compute(), sync_dist=False)
         self.train_metrics.reset()
 
     def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
-        out, loss = self._shared(batch, "val")
+        out, loss, _ = self._shared(batch, "val")  # val/loss (the monitor) is the acceptance loss alone
         m = batch["mask"]
         p = out.p_accept
         self.val_metrics.update(p[m], batch["accept"][m])
