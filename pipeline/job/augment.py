@@ -245,7 +245,8 @@ def build_split_set(meta: pd.DataFrame, split: str, weights: dict[str, float], k
     position; without it (evaluation sets) ``k * w_f`` each. ``truth`` (task graphs) labels every
     prefix from the ground truth; ``swap_prob`` swaps real segments as :func:`synthesize` does;
     ``neg_tail`` cuts every negative that many steps after its first wrong step (training: the steps
-    further on are all label 0 and teach only that late steps are rejected). Returns the set and per-family :class:`~pipeline.job.families.FamilyStats` dicts.
+    further on are all label 0 and teach only that late steps are rejected). Returns the set and
+    per-family :class:`~pipeline.job.families.FamilyStats` dicts.
     """
     from pipeline.job.families import FAMILIES, FamilyStats, check_weights, family_negatives
 
