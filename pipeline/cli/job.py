@@ -48,11 +48,15 @@ def _required(value: Any, what: str) -> Any:
 
 def _cmd_synth(args: argparse.Namespace) -> int:
     from pipeline.core.outdir import stage_output
-    from pipeline.egoexo.synthetic import generate_world
+    from pipeline.egoexo.synthetic import SynthConfig, generate_world
 
-    cfg = resolve_config(args, {"data.synth_seed": args.seed})  # --seed is the world's seed here
-    with stage_output(args.out, "synth", {}, {"seed": cfg.data.synth_seed}, force=args.force):  # never over another data set
-        summary = generate_world(args.out, seed=cfg.data.synth_seed)
+    # --seed is the world's seed here, --size its named size
+    cfg = resolve_config(args, {"data.synth_seed": args.seed, "data.synth_size": args.size})
+    key = {"seed": cfg.data.synth_seed}  # the default world's manifest key as before; other sizes add theirs
+    if cfg.data.synth_size != "default":
+        key["size"] = cfg.data.synth_size
+    with stage_output(args.out, "synth", {}, key, force=args.force):  # never over another data set
+        summary = generate_world(args.out, seed=cfg.data.synth_seed, config=SynthConfig.named(cfg.data.synth_size))
         save_config(cfg, args.out)
     emit(args, summary.as_dict(), keys=("root", "seed", "num_takes", "annotated_takes", "segments_by_split",
                                         "num_steps", "seconds"))
@@ -170,9 +174,12 @@ def _common(p: argparse.ArgumentParser, out_help: str, progress: bool = True, se
 
 
 def add_subparser(sub) -> None:
-    p = sub.add_parser("synth", help="write the embedded default world in the Ego-Exo4D layout")
+    p = sub.add_parser("synth", help="write a synthetic world (the embedded default unless --size) in the "
+                                     "Ego-Exo4D layout")
     _common(p, "output root directory", progress=False, seed=False)
     add_seed(p, default=None, help="the world's seed (key data.synth_seed)")
+    p.add_argument("--size", help="named world: default, small, or the keystep-scale eighth, quarter, half, full "
+                                  "(about 1,000 takes) (key data.synth_size)")
     p.set_defaults(func=_cmd_synth)
 
     from pipeline.cli.extract import add_extract_arguments

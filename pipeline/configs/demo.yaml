@@ -7,7 +7,7 @@ data:
   source: omnivore
   features: null
   synth_seed: 0
-  synth_size: default # default (procedure world) | small (the fast tests' world)
+  synth_size: default # default (procedure world) | small (fast tests) | eighth, quarter, half, full (keystep scale)
 augment:
   k_train: 0.25       # training negatives per take and position, shared by the families by weight
   k_val: 0.5          # val/test negatives per take and position, per family

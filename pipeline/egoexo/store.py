@@ -4,7 +4,13 @@ Columns (ordered by take, then start time)::
 
     take_uid str · take_name str · scenario str · split str · segment_index int32 ·
     start_time float64 · end_time float64 · step_unique_id int32 (null on unannotated test) ·
-    step_name str? · step_description str? · is_essential bool? · embedding fixed_size_list<float32>[D]
+    step_name str? · step_description str? · is_essential bool? · embedding fixed_size_binary(4·D)
+
+The embedding column holds each row's ``D`` little-endian float32 values as one fixed-size binary
+value (field metadata ``latmos.dtype = "<f4"``, ``latmos.dim = "D"``): Parquet stores it as PLAIN
+``FIXED_LEN_BYTE_ARRAY`` with no levels to decode, so a read is a copy of the bytes. Tables whose
+embedding is ``fixed_size_list<float32>[D]`` (older LATMOS tables, other tools) read the same way,
+through the slower list decoding.
 
 The schema metadata key ``latmos`` holds the provenance as JSON: ``source`` (omnivore | egovlpv2 |
 xclip | open_clip | ...), ``modality`` (video | text | video+text), ``model``, ``dim``, ``pooling``,
@@ -17,10 +23,9 @@ a Python loop over rows.
 
 Two file formats, chosen by the suffix, read the same way:
 
-* ``.parquet`` (the contract): metadata columns zstd-compressed; the embedding column stored PLAIN
-  and uncompressed (no byte-stream-split), so decoding it is a copy plus the list levels. Row groups
-  of 4096 rows are decoded in parallel straight into one preallocated array (peak memory ~1x the
-  embeddings plus one row group per thread).
+* ``.parquet`` (the contract): metadata columns zstd-compressed; the embedding column PLAIN,
+  uncompressed, without dictionary or statistics. Row groups of 4096 rows are decoded in parallel
+  straight into one preallocated array (peak memory ~1x the embeddings plus one row group per thread).
 * ``.arrow`` (a documented second format): the same schema and metadata in an uncompressed Arrow IPC
   file, memory-mapped: zero copy, raw-read speed, for tables read many times.
 
@@ -49,10 +54,11 @@ from pipeline.core.errors import LatmosDataError
 from pipeline.core.io import atomic_path
 
 __all__ = ["SegmentTable", "META_COLUMNS", "segment_schema", "write_segment_table", "read_segment_table",
-           "read_provenance", "table_files", "table_digest", "check_finite"]
+           "read_provenance", "table_files", "table_digest", "check_finite", "embedding_array", "embedding_dim"]
 
 PROVENANCE_KEY = b"latmos"
 DIGEST_KEY = b"latmos_embedding_sha256"
+DTYPE_KEY, DIM_KEY = b"latmos.dtype", b"latmos.dim"  # field metadata of the binary embedding column
 META_COLUMNS = ["take_uid", "take_name", "scenario", "split", "segment_index", "start_time", "end_time",
                 "step_unique_id", "step_name", "step_description", "is_essential"]
 _META_TYPES = {
@@ -67,8 +73,8 @@ _NOT_NULL = {"take_uid", "take_name", "split", "segment_index", "start_time", "e
 def segment_schema(dim: int, provenance: dict[str, Any] | None = None) -> pa.Schema:
     """The Arrow schema of a segment table with ``dim``-dimensional embeddings."""
     fields = [pa.field(c, _META_TYPES[c], nullable=c not in _NOT_NULL) for c in META_COLUMNS]
-    fields.append(pa.field("embedding", pa.list_(pa.field("item", pa.float32(), nullable=False), dim),
-                           nullable=False))
+    fields.append(pa.field("embedding", pa.binary(4 * dim), nullable=False,
+                           metadata={DTYPE_KEY: b"<f4", DIM_KEY: str(dim).encode()}))
     meta = {PROVENANCE_KEY: json.dumps(provenance or {}, sort_keys=True).encode()}
     return pa.schema(fields, metadata=meta)
 
@@ -112,8 +118,16 @@ def _to_arrow(meta: pd.DataFrame, embeddings: np.ndarray, provenance: dict[str, 
     schema = segment_schema(emb.shape[1], {**provenance, "dim": int(emb.shape[1])})
     cols = [pa.array(meta[c].tolist() if meta[c].dtype == object else meta[c], type=_META_TYPES[c],
                      from_pandas=True) for c in META_COLUMNS]
-    cols.append(pa.FixedSizeListArray.from_arrays(pa.array(emb.reshape(-1), type=pa.float32()), emb.shape[1]))
+    cols.append(embedding_array(emb))
     return pa.Table.from_arrays(cols, schema=schema)
+
+
+def embedding_array(embeddings: np.ndarray) -> pa.FixedSizeBinaryArray:
+    """The embedding column of ``float [N, D]`` values: ``fixed_size_binary(4·D)`` over their
+    little-endian float32 bytes (zero copy when the input already is such an array)."""
+    emb = np.ascontiguousarray(embeddings, dtype="<f4")
+    n, d = emb.shape
+    return pa.FixedSizeBinaryArray.from_buffers(pa.binary(4 * d), n, [None, pa.py_buffer(emb)])
 
 
 ROW_GROUP = 4096  # rows per Parquet row group: the unit of parallel decoding
@@ -153,7 +167,8 @@ def write_segment_table(path: str | Path, meta: pd.DataFrame, embeddings: np.nda
             pq.write_table(table, tmp, compression=compression,
                            use_dictionary=["take_uid", "take_name", "scenario", "split", "step_name",
                                            "step_description"],
-                           column_encoding={"embedding.list.element": "PLAIN"}, row_group_size=ROW_GROUP)
+                           write_statistics=META_COLUMNS,  # min/max of 6 kB embedding values is waste
+                           column_encoding={"embedding": "PLAIN"}, row_group_size=ROW_GROUP)
     return path
 
 
@@ -227,6 +242,42 @@ def _check_provenance(path: Path, prov: dict[str, Any], expect: dict[str, Any] |
             raise LatmosDataError(f"{path}: provenance {key}={got!r} does not match the requested {want!r}")
 
 
+def embedding_dim(f: Path | str, schema: pa.Schema) -> int:
+    """The embedding dimension of a table file's schema: ``fixed_size_binary(4·D)`` (its field
+    metadata, when present, must say ``<f4`` and ``D``) or ``fixed_size_list<float>[D]``; anything else
+    is a one-line :class:`LatmosDataError`."""
+    if "embedding" not in schema.names:
+        raise LatmosDataError(f"{f}: no embedding column (not a segment table)")
+    fld = schema.field("embedding")
+    t = fld.type
+    if pa.types.is_fixed_size_binary(t):
+        if t.byte_width % 4:
+            raise LatmosDataError(f"{f}: embedding byte width {t.byte_width} is not a multiple of 4 (float32 values)")
+        md = fld.metadata or {}
+        if md.get(DTYPE_KEY, b"<f4") != b"<f4":
+            raise LatmosDataError(f"{f}: embedding dtype {md[DTYPE_KEY].decode(errors='replace')!r} is not '<f4'")
+        dim = t.byte_width // 4
+        if DIM_KEY in md and md[DIM_KEY] != str(dim).encode():
+            raise LatmosDataError(f"{f}: embedding byte width {t.byte_width} does not match latmos.dim="
+                                  f"{md[DIM_KEY].decode(errors='replace')} (4 bytes a value)")
+        return dim
+    if pa.types.is_fixed_size_list(t) and pa.types.is_floating(t.value_type):
+        return int(t.list_size)
+    raise LatmosDataError(f"{f}: embedding column of type {t} (expected fixed_size_binary(4*D) or "
+                          f"fixed_size_list<float32>[D])")
+
+
+def _embedding_values(chunk: pa.Array, dim: int, where: Path) -> np.ndarray:
+    """A chunk of the embedding column as ``[len, dim]`` values, zero copy for the binary layout."""
+    if chunk.null_count:
+        raise LatmosDataError(f"{where}: {chunk.null_count} null embedding rows")
+    if pa.types.is_fixed_size_binary(chunk.type):
+        buf = chunk.buffers()[1]
+        return np.frombuffer(buf, dtype="<f4", count=len(chunk) * dim,
+                             offset=chunk.offset * 4 * dim).reshape(-1, dim)
+    return chunk.flatten().to_numpy(zero_copy_only=False).reshape(-1, dim)
+
+
 def _fill_parquet(f: Path, out: np.ndarray, dim: int) -> None:
     """Decode the embedding column of Parquet file ``f`` into ``out`` (its rows), row groups in parallel."""
     from concurrent.futures import ThreadPoolExecutor
@@ -242,8 +293,7 @@ def _fill_parquet(f: Path, out: np.ndarray, dim: int) -> None:
         col = pq.ParquetFile(f, memory_map=True).read_row_group(i, columns=["embedding"], use_threads=False).column(0)
         at = int(starts[i])
         for chunk in col.chunks:
-            values = chunk.flatten().to_numpy(zero_copy_only=False)
-            out[at: at + len(chunk)] = values.reshape(-1, dim)
+            out[at: at + len(chunk)] = _embedding_values(chunk, dim, f)
             at += len(chunk)
 
     threads = max(1, min(md.num_row_groups, os.cpu_count() or 1, 4))  # each holds one row group in flight
@@ -260,13 +310,12 @@ def _read_arrow(f: Path, dim: int) -> tuple[pa.Table, np.ndarray]:
     t = pa.ipc.open_file(pa.memory_map(str(f), "r")).read_all()
     col = t.column("embedding")
     if col.num_chunks == 1:
-        flat = col.chunk(0).flatten().to_numpy(zero_copy_only=True)
-        emb = flat.reshape(-1, dim)
+        emb = _embedding_values(col.chunk(0), dim, f)
     else:
         emb = np.empty((t.num_rows, dim), np.float32)
         at = 0
         for chunk in col.chunks:
-            emb[at: at + len(chunk)] = chunk.flatten().to_numpy(zero_copy_only=True).reshape(-1, dim)
+            emb[at: at + len(chunk)] = _embedding_values(chunk, dim, f)
             at += len(chunk)
     return t.select(META_COLUMNS), emb
 
@@ -313,11 +362,9 @@ def read_segment_table(path: str | Path, expect: dict[str, Any] | None = None,
     _check_provenance(Path(path), provs[0], expect)
     dims, counts = [], []
     for f in files:
+        dims.append(embedding_dim(f, _schema(f)))
         try:
-            dims.append(int(_schema(f).field("embedding").type.list_size))
             counts.append(pq.ParquetFile(f).metadata.num_rows if f.suffix != ".arrow" else None)
-        except (KeyError, AttributeError):
-            raise LatmosDataError(f"{f}: no fixed-size embedding column (not a segment table)") from None
         except (pa.ArrowException, OSError) as e:
             raise LatmosDataError(f"{f}: unreadable ({_first_line(e)})") from None
         if dims[-1] != dims[0]:

@@ -23,13 +23,14 @@ class DataConfig:
     source: str = "omnivore"
     features: str | None = None  # an existing segment table (file or directory of parts)
     synth_seed: int = 0
-    synth_size: str = "default"  # default (the procedure world) | small (the fast tests' world)
+    synth_size: str = "default"  # default (procedure world) | small (fast tests) | eighth..full (keystep scale)
 
     def validate(self) -> None:
         from pipeline.core.errors import LatmosConfigError
+        from pipeline.egoexo.synthetic import SIZES
 
-        if self.synth_size not in ("default", "small"):
-            raise LatmosConfigError(f"data.synth_size: {self.synth_size!r} is not one of default, small")
+        if self.synth_size not in SIZES:
+            raise LatmosConfigError(f"data.synth_size: {self.synth_size!r} is not one of {', '.join(SIZES)}")
 
 
 @dataclass

@@ -81,7 +81,7 @@ def test_synth_seed_reaches_the_world(tmp_path, monkeypatch, capsys):
             return {"root": seen["out"], "seed": seen["seed"], "num_takes": 1, "bytes_written": 7}
 
     def fake(out, seed=0, config=None):
-        seen.update(out=str(out), seed=seed)
+        seen.update(out=str(out), seed=seed, config=config)
         return _Summary()
 
     monkeypatch.setattr(synthetic, "generate_world", fake)
@@ -93,6 +93,14 @@ def test_synth_seed_reaches_the_world(tmp_path, monkeypatch, capsys):
     assert "--force" in capsys.readouterr().err
     assert main(["synth", "--out", str(tmp_path / "w2"), "--set", "data.synth_seed=9", "--json"]) == 0
     assert seen["seed"] == 9 and json.loads(capsys.readouterr().out)["bytes_written"] == 7
+    assert seen["config"] == synthetic.SynthConfig()  # the embedded default unless --size
+    assert main(["synth", "--out", str(tmp_path / "w3"), "--size", "eighth"]) == 0
+    assert seen["config"] == synthetic.SynthConfig.named("eighth")
+    assert yaml.safe_load((tmp_path / "w3" / "config.yaml").read_text())["data"]["synth_size"] == "eighth"
+    capsys.readouterr()
+    assert main(["synth", "--out", str(tmp_path / "w4"), "--size", "huge"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "data.synth_size: 'huge' is not one of default, small, eighth, quarter, half, full" in err[0]
 
 
 def test_epochs_alias_warns_once(capsys):

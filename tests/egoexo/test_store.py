@@ -11,7 +11,14 @@ import pytest
 
 from pipeline.core.errors import LatmosDataError
 from pipeline.egoexo import Segment, Take, takes_to_frame
-from pipeline.egoexo.store import ROW_GROUP, read_provenance, read_segment_table, table_digest, write_segment_table
+from pipeline.egoexo.store import (
+    ROW_GROUP,
+    embedding_array,
+    read_provenance,
+    read_segment_table,
+    table_digest,
+    write_segment_table,
+)
 
 
 def _meta(n_takes=3, n=4, split="train"):
@@ -93,27 +100,106 @@ def test_arrow_ipc_format_reads_like_parquet(tmp_path, rows):
     b = read_segment_table(write_segment_table(tmp_path / "t.parquet", meta, emb, {"source": "x"}))
     assert np.array_equal(a.embeddings, emb) and np.array_equal(b.embeddings, emb)
     assert a.meta.equals(b.meta) and a.provenance == b.provenance
+    assert not a.embeddings.flags.writeable  # the .arrow file's memory-mapped bytes, not a copy
     assert pq.ParquetFile(tmp_path / "t.parquet").metadata.num_row_groups == -(-rows // ROW_GROUP)
     with pytest.raises(LatmosDataError, match=r"\.parquet or \.arrow"):
         write_segment_table(tmp_path / "t.npy", meta, emb, {})
 
 
+def _fsl(emb: np.ndarray) -> pa.FixedSizeListArray:
+    """The embedding column as ``fixed_size_list<float32>[D]`` (older tables, other tools)."""
+    return pa.FixedSizeListArray.from_arrays(pa.array(emb.reshape(-1), type=pa.float32()), emb.shape[1])
+
+
+def _rewrite(p, col: pa.Array | None, fmt: str, **parquet_kw) -> None:
+    """Another tool rewrites table ``p`` with another embedding column (None: without one), keeping the
+    schema metadata."""
+    t = pq.read_table(p) if fmt == "parquet" else pa.ipc.open_file(str(p)).read_all()
+    i = t.schema.get_field_index("embedding")
+    t = t.remove_column(i) if col is None else t.set_column(i, pa.field("embedding", col.type), col)
+    if fmt == "parquet":
+        pq.write_table(t, p, **parquet_kw)
+    else:
+        with pa.OSFile(str(p), "wb") as sink, pa.ipc.new_file(sink, t.schema) as w:
+            w.write_table(t)
+
+
+def test_parquet_embedding_is_plain_uncompressed_fixed_len_bytes(tmp_path):
+    meta = _meta(2, 3)
+    emb = np.random.default_rng(6).standard_normal((len(meta), 8)).astype(np.float32)
+    p = write_segment_table(tmp_path / "t.parquet", meta, emb, {"source": "x"})
+    pf = pq.ParquetFile(p)
+    i = pf.schema_arrow.get_field_index("embedding")
+    col = pf.metadata.row_group(0).column(i)
+    assert col.physical_type == "FIXED_LEN_BYTE_ARRAY" and col.compression == "UNCOMPRESSED"
+    assert set(col.encodings) <= {"PLAIN", "RLE", "BIT_PACKED"} and not col.has_dictionary_page
+    fld = pf.schema_arrow.field("embedding")
+    assert fld.type == pa.binary(32) and not fld.nullable
+    assert fld.metadata == {b"latmos.dtype": b"<f4", b"latmos.dim": b"8"}
+    # the bytes are the little-endian float32 values, row after row
+    raw = pq.read_table(p, columns=["embedding"]).column(0).to_pylist()
+    assert b"".join(raw) == emb.astype("<f4").tobytes()
+
+
 @pytest.mark.parametrize("fmt", ["parquet", "arrow"])
-def test_non_finite_embedding_row_refused_on_read(tmp_path, fmt):
+@pytest.mark.parametrize("rows", [6, ROW_GROUP + 5])
+def test_fixed_size_list_tables_read_like_binary_ones(tmp_path, fmt, rows):
+    meta = pd.concat([_meta(1, 1)] * rows, ignore_index=True)
+    emb = np.random.default_rng(7).standard_normal((rows, 12)).astype(np.float32)
+    new = write_segment_table(tmp_path / f"new.{fmt}", meta, emb, {"source": "x"})
+    old = write_segment_table(tmp_path / f"old.{fmt}", meta, emb, {"source": "x"})
+    _rewrite(old, _fsl(emb), fmt, row_group_size=ROW_GROUP)
+    assert pa.types.is_fixed_size_list((pq.read_schema(old) if fmt == "parquet"
+                                        else pa.ipc.open_file(str(old)).schema).field("embedding").type)
+    a, b = read_segment_table(new), read_segment_table(old)
+    assert np.array_equal(a.embeddings, emb) and np.array_equal(b.embeddings, emb)
+    assert a.meta.equals(b.meta) and b.embeddings.dtype == np.float32
+
+
+@pytest.mark.parametrize("fmt", ["parquet", "arrow"])
+def test_bad_embedding_columns_are_one_line_errors(tmp_path, fmt):
+    meta = _meta(1, 3)
+    emb = np.arange(24, dtype=np.float32).reshape(3, 8)
+    p = tmp_path / f"t.{fmt}"
+    cases = [
+        (pa.array([b"\0" * 30] * 3, pa.binary(30)), "byte width 30 is not a multiple of 4"),
+        (None, "no embedding column"),
+        (pa.array([[1, 2]] * 3, pa.list_(pa.int64(), 2)), "embedding column of type"),
+        (pa.array([b"\0" * 32, None, b"\0" * 32], pa.binary(32)), "1 null embedding rows"),
+    ]
+    for col, msg in cases:
+        write_segment_table(p, meta, emb, {"source": "x"})
+        _rewrite(p, col, fmt)
+        with pytest.raises(LatmosDataError, match=rf"t\.{fmt}: .*{msg}") as e:
+            read_segment_table(p)
+        assert "\n" not in str(e.value)
+    # field metadata that contradicts the byte width
+    write_segment_table(p, meta, emb, {"source": "x"})
+    t = pq.read_table(p) if fmt == "parquet" else pa.ipc.open_file(str(p)).read_all()
+    for md, msg in (({b"latmos.dim": b"16"}, "byte width 32 does not match latmos.dim=16"),
+                    ({b"latmos.dtype": b">f8"}, "dtype '>f8' is not '<f4'")):
+        col = t.column("embedding")
+        t2 = t.set_column(t.schema.get_field_index("embedding"),
+                                      pa.field("embedding", col.type, nullable=False, metadata=md), col)
+        if fmt == "parquet":
+            pq.write_table(t2, p)
+        else:
+            with pa.OSFile(str(p), "wb") as sink, pa.ipc.new_file(sink, t2.schema) as w:
+                w.write_table(t2)
+        with pytest.raises(LatmosDataError, match=msg):
+            read_segment_table(p)
+
+
+@pytest.mark.parametrize("layout", ["binary", "fixed_size_list"])
+@pytest.mark.parametrize("fmt", ["parquet", "arrow"])
+def test_non_finite_embedding_row_refused_on_read(tmp_path, fmt, layout):
     meta = _meta(2, 3)
     emb = np.random.default_rng(4).standard_normal((len(meta), 8)).astype(np.float32)
     p = write_segment_table(tmp_path / f"t.{fmt}", meta, emb, {"source": "x"})
     # another tool rewrites the file with one NaN row, keeping the schema metadata
-    t = (pq.read_table(p) if fmt == "parquet" else pa.ipc.open_file(str(p)).read_all())
     bad = emb.copy()
     bad[4, 2] = np.nan
-    col = pa.FixedSizeListArray.from_arrays(pa.array(bad.reshape(-1)), type=t.schema.field("embedding").type)
-    t = t.set_column(t.schema.get_field_index("embedding"), t.schema.field("embedding"), col)
-    if fmt == "parquet":
-        pq.write_table(t, p)
-    else:
-        with pa.OSFile(str(p), "wb") as sink, pa.ipc.new_file(sink, t.schema) as w:
-            w.write_table(t)
+    _rewrite(p, embedding_array(bad) if layout == "binary" else _fsl(bad), fmt)
     uid, seg = meta["take_uid"][4], meta["segment_index"][4]
     with pytest.raises(LatmosDataError, match=rf"t\.{fmt}: embedding row 4 \(take {uid}, segment {seg}\) holds NaN/inf"):
         read_segment_table(p)

@@ -343,3 +343,28 @@ def test_validity_rule_cases():
     graphs = TaskGraphs((sc,))
     seqs = [chain, chain[::-1], [key["a0"], key["a0"]], [key["b0"], 99999]]
     assert graphs.first_invalid([sc.name] * 4, seqs).tolist() == [-1, 0, 1, 1]
+
+
+def test_named_sizes():
+    """The keystep-scale sizes scale the procedure world by takes (splits about as Ego-Exo4D keystep's);
+    ``default`` stays the embedded default. Only the small sizes are planned here (in memory)."""
+    from pipeline.egoexo.synthetic import SIZES
+
+    assert SynthConfig.named("default") == SynthConfig() and SynthConfig.named("small") == SynthConfig.small()
+    assert SIZES == ("default", "small", "eighth", "quarter", "half", "full")
+    assert SynthConfig.named("full").takes_per_scenario * SynthConfig().n_scenarios == 1000
+    counts = {}
+    for name in ("eighth", "quarter"):
+        w = build_world(0, SynthConfig.named(name))
+        by_split = {sp: [t for t in w.takes if t.split == sp] for sp in ("train", "val", "test")}
+        counts[name] = len(w.takes)
+        annotated = sum(len(t.segments) for sp in ("train", "val") for t in by_split[sp])
+        # an eighth / a quarter of ~1,000 takes and of the real ~20.7 k raw train + val segments
+        scale = {"eighth": 8, "quarter": 4}[name]
+        assert abs(len(w.takes) * scale - 1000) <= 50 and abs(annotated * scale - 20_700) <= 0.15 * 20_700
+        assert len(by_split["val"]) / len(w.takes) == pytest.approx(0.18, abs=0.02)
+        assert len(by_split["test"]) / len(w.takes) == pytest.approx(0.24, abs=0.02)
+        assert max(len(t.segments) for t in w.takes) >= 90  # long takes, as the real ones (up to 123)
+    assert counts == {"eighth": 128, "quarter": 248}
+    with pytest.raises(ValueError, match="unknown synthetic world size 'huge'; choose one of default, small, eighth"):
+        SynthConfig.named("huge")

@@ -80,15 +80,16 @@ def w(tiny_table, tiny_world, tiny_config_yaml, tmp_path_factory) -> World:
 
 def _rewrite_embedding_row(path: Path, row: int, value: float) -> None:
     """Another tool rewrites the table, schema metadata kept, one embedding value changed."""
-    import pyarrow as pa
     import pyarrow.parquet as pq
 
+    from pipeline.egoexo.store import embedding_array, embedding_dim
+
     t = pq.read_table(path)
-    emb = np.stack(t.column("embedding").to_numpy(zero_copy_only=False)).astype(np.float32)
+    dim = embedding_dim(path, t.schema)
+    emb = np.frombuffer(b"".join(t.column("embedding").to_pylist()), "<f4").reshape(-1, dim).copy()
     emb[row, 0] = value
     i = t.schema.get_field_index("embedding")
-    t = t.set_column(i, t.schema.field("embedding"),
-                     pa.FixedSizeListArray.from_arrays(pa.array(emb.reshape(-1)), type=t.schema.field("embedding").type))
+    t = t.set_column(i, t.schema.field("embedding"), embedding_array(emb))
     pq.write_table(t, path)
 
 

@@ -26,6 +26,10 @@ Two worlds (``SynthConfig.world``)
   start) and annotated test takes (``annotations/keystep_test.json``, synthetic only).
 * ``small`` (``SynthConfig.small()``, the fast tests): the four hand-written scenarios below.
 
+Named sizes (``SynthConfig.named``, ``latmos synth --size``): ``default``, ``small``, and the
+keystep-scale procedure worlds ``full`` (about 1,000 takes, about 20 k annotated train and val
+segments, as Ego-Exo4D keystep), ``half``, ``quarter`` and ``eighth`` (by takes).
+
 The small world
 ---------------
 Four scenarios (``SCENARIOS``), each a task graph: a partial order over its steps given by
@@ -125,6 +129,7 @@ from pipeline.egoexo.synthetic.graphs import (
 )
 from pipeline.egoexo.synthetic.layout import generate_world, render_take_features
 from pipeline.egoexo.synthetic.world import (
+    SIZES,
     PlannedSegment,
     PlannedTake,
     SynthConfig,
@@ -134,7 +139,7 @@ from pipeline.egoexo.synthetic.world import (
     num_feature_windows,
 )
 
-__all__ = ["StepDef", "ScenarioDef", "SCENARIOS", "SynthConfig", "WorldSummary", "PlannedSegment", "PlannedTake",
+__all__ = ["StepDef", "ScenarioDef", "SCENARIOS", "SIZES", "SynthConfig", "WorldSummary", "PlannedSegment", "PlannedTake",
            "World", "build_world", "generate_world", "render_take_features", "num_feature_windows",
            "is_valid_order", "confusable_clusters", "scenario_by_name", "TaskGraphs", "procedure_scenarios",
            "load_task_graphs"]

@@ -13,7 +13,7 @@ import numpy as np
 
 from pipeline.egoexo.synthetic.graphs import SCENARIOS, ScenarioDef, StepDef, procedure_scenarios
 
-__all__ = ["FPS", "WINDOW", "STRIDE", "DIM", "SynthConfig", "WorldSummary", "PlannedSegment", "PlannedTake", "World",
+__all__ = ["FPS", "WINDOW", "STRIDE", "DIM", "SIZES", "SynthConfig", "WorldSummary", "PlannedSegment", "PlannedTake", "World",
            "build_world", "num_feature_windows"]
 
 FPS, WINDOW, STRIDE, DIM = 30.0, 32, 16, 1536
@@ -71,12 +71,26 @@ class SynthConfig:
 
     @classmethod
     def named(cls, name: str, **overrides: Any) -> SynthConfig:
-        """``default`` (the procedure world) or ``small``."""
+        """A named world: ``default`` (the procedure world, the embedded default), ``small`` (the
+        fast tests' world), or a size of the keystep benchmark (:data:`SIZES`): ``full`` is the
+        procedure world with about 1,000 takes split like Ego-Exo4D keystep (about 580 train, 180
+        val, 240 test takes; about 20 k annotated train and val segments, the real 15,839 + 4,871 raw,
+        of which the benchmark keeps 14,326 + 4,517), and ``half``, ``quarter``, ``eighth`` of its takes."""
         if name == "small":
             return cls.small(**overrides)
         if name in ("default", "procedure"):
             return cls(**overrides)
-        raise ValueError(f"unknown synthetic world size {name!r}; choose default or small")
+        if name in SCALE_TAKES_PER_SCENARIO:
+            base = dict(takes_per_scenario=SCALE_TAKES_PER_SCENARIO[name], split_fractions=SCALE_SPLIT_FRACTIONS)
+            return cls(**{**base, **overrides})
+        raise ValueError(f"unknown synthetic world size {name!r}; choose one of {', '.join(SIZES)}")
+
+
+# keystep-scale worlds: the procedure world's 8 scenarios with more takes (full = 1,000 takes), split
+# about as Ego-Exo4D keystep's takes are (val 182, test 242 of about 1,000)
+SCALE_TAKES_PER_SCENARIO = {"eighth": 16, "quarter": 31, "half": 62, "full": 125}
+SCALE_SPLIT_FRACTIONS = (0.58, 0.18, 0.24)
+SIZES = ("default", "small", *SCALE_TAKES_PER_SCENARIO)
 
 
 @dataclass
