@@ -9,16 +9,27 @@
 3. Training throughput (sequences/s) of the LATMOS trainer vs a bare padded PyTorch loop on the same
    data and the demo architecture, measured in the same run (goal: >= 3x); the machine's load
    average is printed with it, since both figures fall when the machine is shared.
-4. The planner's per-expansion cost, cached ``step()`` vs re-running the path at depths 20 and 60
+4. The same trainer alone and while a CPU-bound competitor process runs (goal: no more than 2x
+   slower when another process shares the machine).
+5. ``make demo``: the wall time of ``latmos run`` on the embedded default, in a child process, after
+   install (goal: <= 2 minutes).
+6. The planner's per-expansion cost, cached ``step()`` vs re-running the path at depths 20 and 60
    (``benchmarks/planning_latent_reuse.py``, goals >= 5x and >= 15x).
+7. The scale goal (cost growing no worse than linearly in segments) quoted from ``docs/scale.json``,
+   written by ``benchmarks/bench_scale.py`` (tens of minutes; not rerun here).
 
-Run: ``python benchmarks/bench_pipeline.py [--rows 100000] [--takes 3000]``.
+It ends with one line per goal of issue 26: value, goal, met or missed.
+
+Run: ``python benchmarks/bench_pipeline.py [--rows 100000] [--takes 3000] [--skip-train] [--skip-demo]
+[--skip-planner]``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -27,6 +38,8 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def synthetic_meta(n_takes: int, seed: int = 0) -> pd.DataFrame:
@@ -210,16 +223,27 @@ def bare_loop(emb: np.ndarray, tr, va, model_config, epochs: int, batch_size: in
     return len(tr) * epochs / (time.perf_counter() - t0)
 
 
-def bench_train(epochs: int = 2, n_takes: int = 150) -> dict:
+def _latmos_fit(emb, tr, va, cfg, epochs: int) -> float:
+    """Training sequences/s of the LATMOS trainer (``fit_acceptance``, its default threads)."""
+    from pipeline.job.train import TrainConfig, fit_acceptance
+
+    with tempfile.TemporaryDirectory() as tmp:
+        res = fit_acceptance(emb, tr, va, cfg, TrainConfig(max_epochs=epochs, batch_size=64, accelerator="cpu",
+                                                           patience=99), tmp, progress=False)
+    return res.train_sequences_per_second
+
+
+_COMPETITOR = "while True: pass"  # one CPU-bound process: a core taken by someone else's job
+
+
+def bench_train(epochs: int = 2, n_takes: int = 150) -> tuple[dict, dict]:
     """The LATMOS trainer (``fit_acceptance``: length-bucketed batches, Lightning, train.threads = 1)
     vs :func:`bare_loop`, in the same process on the same data (demo architecture: attention,
-    H = 128, 4 layers, 4 heads, batch 64). Goal: >= 3x."""
-    import os
-
+    H = 128, 4 layers, 4 heads, batch 64). Goal: >= 3x. Then the trainer again while a CPU-bound
+    competitor process runs: the slowdown (goal: <= 2x)."""
     import torch
 
     from pipeline.core.model import TaskModelConfig
-    from pipeline.job.train import TrainConfig, fit_acceptance
 
     emb, tr, va = train_data(n_takes)
     cfg = TaskModelConfig(obs_shape=[1536], hidden_dim=128, num_layers=4, num_heads=4, dropout=0.2)
@@ -228,18 +252,68 @@ def bench_train(epochs: int = 2, n_takes: int = 150) -> dict:
     torch.set_num_threads(1)  # the same loop on one thread: how much of the gain is the thread count
     bare1 = bare_loop(emb, tr, va, cfg, epochs, 64)
     torch.set_num_threads(default_threads)
+    load = os.getloadavg()[0]
+    alone = _latmos_fit(emb, tr, va, cfg, epochs)
+    ratio = alone / bare
+    train = {"train_sequences": len(tr), "mean_length": round(float(tr.lengths.mean()), 1),
+             "max_length": int(tr.lengths.max()), "epochs": epochs, "latmos_sequences_per_s": round(alone, 1),
+             "bare_loop_sequences_per_s": round(bare, 1), "bare_loop_threads": default_threads,
+             "bare_loop_1_thread_sequences_per_s": round(bare1, 1),
+             "ratio": round(ratio, 2), "goal": ">= 3", "met": ratio >= 3,
+             "ratio_vs_1_thread_loop": round(alone / bare1, 2),
+             "load_average_1min": round(load, 2), "cores": os.cpu_count()}
+    competitor = subprocess.Popen([sys.executable, "-c", _COMPETITOR])
+    try:
+        time.sleep(1.0)  # let it take its core
+        load_shared = os.getloadavg()[0]
+        shared = _latmos_fit(emb, tr, va, cfg, epochs)
+    finally:
+        competitor.kill()
+        competitor.wait()
+    slowdown = alone / shared
+    shared_res = {"latmos_alone_sequences_per_s": round(alone, 1), "latmos_shared_sequences_per_s": round(shared, 1),
+                  "competitor": "one CPU-bound process", "slowdown": round(slowdown, 2), "goal": "<= 2",
+                  "met": slowdown <= 2, "load_average_1min": round(load_shared, 2), "cores": os.cpu_count()}
+    return train, shared_res
+
+
+def bench_demo() -> dict:
+    """``make demo`` after install: ``latmos run`` on the embedded default in a child process (its
+    config's threads), wall time and the run's stage times. Goal: <= 120 s."""
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1",
+           "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)}
     with tempfile.TemporaryDirectory() as tmp:
-        res = fit_acceptance(emb, tr, va, cfg, TrainConfig(max_epochs=epochs, batch_size=64, accelerator="cpu",
-                                                           patience=99), tmp, progress=False)
-    ratio = res.train_sequences_per_second / bare
-    return {"train_sequences": len(tr), "mean_length": round(float(tr.lengths.mean()), 1),
-            "max_length": int(tr.lengths.max()), "epochs": epochs,
-            "latmos_sequences_per_s": round(res.train_sequences_per_second, 1),
-            "bare_loop_sequences_per_s": round(bare, 1), "bare_loop_threads": default_threads,
-            "bare_loop_1_thread_sequences_per_s": round(bare1, 1),
-            "ratio": round(ratio, 2), "goal": ">= 3", "met": ratio >= 3,
-            "ratio_vs_1_thread_loop": round(res.train_sequences_per_second / bare1, 2),
-            "load_average_1min": round(os.getloadavg()[0], 2), "cores": os.cpu_count()}
+        load = os.getloadavg()[0]
+        t = time.perf_counter()
+        subprocess.run([sys.executable, "-c", "from pipeline.cli import main; raise SystemExit(main())", "run",
+                        "--out", str(Path(tmp) / "demo"), "--no-progress"], cwd=ROOT, env=env, check=True,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        wall = time.perf_counter() - t
+        stages = json.loads((Path(tmp) / "demo" / "metrics.json").read_text()).get("timings_seconds", {})
+    return {"wall_s": round(wall, 1), "stages_s": stages, "goal_s": "<= 120", "met": wall <= 120,
+            "load_average_1min_before": round(load, 2), "load_average_1min_after": round(os.getloadavg()[0], 2)}
+
+
+def scale_goal(path: Path | None = None) -> dict | None:
+    """The scale benchmark's fit (log-log slope of wall time vs segments) from its last run."""
+    path = path or ROOT / "docs" / "scale.json"
+    if not path.is_file():
+        return None
+    saved = json.loads(path.read_text())
+    fit = saved.get("fit", {}).get("wall_s")
+    if not fit:
+        return None
+    ran = [r for r in saved["results"] if r.get("rc") == 0]
+    return {"loglog_slope": round(fit["loglog_slope"], 2), "sizes": [r["size"] for r in ran],
+            "largest_segments": max(r["segments"] for r in ran),
+            "largest_wall_min": round(max(r["wall_s"] for r in ran) / 60, 1),
+            "largest_peak_rss_gib": round(max(r["peak_rss_mb"] for r in ran) / 1024, 2)}
+
+
+def _goal(name: str, value: str, goal: str | None, met: bool | None) -> str:
+    verdict = "(no goal)" if goal is None else "not measured" if met is None else "met" if met else "MISSED"
+    goal = goal or "none"
+    return f"  {name:<50} {value:<28} goal {goal:<22} {verdict}"
 
 
 def main() -> None:
@@ -249,15 +323,50 @@ def main() -> None:
     ap.add_argument("--skip-train", action="store_true")
     ap.add_argument("--train-only", action="store_true", help="only the training comparison")
     ap.add_argument("--skip-planner", action="store_true")
+    ap.add_argument("--skip-demo", action="store_true", help="do not time latmos run on the embedded default")
     a = ap.parse_args()
+    goals: list[str] = []
     if not a.train_only:
-        print("negative synthesis:", json.dumps(bench_augment(a.takes)))
-        print("segment table load:", json.dumps(bench_load(a.rows)))
+        aug = bench_augment(a.takes)
+        print("negative synthesis:", json.dumps(aug), flush=True)
+        goals.append(_goal("negative synthesis (vs plain loop)", f"{aug['vectorised_s']} s, {aug['speedup']}x",
+                           None, None))
+        load = bench_load(a.rows)
+        print("segment table load:", json.dumps(load), flush=True)
+        for fmt in ("parquet", "arrow"):
+            r = load[fmt]
+            goals.append(_goal(f"table read {fmt}, no side file (vs np.fromfile)", f"{r['vs_raw_speed']}x raw speed",
+                               ">= 0.5x", r["vs_raw_speed"] >= 0.5))
+            goals.append(_goal(f"table read {fmt}, peak memory / embeddings", f"{r['peak_rss_over_data']}x",
+                               "<= 1.3x", r["peak_rss_over_data"] <= 1.3))
     if not a.skip_train:
-        print("training throughput:", json.dumps(bench_train()))
+        train, shared = bench_train()
+        print("training throughput:", json.dumps(train), flush=True)
+        print("training with a competitor process:", json.dumps(shared), flush=True)
+        goals.append(_goal("training vs bare padded loop", f"{train['ratio']}x (load {train['load_average_1min']})",
+                           ">= 3x", train["met"]))
+        goals.append(_goal("training slowdown, CPU-bound competitor", f"{shared['slowdown']}x slower", "<= 2x",
+                           shared["met"]))
+    if not a.train_only and not a.skip_demo:
+        demo = bench_demo()
+        print("make demo (latmos run, embedded default):", json.dumps(demo), flush=True)
+        goals.append(_goal("make demo after install", f"{demo['wall_s']:.0f} s (load {demo['load_average_1min_before']})",
+                           "<= 120 s", demo["met"]))
     if not a.train_only and not a.skip_planner:
-        subprocess.run([sys.executable, str(Path(__file__).with_name("planning_latent_reuse.py")), "--repeats", "50"],
-                       check=True)
+        out = subprocess.run([sys.executable, str(Path(__file__).with_name("planning_latent_reuse.py")), "--repeats",
+                              "50"], check=True, capture_output=True, text=True).stdout
+        print(out, end="", flush=True)
+        for m in re.finditer(r"random-init (\w+)/attention H=256 L=4 depth (\d+):.*speed-up\s+([\d.]+)x "
+                             r"\(goal >= (\d+)x: (\w+)\)", out):
+            goals.append(_goal(f"planner step vs re-run, {m[1]}, depth {m[2]}", f"{m[3]}x", f">= {m[4]}x",
+                               m[5] == "met"))
+    if not a.train_only:
+        sc = scale_goal()
+        goals.append(_goal("main job cost vs segments (docs/scale.md)",
+                           f"log-log slope {sc['loglog_slope']} ({sc['sizes'][-1]})" if sc else "no docs/scale.json",
+                           "<= 1 (linear)", None if sc is None else sc["loglog_slope"] <= 1.0))
+    print(f"goals of issue 26 ({os.cpu_count()} cores, load average now {os.getloadavg()[0]:.2f}):")
+    print("\n".join(goals))
 
 
 if __name__ == "__main__":
