@@ -295,7 +295,9 @@ def bench_demo() -> dict:
 
 
 def scale_goal(path: Path | None = None) -> dict | None:
-    """The scale benchmark's fit (log-log slope of wall time vs segments) from its last run."""
+    """The scale benchmark's growth of wall time with segments from its last run: the log-log slope over
+    all sizes and the exponent between the two largest (the verdict: a fixed start-up cost flattens the
+    overall slope)."""
     path = path or ROOT / "docs" / "scale.json"
     if not path.is_file():
         return None
@@ -304,8 +306,8 @@ def scale_goal(path: Path | None = None) -> dict | None:
     if not fit:
         return None
     ran = [r for r in saved["results"] if r.get("rc") == 0]
-    return {"loglog_slope": round(fit["loglog_slope"], 2), "sizes": [r["size"] for r in ran],
-            "largest_segments": max(r["segments"] for r in ran),
+    return {"loglog_slope": round(fit["loglog_slope"], 2), "last_step_exponent": round(fit["last_step_exponent"], 2),
+            "sizes": [r["size"] for r in ran], "largest_segments": max(r["segments"] for r in ran),
             "largest_wall_min": round(max(r["wall_s"] for r in ran) / 60, 1),
             "largest_peak_rss_gib": round(max(r["peak_rss_mb"] for r in ran) / 1024, 2)}
 
@@ -362,9 +364,10 @@ def main() -> None:
                                m[5] == "met"))
     if not a.train_only:
         sc = scale_goal()
-        goals.append(_goal("main job cost vs segments (docs/scale.md)",
-                           f"log-log slope {sc['loglog_slope']} ({sc['sizes'][-1]})" if sc else "no docs/scale.json",
-                           "<= 1 (linear)", None if sc is None else sc["loglog_slope"] <= 1.0))
+        goals.append(_goal("main job growth vs segments (docs/scale.md)",
+                           f"exponent {sc['last_step_exponent']} ({sc['sizes'][-2]}->{sc['sizes'][-1]}; all "
+                           f"{sc['loglog_slope']})" if sc else "no docs/scale.json",
+                           "<= 1 (linear)", None if sc is None else sc["last_step_exponent"] <= 1.0))
     print(f"goals of issue 26 ({os.cpu_count()} cores, load average now {os.getloadavg()[0]:.2f}):")
     print("\n".join(goals))
 

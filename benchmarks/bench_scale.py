@@ -57,7 +57,17 @@ def run_size(size: str, out: Path, nice: int) -> dict:
         res["takes"] = sum(m.get("data", {}).get("takes", {}).values())
         res["epochs"] = m.get("training", {}).get("epochs")
         res["train_sequences"] = m.get("training", {}).get("train_sequences")
+        res["keystep_head_epochs"] = keystep_epochs(run_dir)
     return res
+
+
+def keystep_epochs(run_dir: Path) -> int | None:
+    """Epochs of the key-step heads on val, summed over the methods (they stop early)."""
+    path = run_dir / "keystep" / "keystep_summary.json"
+    if not path.is_file():
+        return None
+    methods = json.loads(path.read_text()).get("keystep", {}).get("val", {}).get("methods", {})
+    return sum(int(m.get("epochs", 0)) for m in methods.values())
 
 
 def _fit(rows: list[dict], key: str) -> dict:
@@ -72,9 +82,17 @@ def _fit(rows: list[dict], key: str) -> dict:
 
 
 def fits(results: list[dict]) -> dict:
-    """The fits of wall time, CPU time and peak RSS against segments over the sizes that ran."""
+    """The fits of wall time, CPU time and peak RSS against segments over the sizes that ran, with the
+    growth exponent between the two largest sizes (log of the time ratio over log of the segment
+    ratio): a fixed start-up cost makes the overall slope look sub-linear, the last step does not."""
     ok = [r for r in results if r.get("rc") == 0 and r.get("segments")]
-    return {k: _fit(ok, k) for k in ("wall_s", "cpu_s", "peak_rss_mb")} if len(ok) >= 2 else {}
+    if len(ok) < 2:
+        return {}
+    out = {k: _fit(ok, k) for k in ("wall_s", "cpu_s", "peak_rss_mb")}
+    a, b = ok[-2], ok[-1]
+    for k in out:
+        out[k]["last_step_exponent"] = float(np.log(b[k] / a[k]) / np.log(b["segments"] / a["segments"]))
+    return out
 
 
 def save(store: Path, results: list[dict], skipped: list[str]) -> None:
@@ -109,20 +127,29 @@ def write_report(results: list[dict], skipped: list[str], doc: Path, cores: int)
         lines.append(f"| {s} | not run: {skipped_reason(s)} |" + " |" * 13)
     lines.append("")
     if len(ok) >= 2:
-        for r in ok:
-            r["segment_epochs"] = r["segments"] * max(1, r["epochs"] or 1)
-            r["train_per_segment_epoch_ms"] = 1000 * r["stages_s"].get("train", 0) / r["segment_epochs"]
         f = fits(results)
         w, c, m = f["wall_s"], f["cpu_s"], f["peak_rss_mb"]
+        a, b = ok[-2], ok[-1]
+        grow = b["segments"] / a["segments"]
+        stages = [k for k in b["stages_s"] if k != "total" and a["stages_s"].get(k)]
+        per_stage = ", ".join(f"{k} {b['stages_s'][k] / a['stages_s'][k]:.2f}×" for k in stages)
+        train_ms = ", ".join(f"{r['size']} {1000 * r['stages_s'].get('train', 0) / (r['segments'] * max(1, r['epochs'] or 1)):.2f} ms"
+                             for r in ok)
+        ks = [r for r in ok if r.get("keystep_head_epochs")]
+        ks_ms = ", ".join(f"{r['size']} {1000 * r['stages_s'].get('keystep', 0) / (r['segments'] * r['keystep_head_epochs']):.2f} ms"
+                          f" ({r['keystep_head_epochs']} epochs)" for r in ks)
         lines += ["## How the cost grows", "",
                   f"* Wall time ≈ {w['intercept']:.0f} s + {1000 * w['per_segment']:.1f} ms × segments; log-log "
-                  f"slope {w['loglog_slope']:.2f} (1 = linear).",
+                  f"slope {w['loglog_slope']:.2f} over all sizes (1 = linear), {w['last_step_exponent']:.2f} from "
+                  f"{a['size']} to {b['size']}.",
                   f"* CPU time ≈ {c['intercept']:.0f} s + {1000 * c['per_segment']:.1f} ms × segments; log-log "
-                  f"slope {c['loglog_slope']:.2f}.",
+                  f"slope {c['loglog_slope']:.2f}, {c['last_step_exponent']:.2f} from {a['size']} to {b['size']}.",
                   f"* Peak RSS ≈ {m['intercept']:.0f} MiB + {1024 * m['per_segment']:.1f} KiB × segments; log-log "
-                  f"slope {m['loglog_slope']:.2f}.",
-                  "* Training time per segment-epoch (train stage / (segments × epochs run)): "
-                  + ", ".join(f"{r['size']} {r['train_per_segment_epoch_ms']:.1f} ms" for r in ok) + ".",
+                  f"slope {m['loglog_slope']:.2f}, {m['last_step_exponent']:.2f} from {a['size']} to {b['size']}.",
+                  f"* Stages from {a['size']} to {b['size']} ({grow:.2f}× segments): {per_stage}.",
+                  "* Training time per segment-epoch (train stage / (segments × epochs run)): " + train_ms + ".",
+                  *(["* Key-step time per segment-epoch (keystep stage / (segments × the heads' epochs on val, "
+                     "summed over methods)): " + ks_ms + "."] if ks else []),
                   "* Ratios between consecutive sizes (wall, segments): "
                   + ", ".join(f"{b['size']}/{a['size']} {b['wall_s'] / a['wall_s']:.2f}× for "
                               f"{b['segments'] / a['segments']:.2f}× segments" for a, b in zip(ok, ok[1:])) + ".",
@@ -179,6 +206,9 @@ def main() -> None:
     if a.report_only:
         saved = json.loads((a.results or store).read_text())
         _SKIP_REASONS.update(saved.get("skip_reasons", {}))
+        for r in saved["results"]:  # fields of the run directories, where they are still there
+            if "keystep_head_epochs" not in r and (a.out / r["size"]).is_dir():
+                r["keystep_head_epochs"] = keystep_epochs(a.out / r["size"])
         save(store, saved["results"], saved["skipped"])
         write_report(saved["results"], saved["skipped"], a.doc, os.cpu_count() or 1)
         return
