@@ -27,7 +27,7 @@ Two worlds (``SynthConfig.world``)
 * ``small`` (``SynthConfig.small()``, the fast tests): the four hand-written scenarios below.
 
 Named sizes (``SynthConfig.named``, ``latmos synth --size``): ``default``, ``small``, and the
-keystep-scale procedure worlds ``full`` (about 1,000 takes, about 20 k annotated train and val
+keystep-scale procedure worlds ``full`` (about 1,000 takes, about 21 k annotated train and val
 segments, as Ego-Exo4D keystep), ``half``, ``quarter`` and ``eighth`` (by takes).
 
 The small world

@@ -74,8 +74,8 @@ class SynthConfig:
         """A named world: ``default`` (the procedure world, the embedded default), ``small`` (the
         fast tests' world), or a size of the keystep benchmark (:data:`SIZES`): ``full`` is the
         procedure world with about 1,000 takes split like Ego-Exo4D keystep (about 580 train, 180
-        val, 240 test takes; about 20 k annotated train and val segments, the real 15,839 + 4,871 raw,
-        of which the benchmark keeps 14,326 + 4,517), and ``half``, ``quarter``, ``eighth`` of its takes."""
+        val, 240 test takes; about 21 k annotated train and val segments, as the real 15,839 + 4,871 raw
+        ones, of which the benchmark keeps 14,326 + 4,517), and ``half``, ``quarter``, ``eighth`` of its takes."""
         if name == "small":
             return cls.small(**overrides)
         if name in ("default", "procedure"):
