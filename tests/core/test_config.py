@@ -75,7 +75,7 @@ def test_unknown_names_and_missing_files(tmp_path):
 def test_model_section_is_task_model_config_minus_data_fields():
     ours = {f.name: f for f in dataclasses.fields(ModelSection)}
     theirs = {f.name: f for f in dataclasses.fields(TaskModelConfig)}
-    assert set(theirs) - set(ours) == {"obs_shape", "meta", "next_vocab"}
+    assert set(theirs) - set(ours) == {"obs_shape", "meta", "next_vocab", "step_classes"}
     for name, f in ours.items():
         assert f.default == theirs[name].default, name
     assert ModelSection().max_len == TaskModelConfig(obs_shape=[1]).max_len
