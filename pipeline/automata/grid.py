@@ -83,19 +83,27 @@ def plan(preset: dict[str, Any], seeds: list[int]) -> list[tuple[str, dict[str, 
     """A preset grid's jobs: ``("baselines" | "cell", keyword arguments)``, seed by seed."""
     jobs: list[tuple[str, dict[str, Any]]] = []
     methods = tuple(preset.get("positive_baselines", S.BASELINE_METHODS))
+    scope = preset.get("cell_tasks") or {}
+
+    def runs(variant: str, backbone: str, task: str) -> bool:
+        """Whether the paper-protocol cell runs: ``cell_tasks`` narrows a variant to the backbones it
+        names, each on its listed tasks; a variant it does not name runs everywhere."""
+        return variant not in scope or task in scope[variant].get(backbone, ())
+
     for seed in seeds:
         for task in preset["tasks"]:
             jobs.append(("baselines", dict(task=task, variant="base", seed=seed, protocol="paper",
                                            rank_factors=tuple(preset["rank_factors"]))))
             for v in preset["table2_variants"]:
-                jobs.append(("baselines", dict(task=task, variant=v, seed=seed, protocol="paper",
-                                               rank_factors=(preset["table2_rank_factor"],))))
+                if any(runs(v, bb, task) for bb in preset["backbones"]):
+                    jobs.append(("baselines", dict(task=task, variant=v, seed=seed, protocol="paper",
+                                                   rank_factors=(preset["table2_rank_factor"],))))
             for bb in preset["backbones"]:
-                for hf in preset["hidden_factors"]:
+                for hf in preset["hidden_factors"] if runs("base", bb, task) else ():
                     jobs.append(("cell", dict(task=task, variant="base", backbone=bb, hidden_factor=hf, seed=seed,
                                               protocol="paper",
                                               extract=bool(preset["extract"]) and hf == max(preset["hidden_factors"]))))
-                for v in preset["table2_variants"]:
+                for v in [v for v in preset["table2_variants"] if runs(v, bb, task)]:
                     ext = bool(preset["extract"]) and bb in preset.get("table2_extract", {}).get(v, ())
                     distil = ext and bb in preset.get("table2_distil", {}).get(v, ())
                     jobs.append(("cell", dict(task=task, variant=v, backbone=bb,

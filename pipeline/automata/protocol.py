@@ -44,15 +44,22 @@ def _no_wall_clock(name: str, train: S.TrainOverrides) -> None:
 
 @dataclass(frozen=True)
 class LatmosLearner:
-    """The LATMOS cells: backbones, sizes (hidden size = factor × the task's states), learners of the
-    positive protocol, the paper-protocol training budget (``train``) and whether cells extract."""
+    """The LATMOS cells: backbones, the one ``recommended`` (declared before the held-out run), sizes
+    (hidden size = factor × the task's states), the learner of the positive protocol, the
+    paper-protocol training budget (``train``), whether cells extract, and ``scope``: which
+    paper-protocol cells run (a compute budget) — variant (``base`` or one of ``data.variants``) ->
+    backbone -> how many of the suite's tasks, the first ones in suite order (0 = every task); a
+    variant in ``scope`` runs only the backbones it names, and every variant of ``data.variants``
+    must be named (an empty ``scope`` runs everything)."""
 
     backbones: list[str] = MISSING
+    recommended: str = MISSING
     hidden_factor: float = MISSING
     positive_hidden_factor: float = MISSING
     positive_objectives: list[str] = MISSING
     extract: bool = MISSING
     train: S.TrainOverrides = MISSING
+    scope: dict[str, dict[str, int]] = MISSING
 
     def validate(self) -> None:
         for name, values, allowed in (("backbones", self.backbones, BACKBONES),
@@ -61,8 +68,16 @@ class LatmosLearner:
             if bad or not values:
                 raise LatmosConfigError(f"{name}: {bad[0]!r} is not one of {', '.join(allowed)}" if bad
                                         else f"{name}: empty")
+        if self.recommended not in self.backbones:
+            raise LatmosConfigError(f"recommended: {self.recommended!r} is not one of the backbones")
         if self.hidden_factor <= 0 or self.positive_hidden_factor <= 0:
             raise LatmosConfigError("hidden_factor: must be > 0")
+        for v, by_bb in self.scope.items():
+            for bb, n in by_bb.items():
+                if bb not in self.backbones:
+                    raise LatmosConfigError(f"scope.{v}: {bb!r} is not one of the backbones")
+                if n < 0:
+                    raise LatmosConfigError(f"scope.{v}.{bb}: a number of tasks, >= 0 (0 = every task)")
         _no_wall_clock("train", self.train)
 
 
@@ -140,6 +155,17 @@ class Protocol:
             raise LatmosConfigError("seeds: distinct non-negative run seeds, at least one")
         _no_wall_clock("settings.positive_train", self.settings.positive_train)
         _no_wall_clock("settings.next_train", self.settings.next_train)
+        if self.data.positive and len(self.latmos.positive_objectives) != 1:
+            raise LatmosConfigError("latmos.positive_objectives: name the one positive-protocol learner the goal is "
+                                    "judged on (declared before the run)")
+        if self.latmos.scope:
+            for v in self.latmos.scope:
+                if v != "base" and v not in self.data.variants:
+                    raise LatmosConfigError(f"latmos.scope.{v}: neither base nor one of data.variants")
+            left = [v for v in self.data.variants if v not in self.latmos.scope]
+            if left:
+                raise LatmosConfigError(f"latmos.scope: says nothing of variant {left[0]!r} (name every variant "
+                                        "of data.variants, with the backbones that run it)")
 
 
 def protocol_names() -> list[str]:
@@ -163,18 +189,20 @@ def protocol_suites(p: Protocol) -> dict[str, Suite]:
 
 
 def protocol_preset(p: Protocol, tasks: list[str]) -> S.Preset:
-    """The grid of protocol ``p`` on ``tasks`` (one suite's): every backbone on every task, base and
-    the variants at ``latmos.hidden_factor``, the positive protocol (if ``data.positive``) with every
-    learner, the baselines on every cell's data, with the protocol's settings."""
+    """The grid of protocol ``p`` on ``tasks`` (one suite's, in suite order): the backbones on base and
+    the variants at ``latmos.hidden_factor`` as far as ``latmos.scope`` says, the positive protocol
+    (if ``data.positive``) with its learner, the baselines on every cell's data, with the protocol's
+    settings."""
     lt, bl, d = p.latmos, p.baselines, p.data
     settings = dataclasses.replace(p.settings, alergia_eps=bl.alergia_eps, spectral_basis=bl.spectral_basis)
+    cell_tasks = {v: {bb: list(tasks[:n] if n else tasks) for bb, n in by_bb.items()} for v, by_bb in lt.scope.items()}
     preset = S.Preset(
         tasks=list(tasks), backbones=list(lt.backbones), hidden_factors=[lt.hidden_factor],
         rank_factors=[bl.spectral_rank_factor], table2_variants=list(d.variants),
         table2_hidden_factor=lt.hidden_factor, table2_rank_factor=bl.spectral_rank_factor,
         positive_tasks=list(tasks) if d.positive else [], positive_backbones=list(lt.backbones),
         positive_hidden_factor=lt.positive_hidden_factor, positive_objectives=list(lt.positive_objectives),
-        positive_baselines=list(bl.methods), extract=lt.extract,
+        positive_baselines=list(bl.methods), extract=lt.extract, cell_tasks=cell_tasks,
         data=S.DataOverrides(n_train=d.n_train, n_test=d.n_test, max_len=d.max_len), train=lt.train,
         settings=settings)
     preset.validate()

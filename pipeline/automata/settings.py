@@ -180,6 +180,10 @@ class Preset:
     train: TrainOverrides = TrainOverrides()
     #: of the extraction cells, those that also train the model on the guarded automaton (guard distillation)
     table2_distil: dict[str, list[str]] = field(default_factory=dict)
+    #: paper-protocol cells narrowed to a subset (a compute budget): variant (``base`` or a Table II
+    #: variant) -> backbone -> the tasks it runs on; a variant named here runs only the backbones it
+    #: names, a variant not named runs every backbone on every task
+    cell_tasks: dict[str, dict[str, list[str]]] = field(default_factory=dict)
     settings: Settings = Settings()
 
     def validate(self) -> None:
@@ -196,6 +200,15 @@ class Preset:
             for v in table:
                 if v not in self.table2_variants:
                     raise LatmosConfigError(f"{name}: variant {v!r} is not in table2_variants")
+        for v, by_bb in self.cell_tasks.items():
+            if v != "base" and v not in self.table2_variants:
+                raise LatmosConfigError(f"cell_tasks: variant {v!r} is neither base nor in table2_variants")
+            for bb, tasks in by_bb.items():
+                if bb not in self.backbones:
+                    raise LatmosConfigError(f"cell_tasks.{v}: {bb!r} is not one of the backbones")
+                bad = [t for t in tasks if t not in self.tasks]
+                if bad:
+                    raise LatmosConfigError(f"cell_tasks.{v}.{bb}: {bad[0]!r} is not one of the tasks")
         TrainConfig(**overrides(self.train))  # the overrides make a valid training config
 
     def grid(self) -> dict[str, Any]:
@@ -204,7 +217,7 @@ class Preset:
         order = ["tasks", "backbones", "hidden_factors", "rank_factors", "table2_variants", "table2_hidden_factor",
                  "table2_rank_factor", "table2_extract", "positive_tasks", "positive_backbones",
                  "positive_hidden_factor", "positive_objectives", "positive_baselines", "extract", "data", "train",
-                 "table2_distil"]
+                 "table2_distil"] + (["cell_tasks"] if self.cell_tasks else [])
         out = {k: d[k] for k in order}
         out["data"], out["train"] = overrides(self.data), overrides(self.train)
         return {k: (dict(v) if isinstance(v, dict) else list(v) if isinstance(v, list) else v) for k, v in out.items()}

@@ -45,6 +45,13 @@ def _base(cells: Cells) -> Cells:
     return select(cells, variant="base", protocol="paper")
 
 
+def _subset(cells: Cells, backbone: str, tasks: list[str]) -> str:
+    """A row label's note when a backbone's cells cover only some of the tasks (a protocol's scope):
+    its mean is then over those tasks only."""
+    n = len({c["task"] for c in cells if c.get("model") == f"latmos-{backbone}"})
+    return f" ({n} of {len(tasks)} tasks)" if 0 < n < len(tasks) else ""
+
+
 def table1(cells: Cells, spec: dict[str, Any]) -> str:
     """Table I: base variant, paper protocol, mean over tasks, by hidden / rank factor."""
     hfs, tasks = spec["hidden_factors"], spec["tasks"]
@@ -61,7 +68,7 @@ def table1(cells: Cells, spec: dict[str, Any]) -> str:
     lines.append("| RPNI (aalpy, true labels; reference) | " + " | ".join([ms(avg(rp))] * len(hfs)) + " |")
     for bb in spec["backbones"]:
         row = [ms(avg(select(base, model=f"latmos-{bb}", hidden_factor=hf))) for hf in hfs]
-        lines.append(f"| LATMOS ({bb}), hidden factor | " + " | ".join(row) + " |")
+        lines.append(f"| LATMOS ({bb}), hidden factor{_subset(base, bb, tasks)} | " + " | ".join(row) + " |")
     secs = [c["train_seconds"] for c in base if c["model"].startswith("latmos")]
     if secs:
         lines += ["", f"LATMOS train seconds per cell: median {np.median(secs):.1f}, max {np.max(secs):.1f} "
@@ -120,7 +127,9 @@ def table2(cells: Cells, spec: dict[str, Any]) -> str:
     for bb in spec["backbones"]:
         vals = [mean_std(avg_over_tasks(select(paper, variant=v, model=f"latmos-{bb}", hidden_factor=hf2)))
                 for v in variants]
-        lines.append(f"| LATMOS ({bb}) | " + " | ".join(vals) + " |")
+        notes = [_subset(select(paper, variant=v), bb, spec["tasks"]) for v in variants]
+        note = next((n for n in notes if n), "")
+        lines.append(f"| LATMOS ({bb}){note} | " + " | ".join(vals) + " |")
         for label, pick in _T2_DERIVED:
             vals = [mean_std(avg_over_tasks([{"seed": c["seed"], "accuracy": pick(c)}
                                              for c in select(paper, variant=v, model=f"latmos-{bb}", hidden_factor=hf2)

@@ -35,7 +35,8 @@ def _tiny(n_heldout_states: int = 4) -> dict:
     raw = _v1()
     raw["seeds"] = [0]
     raw["data"] = {"n_train": 24, "n_test": 24, "max_len": 5, "variants": [], "positive": False}
-    raw["latmos"].update(backbones=["gru"], hidden_factor=1, train={"epochs": 1, "max_seconds": math.inf})
+    raw["latmos"].update(backbones=["gru"], recommended="gru", hidden_factor=1, scope={},
+                         train={"epochs": 1, "max_seconds": math.inf})
     raw["baselines"]["methods"] = ["alergia", "rpni"]
     raw["suites"] = {"tuning": {"seed": 5, "n_random": 2, "n_patterns": 0, "max_states": 4},
                      "heldout": {"seed": 6, "n_random": 30, "n_patterns": 0, "max_states": n_heldout_states}}
@@ -70,6 +71,14 @@ def test_digest_changes_with_any_setting(tmp_path):
     (lambda r: r["settings"]["positive_train"].update(max_seconds=600.0), "positive_train.max_seconds"),
     (lambda r: r["suites"]["heldout"].update(n_random=5), "heldout.n_random"),         # under 30 held-out tasks
     (lambda r: r["latmos"].update(backbones=["lstm"]), "backbones"),
+    (lambda r: r["latmos"].pop("recommended"), "recommended"),                         # declared before the run
+    (lambda r: r["latmos"].update(recommended="lstm"), "recommended"),
+    (lambda r: r["data"].update(positive=True) or r["latmos"].update(positive_objectives=["accept", "next"]),
+     "positive_objectives"),                                                          # one positive learner
+    (lambda r: r["latmos"].update(scope={"noisy-0.3": {"gru": 0}}), "scope.noisy-0.3"),  # a variant not run
+    (lambda r: r["latmos"].update(scope={"base": {"lstm": 3}}), "scope.base"),
+    (lambda r: r["latmos"].update(scope={"base": {"gru": 0}}) or r["data"].update(variants=["noisy-0.1"]),
+     "noisy-0.1"),                                                                    # a variant left unsaid
 ])
 def test_bad_protocol_is_one_line_naming_the_key(tmp_path, edit, key):
     raw = _v1()
@@ -78,6 +87,26 @@ def test_bad_protocol_is_one_line_naming_the_key(tmp_path, edit, key):
         load_protocol(str(_write(tmp_path, raw)))
     msg = str(e.value)
     assert key in msg and "\n" not in msg and "p.yaml" in msg, msg
+
+
+def test_scope_narrows_the_grid_to_the_first_tasks(tmp_path):
+    """``latmos.scope``: a variant runs the backbones it names, each on the suite's first n tasks (0 = all)."""
+    from pipeline.automata.grid import plan
+
+    raw = _tiny()
+    raw["data"]["variants"] = ["noisy-0.1"]
+    raw["latmos"].update(backbones=["gru", "attention"], scope={"base": {"gru": 0, "attention": 1},
+                                                                "noisy-0.1": {"gru": 2}})
+    tasks = ["random-4-2-s0", "random-5-2-s1", "random-6-2-s2"]
+    preset = protocol_preset(load_protocol(str(_write(tmp_path, raw))), tasks)
+    assert preset.cell_tasks == {"base": {"gru": tasks, "attention": tasks[:1]}, "noisy-0.1": {"gru": tasks[:2]}}
+    jobs = plan(preset.grid(), [0])
+    cells = {(kw["variant"], kw["backbone"], kw["task"]) for kind, kw in jobs if kind == "cell"}
+    assert cells == {("base", "gru", t) for t in tasks} | {("base", "attention", tasks[0])} | {
+        ("noisy-0.1", "gru", t) for t in tasks[:2]}
+    noisy_rows = [kw["task"] for kind, kw in jobs if kind == "baselines" and kw["variant"] == "noisy-0.1"]
+    assert noisy_rows == tasks[:2]  # baselines where some LATMOS cell has that data
+    assert sum(kind == "baselines" and kw["variant"] == "base" for kind, kw in jobs) == 3
 
 
 def test_suite_verb_lists_and_saves(tmp_path, capsys):

@@ -14,11 +14,13 @@ data:
   positive: true
 latmos:
   backbones: [attention, gru, ssm]
+  recommended: attention
   hidden_factor: 4
   positive_hidden_factor: 4
-  positive_objectives: [accept, next]
+  positive_objectives: [next]
   extract: false
   train: {epochs: 80, patience: 10, lr: 0.003, batch_size: 64, weight_decay: 0.0, max_seconds: .inf}
+  scope: {}
 baselines:
   methods: [alergia, spectral, rpni]
   alergia_eps: 0.05

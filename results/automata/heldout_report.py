@@ -1,0 +1,124 @@
+"""The held-out run's headline tables and goal lines, read off the ``results.json`` that
+``latmos automata run --protocol v1 --suite heldout --out DIR`` writes; prints Markdown (the
+results README quotes it).
+
+    python results/automata/heldout_report.py DIR/results.json > results/automata/heldout_v1.md
+
+Every mean is over tasks per seed, then mean ± std over the seeds; a backbone that the protocol's
+``scope`` runs on fewer tasks is compared with the others on exactly its tasks.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections import defaultdict
+
+import numpy as np
+
+from pipeline.automata.tables import avg_over_tasks, mean_std, select
+from pipeline.core.io import read_json
+
+BASELINES = [("ALERGIA", dict(model="alergia", symbolize="exact")),
+             ("Sp-Learn", dict(model="spectral", symbolize="exact")),
+             ("RPNI (true labels; reference)", dict(model="rpni", symbolize="exact"))]
+THRESHOLDED = [("ALERGIA, thresholded obs", dict(model="alergia", symbolize="threshold")),
+               ("Sp-Learn, thresholded obs", dict(model="spectral", symbolize="threshold")),
+               ("RPNI (true labels), thresholded obs", dict(model="rpni", symbolize="threshold"))]
+
+
+def _on(cells, tasks):
+    return [c for c in cells if c["task"] in tasks]
+
+
+def _per_task_mean(cells) -> dict[str, float]:
+    by = defaultdict(list)
+    for c in cells:
+        by[c["task"]].append(c["accuracy"])
+    return {t: float(np.mean(v)) for t, v in by.items()}
+
+
+def _table(title: str, cells, rows, tasks, keys=("accuracy", "accuracy_unseen_prefix", "test_prefix_of_train")):
+    out = [title, "", "| model | tasks | accuracy | accuracy, test sequences not a prefix of a training walk | "
+           "share of test sequences that are such a prefix |", "|---|---|---|---|---|"]
+    for label, sel in rows:
+        got = _on(select(cells, **sel), tasks)
+        if got:
+            vals = [mean_std(avg_over_tasks(got, k)) for k in keys]
+            out.append(f"| {label} | {len({c['task'] for c in got})} | " + " | ".join(vals) + " |")
+    return out + [""]
+
+
+def main(path: str) -> int:
+    res = read_json(path)
+    cells = [c for c in res["cells"] if c.get("protocol") == "paper"]
+    proto = res["protocol"]["protocol"]
+    lt = proto["latmos"]
+    rec, hf = lt["recommended"], lt["hidden_factor"]
+    info = {t["name"]: t for t in res["suite"]["tasks"]}
+    tasks = list(info)
+    base = select(cells, variant="base")
+    latmos_rows = [(f"LATMOS ({bb}), hidden factor {hf:g}", dict(model=f"latmos-{bb}")) for bb in lt["backbones"]]
+    out = [f"# Held-out run: protocol v{proto['version']} (digest {res['protocol']['digest'][:12]}), "
+           f"suite heldout ({len(tasks)} tasks), seeds {', '.join(map(str, proto['seeds']))}", "",
+           f"Recommended backbone (declared in the protocol before the run): {rec}. Sequence-level accuracy, "
+           "paper protocol; mean over tasks per seed, mean ± std over seeds. Overlap columns: "
+           "`accuracy_unseen_prefix` and `test_prefix_of_train` (per cell, then averaged the same way).", ""]
+    out += _table(f"## Base, every task of the suite ({rec} and the baselines)", base,
+                  [r for r in latmos_rows if r[1]["model"] == f"latmos-{rec}"] + BASELINES, tasks)
+    for kind in ("random", "pattern"):
+        sub = [t for t in tasks if info[t]["kind"] == kind]
+        out += _table(f"### Base, the {kind} tasks only ({len(sub)})", base,
+                      [r for r in latmos_rows if r[1]["model"] == f"latmos-{rec}"] + BASELINES, sub)
+    for bb in lt["backbones"]:
+        if bb == rec:
+            continue
+        sub = sorted({c["task"] for c in select(base, model=f"latmos-{bb}")}, key=tasks.index)
+        if sub:
+            out += _table(f"## Base, the backbones compared on the {len(sub)} tasks {bb} ran on "
+                          f"({', '.join(sub)})", base, latmos_rows + BASELINES, sub)
+    for v in proto["data"]["variants"]:
+        vc = select(cells, variant=v)
+        sub = sorted({c["task"] for c in vc if c["model"].startswith("latmos")}, key=tasks.index)
+        if sub:
+            out += _table(f"## {v}, on the {len(sub)} tasks the protocol runs it on", vc,
+                          latmos_rows + BASELINES + THRESHOLDED, sub)
+    # per task, the recommended backbone against RPNI
+    pt = _per_task_mean(select(base, model=f"latmos-{rec}"))
+    pr = _per_task_mean(select(base, model="rpni", symbolize="exact"))
+    out += [f"## Per task, base ({rec} mean over seeds; RPNI)", "", "| task | kind | states | atoms | "
+            f"{rec} | RPNI |", "|---|---|---|---|---|---|"]
+    for t in tasks:
+        if t in pt:
+            i = info[t]
+            out.append(f"| {t} | {i['kind']} | {i['n_states']} | {i['n_atoms']} | {pt[t]:.3f} | {pr.get(t, float('nan')):.3f} |")
+    secs = [c["train_seconds"] for c in cells if c["model"].startswith("latmos")]
+    out += ["", f"LATMOS train seconds per cell (one torch thread, shared 2-core machine under load): median "
+            f"{np.median(secs):.1f}, max {np.max(secs):.1f}, {len(secs)} cells; by backbone: " + ", ".join(
+                f"{bb} median {np.median(s):.1f} / max {np.max(s):.1f}" for bb in lt["backbones"]
+                if (s := [c["train_seconds"] for c in cells if c["model"] == f"latmos-{bb}"])), ""]
+    # the goals, plainly
+    rb = select(base, model=f"latmos-{rec}")
+    mean_base = float(np.mean(avg_over_tasks(rb))) if rb else float("nan")
+    small = {t: a for t, a in pt.items() if info[t]["n_states"] <= 10}
+    worst = min(small, key=small.get) if small else None
+    below = sorted(t for t, a in small.items() if a < 0.95)
+    noisy = select(cells, variant="noisy-0.1", model=f"latmos-{rec}")
+    mean_noisy = float(np.mean(avg_over_tasks(noisy))) if noisy else None
+    over = [c for c in rb if c["train_seconds"] > 60]
+    met = lambda ok: "met" if ok else "missed"  # noqa: E731
+    out += ["## Goals (issue 24), on this held-out run", "",
+            f"- base, {rec}, mean ≥ 0.99: {mean_base:.3f} — {met(mean_base >= 0.99)};",
+            f"- base, {rec}, ≥ 0.95 on every DFA with ≤ 10 states (mean over seeds): worst {worst} "
+            f"{small[worst]:.3f}, {len(below)} of {len(small)} below 0.95 — {met(not below)};" if worst else
+            "- ≤ 10-state DFAs: none",
+            (f"- noisy-0.1, {rec}, mean ≥ 0.95 (on the {len({c['task'] for c in noisy})} tasks run): "
+             f"{mean_noisy:.3f} — {met(mean_noisy >= 0.95)};") if noisy else "- noisy-0.1: not run;",
+            f"- each cell ≤ 60 s: {len(over)} of {len(rb)} base {rec} cells over 60 s train time (under load) — "
+            f"{met(not over)};"]
+    out.append("")
+    print("\n".join(out))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1]))

@@ -1,0 +1,110 @@
+"""Tuning of protocol v1's learners on its tuning suite (never the held-out suite): a small declared
+grid with the same number of configurations per method, paper protocol, base variant, run seed 0,
+on four tasks of the tuning suite. Cells are cached by their spec hash under ``OUT/cells``; the record
+(every cell, the per-configuration means, cell seconds) goes to ``tuning_v1.json`` next to this file.
+
+    python results/automata/tuning_v1.py [OUT]        # default runs/automata-tuning-v1
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pipeline.automata.cell import run_baselines_spec, run_spec
+from pipeline.automata.grid import cached, cell_id, short_id
+from pipeline.automata.protocol import load_protocol, protocol_digest, protocol_suites
+from pipeline.automata.spec import resolve_baselines, resolve_cell, resolve_task
+from pipeline.core.io import atomic_write_json
+
+#: four tuning-suite tasks spanning 4-16 states and 1-3 atoms (chosen from the suite listing, before any run)
+TASKS = ["random-4-1-s2042843476", "random-9-2-s207383185", "random-12-3-s2141682498", "random-16-1-s605502783"]
+SEED = 0
+#: four configurations per method
+LATMOS_GRID = [(hf, ep) for hf in (4, 8) for ep in (40, 80)]
+ALERGIA_EPS = [0.01, 0.05, 0.5, 1.5]
+#: ranks stay below the Hankel matrix's smaller dimension (rank factor 4 fails on a 16-state 1-atom task: 64 > 51)
+SPECTRAL_RANK_FACTORS = [0.5, 1, 1.5, 2]
+#: the backbones tuned. The SSM is left out for compute: one of its cells took 68.5 s against 19.8 s
+#: (GRU) and 21.6 s (attention) at the same settings (random-9-2, factor 4, 80 epochs), and the whole
+#: study had about one CPU core for 100 minutes (docs/automata_tuning.md#protocol-v1)
+BACKBONE_ORDER = ["gru", "attention"]
+
+
+def main(out: str = "runs/automata-tuning-v1") -> dict:
+    torch.set_num_threads(1)
+    p = load_protocol("v1")
+    suite = protocol_suites(p)["tuning"]
+    assert all(t in suite.names() for t in TASKS), "a tuning task is not in the tuning suite"
+    out_p = Path(out)
+    base_train = {k: v for k, v in vars(p.latmos.train).items() if v is not None}
+    data = {"n_train": p.data.n_train, "n_test": p.data.n_test, "max_len": p.data.max_len}
+    rows: list[dict] = []
+    record_path = Path(__file__).with_name("tuning_v1.json")
+
+    def save() -> None:
+        atomic_write_json(record_path, {"protocol": "v1", "protocol_digest": protocol_digest(p), "tasks": TASKS,
+                                        "seed": SEED, "variant": "base", "protocol_kind": "paper",
+                                        "latmos_grid": LATMOS_GRID, "alergia_eps": ALERGIA_EPS,
+                                        "spectral_rank_factors": SPECTRAL_RANK_FACTORS,
+                                        "summary": summarise(rows), "rows": rows})
+
+    # baselines: ALERGIA at each eps (a setting), Sp-Learn at each rank factor, RPNI
+    for eps in ALERGIA_EPS:
+        st = __import__("dataclasses").replace(p.settings, alergia_eps=eps, spectral_basis=p.baselines.spectral_basis)
+        for task in TASKS:
+            cs, _ = resolve_baselines(task, "base", SEED, "paper", tuple(SPECTRAL_RANK_FACTORS), data=data,
+                                      methods=("alergia", "spectral", "rpni"), settings=st)
+            cid = short_id(cell_id("baselines", task=task, eps=eps, spec=cs.digest()[:16]))
+            got = cached(out_p, cid, lambda cs=cs: {"spec": cs.to_dict(), "rows": run_baselines_spec(
+                cs, resolve_task(cs.task))}, spec=cs.to_dict())
+            for r in got["rows"]:
+                if r["model"] == "alergia":
+                    rows.append({"method": "alergia", "config": f"eps={eps}", **_keep(r)})
+                elif eps == ALERGIA_EPS[0]:
+                    cfg = f"rank_factor={r['rank_factor']:g}" if r["model"] == "spectral" else "-"
+                    rows.append({"method": r["model"], "config": cfg, **_keep(r)})
+    save()
+    for bb in BACKBONE_ORDER:
+        for hf, ep in LATMOS_GRID:
+            for task in TASKS:
+                cs, dfa = resolve_cell(task, "base", bb, hf, SEED, "paper", data=data,
+                                       train={**base_train, "epochs": ep}, settings=p.settings)
+                cid = short_id(cell_id("cell", task=task, backbone=bb, hf=hf, epochs=ep, spec=cs.digest()[:16]))
+                t0 = time.perf_counter()
+                r = cached(out_p, cid, lambda cs=cs, dfa=dfa: run_spec(cs, dfa), spec=cs.to_dict())
+                rows.append({"method": f"latmos-{bb}", "config": f"hidden_factor={hf:g},epochs={ep}", **_keep(r),
+                             "epochs_run": r["epochs"], "stopped": r["stopped"], "final_loss": r["final_loss"]})
+                print(f"{bb} hf={hf} ep={ep} {task}: acc {r['accuracy']:.3f} train {r['train_seconds']:.1f}s "
+                      f"(lookup {time.perf_counter() - t0:.1f}s)", flush=True)
+                save()
+    save()
+    return summarise(rows)
+
+
+def _keep(r: dict) -> dict:
+    return {k: r.get(k) for k in ("task", "accuracy", "step_accuracy", "accuracy_unseen_prefix",
+                                  "test_prefix_of_train", "train_seconds")}
+
+
+def summarise(rows: list[dict]) -> list[dict]:
+    """Mean sequence accuracy (and mean train seconds) per method and configuration over the tasks."""
+    out = []
+    for key in dict.fromkeys((r["method"], r["config"]) for r in rows):
+        rs = [r for r in rows if (r["method"], r["config"]) == key]
+        out.append({"method": key[0], "config": key[1], "n_tasks": len(rs),
+                    "mean_accuracy": float(np.mean([r["accuracy"] for r in rs])),
+                    "min_accuracy": float(np.min([r["accuracy"] for r in rs])),
+                    "mean_train_seconds": float(np.mean([r["train_seconds"] or 0.0 for r in rs])),
+                    "per_task": {r["task"]: round(r["accuracy"], 4) for r in rs}})
+    return out
+
+
+if __name__ == "__main__":
+    for s in main(*sys.argv[1:]):
+        print(f"{s['method']:18s} {s['config']:28s} mean {s['mean_accuracy']:.3f} min {s['min_accuracy']:.3f} "
+              f"train {s['mean_train_seconds']:.1f}s  {s['per_task']}")
