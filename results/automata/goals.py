@@ -30,7 +30,7 @@ def main(path: str) -> int:
     res = read_json(path)
     cells = res["cells"]
     lat = [c for c in cells if str(c.get("model", "")).startswith("latmos")]
-    out = ["## Goals (tuned on the benchmark's own tasks; see README)", ""]
+    out = ["## Goals (tuned on the benchmark's own tasks; see pre_protocol.md)", ""]
 
     def sel(**kw):
         return [c for c in lat if all(c.get(k) == v for k, v in kw.items())]

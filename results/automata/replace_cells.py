@@ -6,7 +6,7 @@ folders may split the work), and this script puts them in place of the rows they
 by task, variant, protocol, seed and hidden factor; every old row must be replaced exactly once and
 every new cell used — then rewrites ``results.json`` (atomically) and the tables with the
 benchmark's own :func:`write_tables` into ``--tables`` (the Markdown and the plot; pasting them into
-``results/automata/README.md`` stays a hand step). It prints the positive-only table (with ``--variant``, which
+``results/automata/pre_protocol.md`` stays a hand step). It prints the positive-only table (with ``--variant``, which
 replaces only that variant's rows of the learner, Table II).
 
     python results/automata/replace_cells.py --model latmos-gru-next --tables /tmp/tables DIR1 DIR2

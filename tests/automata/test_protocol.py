@@ -45,13 +45,15 @@ def _tiny(n_heldout_states: int = 4) -> dict:
 
 def test_v1_loads_with_epoch_budgets_and_a_stable_digest():
     p = load_protocol("v1")
-    assert p.version == 1 and p.latmos.backbones == ["attention", "gru", "ssm"]
+    assert p.version == 1 and p.latmos.recommended in p.latmos.backbones
     assert protocol_digest(p) == protocol_digest(load_protocol("v1"))
     for train in (p.latmos.train, p.settings.positive_train, p.settings.next_train):
         assert train.epochs >= 1 and math.isinf(train.max_seconds)
     preset = protocol_preset(p, ["random-5-2-s0"])
     assert preset.settings.alergia_eps == p.baselines.alergia_eps and preset.backbones == p.latmos.backbones
-    assert preset.positive_tasks == ["random-5-2-s0"]
+    assert preset.positive_tasks == (["random-5-2-s0"] if p.data.positive else [])
+    # the recommended backbone runs base on every task of a suite (scope 0 = every task)
+    assert p.latmos.scope["base"][p.latmos.recommended] == 0
 
 
 def test_digest_changes_with_any_setting(tmp_path):
