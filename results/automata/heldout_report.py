@@ -3,15 +3,19 @@
 results README quotes it).
 
     python results/automata/heldout_report.py DIR/results.json > results/automata/heldout_v1.md
+    python results/automata/heldout_report.py DIR [v1]   # an unfinished run: its cached cells only
 
 Every mean is over tasks per seed, then mean ± std over the seeds; a backbone that the protocol's
-``scope`` runs on fewer tasks is compared with the others on exactly its tasks.
+``scope`` runs on fewer tasks is compared with the others on exactly its tasks. Only the seeds on
+which the recommended backbone has every task are averaged; an unfinished seed is named.
 """
 
 from __future__ import annotations
 
 import sys
+import tempfile
 from collections import defaultdict
+from pathlib import Path
 
 import numpy as np
 
@@ -38,28 +42,51 @@ def _per_task_mean(cells) -> dict[str, float]:
 
 
 def _table(title: str, cells, rows, tasks, keys=("accuracy", "accuracy_unseen_prefix", "test_prefix_of_train")):
-    out = [title, "", "| model | tasks | accuracy | accuracy, test sequences not a prefix of a training walk | "
-           "share of test sequences that are such a prefix |", "|---|---|---|---|---|"]
+    out = []
     for label, sel in rows:
         got = _on(select(cells, **sel), tasks)
         if got:
             vals = [mean_std(avg_over_tasks(got, k)) for k in keys]
             out.append(f"| {label} | {len({c['task'] for c in got})} | " + " | ".join(vals) + " |")
-    return out + [""]
+    if not out:
+        return []
+    return [title, "", "| model | tasks | accuracy | accuracy, test sequences not a prefix of a training walk | "
+            "share of test sequences that are such a prefix |", "|---|---|---|---|---|", *out, ""]
 
 
-def main(path: str) -> int:
-    res = read_json(path)
+def _from_cache(out: str, protocol: str) -> dict:
+    """The results of an unfinished held-out run in ``out``, from its cached cells (nothing computed)."""
+    from pipeline.automata.grid import run_benchmark
+    from pipeline.automata.protocol import describe, load_protocol, protocol_preset, protocol_suites
+
+    p = load_protocol(protocol)
+    s = protocol_suites(p)["heldout"]
+    with tempfile.TemporaryDirectory() as tmp:  # the tables go here, the run's directory stays as it is
+        (Path(tmp) / "cells").symlink_to(Path(out).resolve() / "cells")
+        res = run_benchmark(protocol_preset(p, s.names()), p.seeds, tmp, progress=False, cached_only=True)
+    return {**res, "protocol": describe(p), "suite": s.to_dict()}
+
+
+def main(path: str, protocol: str = "v1") -> int:
+    res = _from_cache(path, protocol) if Path(path).is_dir() else read_json(path)
     cells = [c for c in res["cells"] if c.get("protocol") == "paper"]
     proto = res["protocol"]["protocol"]
     lt = proto["latmos"]
     rec, hf = lt["recommended"], lt["hidden_factor"]
     info = {t["name"]: t for t in res["suite"]["tasks"]}
     tasks = list(info)
+    done = [s for s in proto["seeds"] if len({c["task"] for c in cells if c["seed"] == s
+                                              and c["model"] == f"latmos-{rec}" and c["variant"] == "base"}) == len(tasks)]
+    partial = [s for s in proto["seeds"] if s not in done]
+    if not done:
+        print(f"no seed has every task of the recommended backbone {rec} yet", file=sys.stderr)
+        return 1
+    cells = [c for c in cells if c["seed"] in done]
     base = select(cells, variant="base")
     latmos_rows = [(f"LATMOS ({bb}), hidden factor {hf:g}", dict(model=f"latmos-{bb}")) for bb in lt["backbones"]]
     out = [f"# Held-out run: protocol v{proto['version']} (digest {res['protocol']['digest'][:12]}), "
-           f"suite heldout ({len(tasks)} tasks), seeds {', '.join(map(str, proto['seeds']))}", "",
+           f"suite heldout ({len(tasks)} tasks), seeds {', '.join(map(str, done))}"
+           + (f" (seed {', '.join(map(str, partial))} unfinished: left out)" if partial else ""), "",
            f"Recommended backbone (declared in the protocol before the run): {rec}. Sequence-level accuracy, "
            "paper protocol; mean over tasks per seed, mean ± std over seeds. Overlap columns: "
            "`accuracy_unseen_prefix` and `test_prefix_of_train` (per cell, then averaged the same way).", ""]
@@ -69,6 +96,10 @@ def main(path: str) -> int:
         sub = [t for t in tasks if info[t]["kind"] == kind]
         out += _table(f"### Base, the {kind} tasks only ({len(sub)})", base,
                       [r for r in latmos_rows if r[1]["model"] == f"latmos-{rec}"] + BASELINES, sub)
+    for n_atoms in sorted({info[t]["n_atoms"] for t in tasks}):
+        sub = [t for t in tasks if info[t]["n_atoms"] == n_atoms and info[t]["kind"] == "random"]
+        out += _table(f"### Base, the random tasks over {n_atoms} atom(s) ({len(sub)}: {2 ** n_atoms} valuations)",
+                      base, [r for r in latmos_rows if r[1]["model"] == f"latmos-{rec}"] + BASELINES, sub)
     for bb in lt["backbones"]:
         if bb == rec:
             continue
@@ -113,12 +144,12 @@ def main(path: str) -> int:
             "- ≤ 10-state DFAs: none",
             (f"- noisy-0.1, {rec}, mean ≥ 0.95 (on the {len({c['task'] for c in noisy})} tasks run): "
              f"{mean_noisy:.3f} — {met(mean_noisy >= 0.95)};") if noisy else "- noisy-0.1: not run;",
-            f"- each cell ≤ 60 s: {len(over)} of {len(rb)} base {rec} cells over 60 s train time (under load) — "
-            f"{met(not over)};"]
+            f"- each cell ≤ 60 s: {len(over)} of {len(rb)} base {rec} cells over 60 s of training (one thread, "
+            f"machine under load, so an upper bound) — {met(not over)};"]
     out.append("")
     print("\n".join(out))
     return 0
 
 
 if __name__ == "__main__":
-    raise SystemExit(main(sys.argv[1]))
+    raise SystemExit(main(*sys.argv[1:]))
