@@ -159,7 +159,7 @@ class Settings:
 class Preset:
     """A benchmark grid (``pipeline/automata/presets/<name>.yaml``): which cells :func:`run_benchmark`
     runs and tables, the data and training overrides of every cell, and the settings they use.
-    The fields up to ``table2_distil`` are the grid (:meth:`grid`, stored as ``results.json["spec"]``)."""
+    The fields up to ``cell_tasks`` are the grid (:meth:`grid`, stored as ``results.json["spec"]``)."""
 
     tasks: list[str]
     backbones: list[str]
