@@ -1,7 +1,9 @@
 """Tuning of protocol v1's learners on its tuning suite (never the held-out suite): a small declared
 grid with the same number of configurations per method, paper protocol, base variant, run seed 0,
 on four tasks of the tuning suite. Cells are cached by their spec hash under ``OUT/cells``; the record
-(every cell, the per-configuration means, cell seconds) goes to ``tuning_v1.json`` next to this file.
+(every cell, the per-configuration means, cell seconds) goes to ``tuning_v1.json`` next to this file;
+its ``protocol_digest`` is the protocol file's when the script ran (the committed record: v1 before
+it was frozen). The cells depend only on the settings this script fixes, so a rerun reads them back.
 
     python results/automata/tuning_v1.py [OUT]        # default runs/automata-tuning-v1
 """
