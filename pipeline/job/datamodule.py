@@ -15,7 +15,7 @@ A batch is a dict::
     accept int64   [B, T]      1 before the deviation, 0 from it on, -100 on padding
     rows   int64   [B, T]      segment-table rows, -1 on padding
     step   int64   [B, T]      key-step class of each row, -100 on padding and unlabelled rows
-                               (only with ``row_labels``)
+                               (only with ``row_labels``; ``n_step`` counts the labelled ones)
     seq    int64   [B]         sequence index in its set
     n_real int                 real steps in the batch (a Python int: no device sync to read it)
 """
@@ -90,7 +90,8 @@ class collate_sequences:  # noqa: N801 - used like a function
         batch = {"obs": obs, "mask": mask_t, "accept": torch.from_numpy(accept), "rows": torch.from_numpy(rows),
                  "seq": torch.tensor([j for j, _, _ in items], dtype=torch.long), "n_real": int(lens.sum())}
         if self.row_labels is not None:
-            batch["step"] = torch.from_numpy(np.where(mask, self.row_labels[np.maximum(rows, 0)], IGNORE))
+            step = np.where(mask, self.row_labels[np.maximum(rows, 0)], IGNORE)
+            batch["step"], batch["n_step"] = torch.from_numpy(step), int((step != IGNORE).sum())
         return batch
 
 

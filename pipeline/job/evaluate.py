@@ -7,8 +7,9 @@
   position prior: late steps are mostly label 0 (every negative is wrong from its deviation on).
 * ``matched_auroc`` — ROC AUC of ``P(accept)`` at each negative's first wrong step against the
   same take's intact execution at the same step (``matched_pairs`` such pairs; a negative whose
-  intact take is shorter is left out). Both classes have the same positions, takes and style, so
-  position, scenario and style shortcuts score 0.5: it measures only what the step itself breaks.
+  intact take is shorter is left out). Both classes have the same positions, so a position
+  prior scores exactly 0.5; on the same-take families (order, skip, repeat) they also share take,
+  scenario and style, so those shortcuts score about 0.5: what is left is what the step breaks.
 * ``positive_step_accuracy`` / ``negative_step_accuracy`` — accuracy on label-1 / label-0 steps.
 * ``detection_delay`` — mean number of steps after the deviation until the first rejection
   (over negatives that are rejected at all), and ``detected`` — the fraction rejected by the end.
@@ -22,6 +23,7 @@ import numpy as np
 import torch
 from sklearn.metrics import roc_auc_score
 
+from pipeline.core.errors import LatmosDataError
 from pipeline.core.model import TaskModel
 from pipeline.core.negatives import step_labels
 from pipeline.job.augment import SequenceSet
@@ -86,6 +88,8 @@ def matched_auroc(p: np.ndarray, seqs: SequenceSet) -> tuple[float, int]:
     neg, pos = np.flatnonzero(seqs.deviation >= 0), np.flatnonzero(seqs.deviation < 0)
     if not len(neg) or not len(pos):
         return float("nan"), 0
+    if len(np.unique(seqs.take[pos])) < len(pos):
+        raise LatmosDataError("matched AUROC: a take has more than one positive in the set")
     positive_of = np.full(int(seqs.take.max()) + 1, -1, dtype=np.int64)
     positive_of[seqs.take[pos]] = pos
     twin = positive_of[seqs.take[neg]]

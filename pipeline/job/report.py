@@ -120,7 +120,7 @@ def _procedure_sections(metrics: dict[str, Any]) -> list[str]:
                   "Each row: the positives of the split plus one family's negatives. LATMOS accepts above 0.5; "
                   "a baseline's threshold is the one that maximises val step accuracy. Matched AUROC: at each "
                   "negative's first wrong step against the same take's intact execution at the same step "
-                  "(position, scenario and style shortcuts score 0.5 there).", "",
+                  "(a position prior scores 0.5 there; on order, skip and repeat so do scenario and style).", "",
                   "| family | method | step acc. | AUROC | matched AUROC | detected | delay | sequences |",
                   "|---|---|---|---|---|---|---|---|"]
         methods = fam[split]

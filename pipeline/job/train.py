@@ -131,8 +131,9 @@ class AcceptanceModule(L.LightningModule):
         w = self.hparams.get("step_loss_weight", 0.0)
         if w > 0 and "step" in batch:
             step_logits = self.model.step_logits(out.latent)
+            # summed over the labelled rows (a host-side count): a batch without any gives 0, not NaN
             step_loss = F.cross_entropy(step_logits.reshape(-1, step_logits.shape[-1]), batch["step"].reshape(-1),
-                                        ignore_index=IGNORE)
+                                        ignore_index=IGNORE, reduction="sum") / max(1, batch["n_step"])
             self.log(f"{stage}/step_loss", step_loss, on_epoch=True, batch_size=_real_steps(batch), sync_dist=True)
             total = loss + w * step_loss
         return out, loss, total
@@ -218,6 +219,13 @@ class RNGStateCallback(L.Callback):
             torch.cuda.set_rng_state_all(st["cuda"])
 
 
+def _config_fields(d: dict[str, Any], where: Path) -> dict[str, Any]:
+    try:
+        return asdict(TaskModelConfig.from_dict(dict(d)))
+    except (LatmosModelError, TypeError) as e:
+        raise LatmosModelError(f"{where}: its model config is unreadable ({str(e).splitlines()[0]})") from None
+
+
 def check_checkpoint(ckpt_path: str | Path, module: L.LightningModule) -> None:
     """Before Lightning sees it: the checkpoint exists, loads with ``weights_only=True`` (no pickled
     code) and holds this module's architecture (same config, same parameter names and shapes)."""
@@ -233,8 +241,9 @@ def check_checkpoint(ckpt_path: str | Path, module: L.LightningModule) -> None:
         raise LatmosModelError(f"{ckpt}: not a loadable Lightning checkpoint (weights_only load refused: {first[:200]})") from None
     if not isinstance(state, dict) or "state_dict" not in state:
         raise LatmosModelError(f"{ckpt}: not a Lightning checkpoint (no state_dict)")
-    theirs = dict((state.get("hyper_parameters") or {}).get("model_config") or {})
-    ours = dict(module.hparams["model_config"])
+    # through the dataclass, so a checkpoint written before a field existed reads with its default
+    theirs = _config_fields((state.get("hyper_parameters") or {}).get("model_config") or {}, ckpt)
+    ours = _config_fields(module.hparams["model_config"], ckpt)
     their_meta, our_meta = theirs.pop("meta", None) or {}, ours.pop("meta", None) or {}
     if theirs != ours:
         diff = sorted(k for k in set(ours) | set(theirs) if theirs.get(k) != ours.get(k))

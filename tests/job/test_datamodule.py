@@ -61,3 +61,12 @@ def test_collate_gathers_row_labels_for_the_step_head():
 def test_step_loss_weight_is_checked():
     with pytest.raises(LatmosConfigError, match="train.step_loss_weight"):
         _check_trainer_config(TrainConfig(step_loss_weight=-1.0))
+
+
+def test_checkpoint_configs_compare_through_the_dataclass(tmp_path):
+    """A checkpoint written before a TaskModelConfig field existed compares equal with its default."""
+    from pipeline.job.train import _config_fields
+
+    old = {"obs_shape": [4], "hidden_dim": 8, "num_layers": 1, "num_heads": 2}
+    assert _config_fields(old, tmp_path) == _config_fields({**old, "step_classes": 0}, tmp_path)
+    assert _config_fields(old, tmp_path) != _config_fields({**old, "step_classes": 3}, tmp_path)

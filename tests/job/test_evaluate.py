@@ -52,3 +52,12 @@ def test_matched_auroc_without_pairs_is_nan():
     seqs = _set([3, 3], [-1, -1], [0, 1])
     auc, n = matched_auroc(np.ones(6), seqs)
     assert n == 0 and np.isnan(auc)
+
+
+def test_matched_auroc_refuses_two_positives_of_one_take():
+    import pytest
+
+    from pipeline.core.errors import LatmosDataError
+
+    with pytest.raises(LatmosDataError, match="more than one positive"):
+        matched_auroc(np.ones(9), _set([3, 3, 3], [-1, -1, 1], [0, 0, 0]))
