@@ -143,15 +143,21 @@ def cmd_tune(args) -> None:
             save()
 
 
-def read_tuning(out: Path, size: str) -> dict:
-    """The tuning results of ``size`` merged over their files (one per tuning run)."""
-    merged: dict = {"chosen": {}, "baselines": {}, "models": {}}
-    for f in sorted(out.glob(f"tune_{size}_*.json")):
+def _merged(out: Path, pattern: str, keys: tuple[str, ...]) -> dict:
+    """The result files ``out/pattern`` (one per run) merged: each of ``keys`` is a dict updated file
+    by file; ``seeds`` and ``env_id`` come from the last file."""
+    merged: dict = {k: {} for k in keys}
+    for f in sorted(out.glob(pattern)):
         d = read_json(f)
         merged["seeds"], merged["env_id"] = d["seeds"], d["env_id"]
-        for k in ("chosen", "baselines", "models"):
+        for k in keys:
             merged[k].update(d[k])
     return merged
+
+
+def read_tuning(out: Path, size: str) -> dict:
+    """The tuning results of ``size`` merged over their files (one per tuning run)."""
+    return _merged(out, f"tune_{size}_*.json", ("chosen", "baselines", "models"))
 
 
 def model_cfg_starts(name: str) -> int:
@@ -228,13 +234,7 @@ def models_obs(models: dict) -> set[str]:
 
 def read_heldout(out: Path, size: str) -> dict:
     """The held-out results of ``size`` merged over their files (one per run)."""
-    merged: dict = {"summary": {}, "training_layouts": {}, "per_seed": {}}
-    for f in sorted(out.glob(f"heldout_{size}_*.json")):
-        d = read_json(f)
-        merged["seeds"], merged["env_id"] = d["seeds"], d["env_id"]
-        for k in ("summary", "training_layouts", "per_seed"):
-            merged[k].update(d[k])
-    return merged
+    return _merged(out, f"heldout_{size}_*.json", ("summary", "training_layouts", "per_seed"))
 
 
 def cmd_scaling(args) -> None:

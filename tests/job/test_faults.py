@@ -103,12 +103,20 @@ def _evaluate(w: World, out: Path, features: Path | None = None, aug: Path | Non
             str(aug or w.aug), "--out", str(out), "--train-dir", str(w.train)]
 
 
+def _copy_once(w: World, name: str, src: Path) -> tuple[Path, bool]:
+    """A copy of ``src`` under the world's scratch dir, made on first use; True when just made."""
+    d = w.path(name)
+    if d.exists():
+        return d, False
+    shutil.copytree(src, d)
+    return d, True
+
+
 def _bad_rows_aug(w: World) -> Path:
     from pipeline.job.augment import read_sequences, write_sequences
 
-    d = w.path("aug_rows")
-    if not d.exists():
-        shutil.copytree(w.aug, d)
+    d, fresh = _copy_once(w, "aug_rows", w.aug)
+    if fresh:
         s = read_sequences(d / "val.parquet")
         s.rows = s.rows + 100_000
         write_sequences(d / "val.parquet", s)
@@ -123,9 +131,8 @@ def _foreign_dir(w: World) -> Path:
 
 
 def _model_with_bad_config(w: World) -> Path:
-    d = w.path("model_badcfg")
-    if not d.exists():
-        shutil.copytree(w.train / "model", d)
+    d, fresh = _copy_once(w, "model_badcfg", w.train / "model")
+    if fresh:
         cfg = json.loads((d / "config.json").read_text())
         cfg["hidden_dim"] = "wide"
         (d / "config.json").write_text(json.dumps(cfg))
