@@ -330,7 +330,7 @@ def run_baselines_spec(spec: CellSpec, dfa: DFA) -> list[dict[str, Any]]:
         base = {"task": dfa.name, "variant": spec.variant, "protocol": protocol, "seed": seed, "symbolize": mode,
                 "n_train": len(bd.train), "n_test": len(bd.test), "vocab": vocab,
                 "test_overlap_raw": bd.info.get("test_overlap_raw"),
-                **{k: bd.info[k] for k in ("novel_frac", "heldout_transitions", "train_max_len") if k in bd.info},
+                **{k: bd.info[k] for k in ("novel_frac", "heldout_transitions", "heldout_edge", "unseen_states", "train_max_len") if k in bd.info},
                 **({"objective": spec.objective} if spec.objective != "accept" else {})}
         runs: list[tuple[str, dict[str, Any], dict[str, Any]]] = []
         if "alergia" in methods:

@@ -15,7 +15,10 @@ the training side of the noisy variants). Every non-empty prefix carries a label
 Variants: ``base``; ``noisy-<var>`` (training observations + N(0, var), test exact); ``novel``
 (a seeded set of (state, valuation) transitions never occurs in training and every test sequence
 takes at least one of them; each held-out valuation belongs to a state-to-state edge that keeps
-other valuations in training, so the test asks the model to generalise an edge's guard).
+other valuations in training, so the test asks the model to generalise an edge's guard);
+``novel-edge`` (the paper's split: one whole state-to-state edge, every valuation on it, never
+occurs in training and every test sequence takes it, so what lies behind it may never have been
+seen at all).
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ from pipeline.automata.dfa import DFA
 from pipeline.core.errors import LatmosConfigError
 
 __all__ = ["Split", "BenchmarkData", "not_in", "parse_variant", "random_walks", "random_sequences", "novel_holdout",
-           "synthesize_negatives", "make_dataset", "sequence_keys", "walks_off_seen", "observations",
+           "novel_edge_holdout", "synthesize_negatives", "make_dataset", "sequence_keys", "walks_off_seen", "observations",
            "prefix_of_any"]
 
 PROTOCOLS = ("paper", "positive")
@@ -69,8 +72,9 @@ class BenchmarkData:
 
 
 def parse_variant(variant: str) -> tuple[str, float]:
-    """``base`` → (base, 0); ``noisy-0.1`` → (noisy, 0.1); ``novel`` → (novel, 0)."""
-    if variant in ("base", "novel"):
+    """``base`` → (base, 0); ``noisy-0.1`` → (noisy, 0.1); ``novel`` → (novel, 0); ``novel-edge`` →
+    (novel-edge, 0)."""
+    if variant in ("base", "novel", "novel-edge"):
         return variant, 0.0
     if variant.startswith("noisy-"):
         try:
@@ -79,7 +83,7 @@ def parse_variant(variant: str) -> tuple[str, float]:
             var = -1.0
         if var > 0:
             return "noisy", var
-    raise LatmosConfigError(f"variant {variant!r}: choose base, novel or noisy-<variance> (e.g. noisy-0.1)")
+    raise LatmosConfigError(f"variant {variant!r}: choose base, novel, novel-edge or noisy-<variance> (e.g. noisy-0.1)")
 
 
 def _walk_table(dfa: DFA, allowed: np.ndarray | None) -> np.ndarray:
@@ -227,6 +231,24 @@ def novel_holdout(dfa: DFA, rng: np.random.Generator, frac: float = 0.25) -> np.
     return allowed
 
 
+def novel_edge_holdout(dfa: DFA, rng: np.random.Generator) -> tuple[np.ndarray, tuple[int, int]]:
+    """``([S, V] bool, (s, t))``: the transitions allowed in training for ``novel-edge`` — every
+    valuation of one edge ``s → t`` held out (the paper's split removed the edge 3 → 1 of its
+    novel automaton). The edge is drawn uniformly among those with ``s ≠ t``, ``s`` reachable, and
+    another edge out of ``s`` kept, so training walks reach ``s`` and go on from it; what only the
+    edge leads to is then never seen in training."""
+    reach = dfa.reachable()
+    edges = sorted({(s, int(t)) for s in np.flatnonzero(reach) for t in dfa.delta[s]
+                    if int(t) != s and (dfa.delta[s] != t).any()})
+    if not edges:
+        raise LatmosConfigError(f"{dfa.name}: no edge can be held out for novel-edge (every reachable state has "
+                                "one successor besides itself)")
+    s, t = edges[int(rng.integers(len(edges)))]
+    allowed = np.ones(dfa.delta.shape, dtype=bool)
+    allowed[s, dfa.delta[s] == t] = False
+    return allowed, (int(s), int(t))
+
+
 def observations(dfa: DFA, symbols: np.ndarray, noise_var: float = 0.0, rng: np.random.Generator | None = None) -> np.ndarray:
     """The valuation vectors ``[N, T, n_atoms]`` of ``symbols`` (zeros on padding), plus N(0, ``noise_var``)
     noise drawn from ``rng`` when ``noise_var`` > 0."""
@@ -313,7 +335,12 @@ def make_dataset(dfa: DFA, variant: str = "base", protocol: str = "paper", n_tra
     rng = np.random.default_rng(seed)
     allowed = novel_holdout(dfa, rng, novel_frac) if kind == "novel" else None
     info: dict[str, Any] = {"max_len": max_len, "train_max_len": train_len, "noise_var": var}
-    if allowed is not None:
+    if kind == "novel-edge":
+        allowed, edge = novel_edge_holdout(dfa, rng)
+        info["heldout_edge"] = list(edge)
+        info["heldout_transitions"] = int((~allowed).sum())
+        info["unseen_states"] = int((dfa.reachable() & ~dfa.reachable(allowed)).sum())
+    elif allowed is not None:
         held = int((dfa.reachable()[:, None] & ~allowed).sum())
         if held == 0:
             n_pairs = int(dfa.reachable().sum()) * dfa.n_symbols

@@ -28,7 +28,7 @@ import numpy as np
 from pipeline.core.errors import LatmosConfigError, LatmosDataError
 from pipeline.core.io import atomic_write_json, atomic_write_text, read_json
 
-__all__ = ["DFA", "load_dfa", "load_task", "shipped_tasks", "random_dfa", "valuation_bits"]
+__all__ = ["DFA", "load_dfa", "load_task", "shipped_tasks", "random_dfa", "valuation_bits", "TOMITA", "tomita_dfa"]
 
 MAX_ATOMS = 12
 
@@ -321,8 +321,41 @@ def shipped_tasks() -> list[str]:
     return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".json"))
 
 
+#: Tomita's seven grammars over {0, 1} (Tomita 1982; the regular-language benchmark of the RNN
+#: extraction literature, e.g. Weiss et al. 2018): per grammar, the minimal complete DFA as
+#: (transitions [state][symbol], accepting states), state 0 initial; symbol 1 is valuation p0 = 1
+TOMITA: dict[int, tuple[str, list[list[int]], list[int]]] = {
+    1: ("1*", [[1, 0], [1, 1]], [0]),
+    2: ("(10)*", [[2, 1], [0, 2], [2, 2]], [0]),
+    # no odd run of 1s directly followed by an odd run of 0s: 1 = odd 1s, 2 = odd 1s then odd 0s,
+    # 3 = odd 1s then even 0s, 4 = sink
+    3: ("no odd 1-run then odd 0-run", [[0, 1], [2, 0], [3, 4], [2, 1], [4, 4]], [0, 1, 3]),
+    4: ("no 000", [[1, 0], [2, 0], [3, 0], [3, 3]], [0, 1, 2]),
+    5: ("even 0s and even 1s", [[1, 2], [0, 3], [3, 0], [2, 1]], [0]),
+    6: ("#0 - #1 = 0 mod 3", [[1, 2], [2, 0], [0, 1]], [0]),
+    7: ("0*1*0*1*", [[0, 1], [2, 1], [2, 3], [4, 3], [4, 4]], [0, 1, 2, 3]),
+}
+
+
+def tomita_dfa(k: int) -> DFA:
+    """Tomita grammar ``k`` (1..7) as a one-atom DFA named ``tomita-<k>``."""
+    if k not in TOMITA:
+        raise LatmosConfigError(f"task tomita-{k}: Tomita grammars are 1..7")
+    formula, delta, acc = TOMITA[k]
+    accepting = np.zeros(len(delta), dtype=bool)
+    accepting[acc] = True
+    return DFA(["p0"], np.array(delta), 0, accepting, f"tomita-{k}", formula)
+
+
 def load_task(name: str) -> DFA:
-    """A shipped task (``ltl0``, ``ltl1``, ``ltl2``), or ``random-<states>[-<atoms>][-s<seed>]``."""
+    """A shipped task (``ltl0``, ``ltl1``, ``ltl2``), ``random-<states>[-<atoms>][-s<seed>]`` or
+    ``tomita-<1..7>``."""
+    if name.startswith("tomita-"):
+        try:
+            k = int(name[7:])
+        except ValueError:
+            raise LatmosConfigError(f"task {name!r}: write tomita-<1..7>, e.g. tomita-3") from None
+        return tomita_dfa(k)
     if name.startswith("random-"):
         parts = name.split("-")[1:]
         try:

@@ -50,7 +50,8 @@ class LatmosLearner:
     paper-protocol cells run (a compute budget) — variant (``base`` or one of ``data.variants``) ->
     backbone -> how many of the suite's tasks, the first ones in suite order (0 = every task); a
     variant in ``scope`` runs only the backbones it names, and every variant of ``data.variants``
-    must be named (an empty ``scope`` runs everything)."""
+    must be named (an empty ``scope`` runs everything). ``scope.positive`` likewise narrows the
+    positive protocol (with ``data.positive``) to the backbones it names, one number of tasks for all."""
 
     backbones: list[str] = MISSING
     recommended: str = MISSING
@@ -160,8 +161,13 @@ class Protocol:
                                     "judged on (declared before the run)")
         if self.latmos.scope:
             for v in self.latmos.scope:
-                if v != "base" and v not in self.data.variants:
-                    raise LatmosConfigError(f"latmos.scope.{v}: neither base nor one of data.variants")
+                if v == "positive":
+                    if not self.data.positive:
+                        raise LatmosConfigError("latmos.scope.positive: data.positive is false")
+                    if len(set(self.latmos.scope[v].values())) > 1:
+                        raise LatmosConfigError("latmos.scope.positive: one number of tasks for every backbone")
+                elif v != "base" and v not in self.data.variants:
+                    raise LatmosConfigError(f"latmos.scope.{v}: neither base, positive nor one of data.variants")
             left = [v for v in self.data.variants if v not in self.latmos.scope]
             if left:
                 raise LatmosConfigError(f"latmos.scope: says nothing of variant {left[0]!r} (name every variant "
@@ -178,9 +184,23 @@ def load_protocol(name_or_path: str = "v1") -> Protocol:
     return load_typed(Protocol, name_or_path, package="pipeline.automata", folder="protocols")
 
 
+#: keys added to the schema after protocol v1 was frozen, with the value that means "not used": left
+#: out of the digest while they hold it, so the digest v1 recorded stays its digest
+_ADDED_AFTER_V1: dict[tuple[str, ...], Any] = {("suites", s, k): [] for s in ("tuning", "heldout")
+                                               for k in ("patterns", "grammars")}
+
+
 def protocol_digest(p: Protocol) -> str:
     """sha256 of the protocol's canonical JSON: what a run records and the held-out marker holds."""
-    return config_digest(p)
+    data = dataclasses.asdict(p)
+    for path, unused in _ADDED_AFTER_V1.items():
+        *parents, key = path
+        node = data
+        for k in parents:
+            node = node[k]
+        if node.get(key) == unused:
+            del node[key]
+    return config_digest(data)
 
 
 def protocol_suites(p: Protocol) -> dict[str, Suite]:
@@ -195,12 +215,17 @@ def protocol_preset(p: Protocol, tasks: list[str]) -> S.Preset:
     settings."""
     lt, bl, d = p.latmos, p.baselines, p.data
     settings = dataclasses.replace(p.settings, alergia_eps=bl.alergia_eps, spectral_basis=bl.spectral_basis)
-    cell_tasks = {v: {bb: list(tasks[:n] if n else tasks) for bb, n in by_bb.items()} for v, by_bb in lt.scope.items()}
+    cell_tasks = {v: {bb: list(tasks[:n] if n else tasks) for bb, n in by_bb.items()} for v, by_bb in lt.scope.items()
+                  if v != "positive"}
+    pos_scope = lt.scope.get("positive")
+    n_pos = next(iter(pos_scope.values())) if pos_scope else 0
+    positive_tasks = (list(tasks[:n_pos] if n_pos else tasks)) if d.positive else []
+    positive_backbones = list(pos_scope) if pos_scope else list(lt.backbones)
     preset = S.Preset(
         tasks=list(tasks), backbones=list(lt.backbones), hidden_factors=[lt.hidden_factor],
         rank_factors=[bl.spectral_rank_factor], table2_variants=list(d.variants),
         table2_hidden_factor=lt.hidden_factor, table2_rank_factor=bl.spectral_rank_factor,
-        positive_tasks=list(tasks) if d.positive else [], positive_backbones=list(lt.backbones),
+        positive_tasks=positive_tasks, positive_backbones=positive_backbones,
         positive_hidden_factor=lt.positive_hidden_factor, positive_objectives=list(lt.positive_objectives),
         positive_baselines=list(bl.methods), extract=lt.extract, cell_tasks=cell_tasks,
         data=S.DataOverrides(n_train=d.n_train, n_test=d.n_test, max_len=d.max_len), train=lt.train,

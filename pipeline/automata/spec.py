@@ -159,7 +159,7 @@ def resolve_cell(task: str | DFA | None = None, variant: str = "base", backbone:
         tcfg = replace(tcfg, **S.overrides(st.next_train if nxt else st.positive_train))
     if nxt:  # the support term calls a valuation dead below the decision's line
         tcfg = replace(tcfg, support_min_p=threshold)
-    if variant == "novel":
+    if variant.startswith("novel"):  # both novel splits
         tcfg = replace(tcfg, input_noise=st.novel_input_noise)
     tcfg = replace(tcfg, **S.overrides(train))
     # noisy training observations get dropout (noise-free variants fit to zero loss without it)

@@ -54,7 +54,8 @@ def _task_source(p: argparse.ArgumentParser, required: bool) -> None:
 
 
 def _cell_data(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--variant", default="base", help="base, noisy-<variance> (e.g. noisy-0.1) or novel")
+    p.add_argument("--variant", default="base", help="base, noisy-<variance> (e.g. noisy-0.1), novel (held-out valuations of "
+                   "edges that keep others) or novel-edge (the paper's split: one whole edge held out)")
     p.add_argument("--protocol", default="paper", choices=["paper", "positive"])
     p.add_argument("--objective", default="accept", choices=["accept", "next"],
                    help="--protocol positive: the learner 'accept' (acceptance head on positives + synthesized "

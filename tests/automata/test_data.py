@@ -109,3 +109,26 @@ def test_walks_off_seen_take_an_untaken_pair():
     assert len(walks_off_seen(p, np.array([[0, 1, 0, 1, 1]]), 10, 4, np.random.default_rng(0))) == 0
     off = walks_off_seen(p, np.array([[0, 1]]), 10, 4, np.random.default_rng(0))
     assert len(off) == 10 and all((p.run(w[None])[0, :-1][w >= 0] == 1).any() for w in off)
+
+
+def test_novel_edge_holds_out_one_whole_edge_that_every_test_sequence_takes():
+    from pipeline.automata.data import make_dataset, novel_edge_holdout
+
+    d = load_task("random-8-2-s3")
+    allowed, (s, t) = novel_edge_holdout(d, np.random.default_rng(0))
+    assert s != t and d.reachable()[s]
+    assert np.array_equal(~allowed[s], d.delta[s] == t) and allowed[np.arange(d.n_states) != s].all()
+    bd = make_dataset(d, "novel-edge", "paper", n_train=300, n_test=200, max_len=8, seed=2)
+    s, t = bd.info["heldout_edge"]
+    assert bd.info["heldout_transitions"] == int((d.delta[s] == t).sum())
+    tr_states = d.run(bd.train.symbols)[:, :-1]
+    te_states = d.run(bd.test.symbols)[:, :-1]
+    # no training step goes s -> t; every test sequence does
+    assert not ((tr_states == s) & (d.delta[tr_states, np.maximum(bd.train.symbols, 0)] == t) & bd.train.mask).any()
+    assert ((te_states == s) & (d.delta[te_states, np.maximum(bd.test.symbols, 0)] == t) & bd.test.mask).any(1).all()
+    # the edge is drawn by the seed; a DFA whose states each have one successor has no edge to hold out
+    assert make_dataset(d, "novel-edge", "paper", n_train=300, n_test=50, max_len=8, seed=2).info["heldout_edge"] == [s, t]
+    from pipeline.automata.dfa import DFA
+
+    with pytest.raises(LatmosConfigError, match="novel-edge"):
+        novel_edge_holdout(DFA(["p"], [[1, 1], [1, 1]], 0, [False, True]), np.random.default_rng(0))

@@ -56,6 +56,20 @@ def test_v1_loads_with_epoch_budgets_and_a_stable_digest():
     assert p.latmos.scope["base"][p.latmos.recommended] == 0
 
 
+def test_v1_keeps_the_digest_and_suites_of_its_held_out_run():
+    """Schema keys added after v1 (named patterns, grammars) leave v1's digest and draw as recorded."""
+    from pathlib import Path
+
+    from pipeline.automata.ltlf import mona_available
+    from pipeline.automata.protocol import protocol_suites
+
+    run = json.loads((Path(__file__).parents[2] / "results/automata/heldout_v1_results.json").read_text())
+    p = load_protocol("v1")
+    assert protocol_digest(p) == run["protocol"]["digest"]
+    if mona_available():
+        assert protocol_suites(p)["heldout"].names() == [t["name"] for t in run["suite"]["tasks"]]
+
+
 def test_digest_changes_with_any_setting(tmp_path):
     raw = _v1()
     raw["baselines"]["alergia_eps"] = 0.5
@@ -81,6 +95,10 @@ def test_digest_changes_with_any_setting(tmp_path):
     (lambda r: r["latmos"].update(scope={"base": {"lstm": 3}}), "scope.base"),
     (lambda r: r["latmos"].update(scope={"base": {"gru": 0}}) or r["data"].update(variants=["noisy-0.1"]),
      "noisy-0.1"),                                                                    # a variant left unsaid
+    (lambda r: r["latmos"]["scope"].update(positive={"gru": 2}), "scope.positive"),  # data.positive false
+    (lambda r: r["suites"]["heldout"].update(grammars=["tomita-8"]), "grammars"),
+    (lambda r: r["suites"]["heldout"].update(patterns=["pattern-absence"]), "patterns"),
+    (lambda r: r["suites"]["heldout"].update(grammar=["tomita-1"]), "grammar"),      # an unknown key
 ])
 def test_bad_protocol_is_one_line_naming_the_key(tmp_path, edit, key):
     raw = _v1()
@@ -109,6 +127,13 @@ def test_scope_narrows_the_grid_to_the_first_tasks(tmp_path):
     noisy_rows = [kw["task"] for kind, kw in jobs if kind == "baselines" and kw["variant"] == "noisy-0.1"]
     assert noisy_rows == tasks[:2]  # baselines where some LATMOS cell has that data
     assert sum(kind == "baselines" and kw["variant"] == "base" for kind, kw in jobs) == 3
+    # scope.positive: the positive protocol for the backbones it names, on the first n tasks
+    raw["data"]["positive"] = True
+    raw["latmos"].update(positive_objectives=["next"])
+    raw["latmos"]["scope"]["positive"] = {"gru": 2}
+    jobs = plan(protocol_preset(load_protocol(str(_write(tmp_path, raw))), tasks).grid(), [0])
+    pos = {(kw["backbone"], kw["task"]) for kind, kw in jobs if kind == "cell" and kw["protocol"] == "positive"}
+    assert pos == {("gru", t) for t in tasks[:2]}
 
 
 def test_suite_verb_lists_and_saves(tmp_path, capsys):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from pipeline.automata import suites as SU
@@ -97,3 +98,68 @@ def test_prefix_overlap_and_accuracy_on_the_rest():
     assert m["test_prefix_of_train"] == seen.mean() and m["n_test_unseen_prefix"] == int((~seen).sum())
     assert m["accuracy_unseen_prefix"] == 0.0
     assert overlap_metrics(truth, bd.train.symbols, bd)["accuracy_unseen_prefix"] == 1.0
+
+
+def _words(n_max):
+    import itertools
+
+    for n in range(n_max + 1):
+        yield from itertools.product((0, 1), repeat=n)
+
+
+def _tomita(k, w):
+    """Tomita's languages written out independently of the DFAs (regular expressions and counts)."""
+    import re
+
+    s = "".join(map(str, w))
+    if k == 3:
+        runs = [(m.group()[0], len(m.group())) for m in re.finditer(r"0+|1+", s)]
+        return not any(a[0] == "1" and a[1] % 2 and b[0] == "0" and b[1] % 2 for a, b in zip(runs, runs[1:]))
+    if k == 5:
+        return s.count("0") % 2 == 0 and s.count("1") % 2 == 0
+    if k == 6:
+        return (s.count("0") - s.count("1")) % 3 == 0
+    return re.fullmatch({1: "1*", 2: "(10)*", 4: "(?!.*000).*", 7: "0*1*0*1*"}[k], s) is not None
+
+
+@pytest.mark.parametrize("k", range(1, 8))
+def test_tomita_grammars_are_their_languages_and_valid_tasks(k):
+    d = load_task(f"tomita-{k}")
+    assert SU.check_task(d) is None  # minimal, reachable, not trivial
+    words = [w for w in _words(10) if w]
+    width = max(map(len, words))
+    sym = np.array([list(w) + [-1] * (width - len(w)) for w in words])
+    ends = d.run(sym)[np.arange(len(words)), [len(w) for w in words]]
+    assert [bool(d.accepting[e]) for e in ends] == [_tomita(k, w) for w in words]
+    assert bool(d.accepting[d.initial]) == _tomita(k, ())
+
+
+def test_grammars_join_their_suite_last_and_stay_in_one_suite():
+    s = SU.draw_suites(SU.SuiteDraw(seed=11, n_random=3, n_patterns=0, grammars=["tomita-1", "tomita-4"]),
+                       SU.SuiteDraw(seed=12, n_random=3, n_patterns=0, grammars=["tomita-3"]))
+    assert s["tuning"].names()[-2:] == ["tomita-1", "tomita-4"] and s["heldout"].names()[-1] == "tomita-3"
+    assert [t.kind for t in s["heldout"].tasks] == ["random"] * 3 + ["grammar"]
+    with pytest.raises(LatmosConfigError, match="tomita-3"):
+        SU.draw_suites(SU.SuiteDraw(seed=11, n_random=1, n_patterns=0, grammars=["tomita-3"]),
+                       SU.SuiteDraw(seed=12, n_random=1, n_patterns=0, grammars=["tomita-3"]))
+    with pytest.raises(LatmosConfigError, match="tomita-9"):
+        SU.SuiteDraw(seed=1, n_random=1, n_patterns=0, grammars=["tomita-9"]).validate()
+
+
+def test_named_patterns_are_checked_and_kept_out_of_the_other_suite():
+    with pytest.raises(LatmosConfigError, match="pattern-nope"):
+        SU.SuiteDraw(seed=1, n_random=1, n_patterns=0, patterns=["pattern-nope"]).validate()
+    both = ["pattern-absence-between"]
+    with pytest.raises(LatmosConfigError, match="absence-between"):
+        SU.draw_suites(SU.SuiteDraw(seed=1, n_random=1, n_patterns=0, patterns=both),
+                       SU.SuiteDraw(seed=2, n_random=1, n_patterns=0, patterns=both))
+    drawn = SU.draw_suites(SU.SuiteDraw(seed=1, n_random=0, n_patterns=15), SU.SuiteDraw(seed=2, n_random=0, n_patterns=0))
+    if not mona_available():
+        return
+    again = drawn["tuning"].names()[0]
+    with pytest.raises(LatmosConfigError, match="also drawn"):
+        SU.draw_suites(SU.SuiteDraw(seed=1, n_random=0, n_patterns=15, patterns=[again]),
+                       SU.SuiteDraw(seed=2, n_random=0, n_patterns=0))
+    s = SU.draw_suites(SU.SuiteDraw(seed=1, n_random=0, n_patterns=0),
+                       SU.SuiteDraw(seed=2, n_random=0, n_patterns=0, patterns=["pattern-response-until"]))
+    assert s["heldout"].names() == ["pattern-response-until"] and s["heldout"].tasks[0].n_atoms == 4
