@@ -187,7 +187,8 @@ def load_protocol(name_or_path: str = "v1") -> Protocol:
 #: keys added to the schema after protocol v1 was frozen, with the value that means "not used": left
 #: out of the digest while they hold it, so the digest v1 recorded stays its digest
 _ADDED_AFTER_V1: dict[tuple[str, ...], Any] = {("suites", s, k): [] for s in ("tuning", "heldout")
-                                               for k in ("patterns", "grammars")}
+                                               for k in ("patterns", "grammars")} | {
+                                                   ("settings", "clean_dropout"): 0.0}
 
 
 def protocol_digest(p: Protocol) -> str:

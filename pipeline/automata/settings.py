@@ -73,6 +73,9 @@ BASELINE_METHODS: tuple[str, ...] = ("alergia", "spectral", "rpni", "rpni-synthe
 #: dropout of the LATMOS cells on noisy variants (noise-free variants fit to zero loss without it;
 #: docs/automata_tuning.md#noisy-dropout)
 NOISY_DROPOUT = 0.1
+#: dropout of the paper-protocol LATMOS cells on noise-free variants (base, novel, novel-edge): none up
+#: to protocol v1; a protocol may set it (chosen on its tuning suite, docs/automata_tuning.md#protocol-v2)
+CLEAN_DROPOUT = 0.0
 #: positive protocol, extraction: candidates are scored against the model on this many training
 #: sequences cut to the test length plus as many random ones (docs/automata_tuning.md#extraction-probes)
 EXTRACT_PROBES = 4000
@@ -137,6 +140,7 @@ class Settings:
     next_prior_strength: float = NEXT_PRIOR_STRENGTH
     next_dropout: float = NEXT_DROPOUT
     noisy_dropout: float = NOISY_DROPOUT
+    clean_dropout: float = CLEAN_DROPOUT
     novel_input_noise: float = NOVEL_INPUT_NOISE
     guard_max_depth: int = GUARD_MAX_DEPTH
     distil_walks: float = DISTIL_WALKS
@@ -146,7 +150,7 @@ class Settings:
 
     def validate(self) -> None:
         for name in ("positive_threshold", "next_ratio", "novel_input_noise", "distil_walks", "next_dropout",
-                     "noisy_dropout", "next_prior_strength", "alergia_eps"):
+                     "noisy_dropout", "clean_dropout", "next_prior_strength", "alergia_eps"):
             if getattr(self, name) < 0:
                 raise LatmosConfigError(f"settings.{name}: must be >= 0")
         for name in ("positive_train_len_factor", "next_train_len_factor", "guard_max_depth", "extract_probes",

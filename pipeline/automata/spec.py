@@ -162,8 +162,9 @@ def resolve_cell(task: str | DFA | None = None, variant: str = "base", backbone:
     if variant.startswith("novel"):  # both novel splits
         tcfg = replace(tcfg, input_noise=st.novel_input_noise)
     tcfg = replace(tcfg, **S.overrides(train))
-    # noisy training observations get dropout (noise-free variants fit to zero loss without it)
-    dropout = st.next_dropout if nxt else (st.noisy_dropout if variant.startswith("noisy") else 0.0)
+    # noisy training observations get their own dropout (noise-free ones fit to zero loss without any)
+    dropout = (st.next_dropout if nxt else st.noisy_dropout if variant.startswith("noisy")
+               else st.clean_dropout if protocol == "paper" else 0.0)
     spec = CellSpec(
         learner="latmos", task=dfa.name, task_digest=task_digest(dfa), variant=variant, protocol=protocol,
         objective=objective, seed=int(seed),

@@ -1,9 +1,9 @@
 """The held-out run's headline tables and goal lines, read off the ``results.json`` that
-``latmos automata run --protocol v1 --suite heldout --out DIR`` writes; prints Markdown (the
+``latmos automata run --protocol vN --suite heldout --out DIR`` writes; prints Markdown (the
 results README quotes it).
 
-    python results/automata/heldout_report.py DIR/results.json > results/automata/heldout_v1.md
-    python results/automata/heldout_report.py DIR [v1]   # an unfinished run: its cached cells only
+    python results/automata/heldout_report.py DIR/results.json > results/automata/heldout_v2.md
+    python results/automata/heldout_report.py DIR [v2]   # an unfinished run: its cached cells only
 
 Every mean is over tasks per seed, then mean ± std over the seeds; a backbone that the protocol's
 ``scope`` runs on fewer tasks is compared with the others on exactly its tasks. Only the seeds on
@@ -67,8 +67,9 @@ def _from_cache(out: str, protocol: str) -> dict:
     return {**res, "protocol": describe(p), "suite": s.to_dict()}
 
 
-def main(path: str, protocol: str = "v1") -> int:
+def main(path: str, protocol: str = "v2") -> int:
     res = _from_cache(path, protocol) if Path(path).is_dir() else read_json(path)
+    positive = [c for c in res["cells"] if c.get("protocol") == "positive"]
     cells = [c for c in res["cells"] if c.get("protocol") == "paper"]
     proto = res["protocol"]["protocol"]
     lt = proto["latmos"]
@@ -92,7 +93,7 @@ def main(path: str, protocol: str = "v1") -> int:
            "`accuracy_unseen_prefix` and `test_prefix_of_train` (per cell, then averaged the same way).", ""]
     out += _table(f"## Base, every task of the suite ({rec} and the baselines)", base,
                   [r for r in latmos_rows if r[1]["model"] == f"latmos-{rec}"] + BASELINES, tasks)
-    for kind in ("random", "pattern"):
+    for kind in dict.fromkeys(info[t]["kind"] for t in tasks):
         sub = [t for t in tasks if info[t]["kind"] == kind]
         out += _table(f"### Base, the {kind} tasks only ({len(sub)})", base,
                       [r for r in latmos_rows if r[1]["model"] == f"latmos-{rec}"] + BASELINES, sub)
@@ -122,8 +123,28 @@ def main(path: str, protocol: str = "v1") -> int:
         if t in pt:
             i = info[t]
             out.append(f"| {t} | {i['kind']} | {i['n_states']} | {i['n_atoms']} | {pt[t]:.3f} | {pr.get(t, float('nan')):.3f} |")
+    # the positive-only protocol: the declared learner against RPNI on the true labels of the same data
+    pos_rows: dict[str, list] = {}
+    if positive:
+        pos_tasks = sorted({c["task"] for c in positive if c["model"].startswith("latmos")}, key=tasks.index)
+        learner = proto["latmos"]["positive_objectives"][0]
+        model = f"latmos-{rec}" + ("-next" if learner == "next" else "")
+        ref = dict(model="rpni", symbolize="exact", objective=learner) if learner == "next" else dict(
+            model="rpni", symbolize="exact")
+        pos_sel = [(f"LATMOS ({rec}), learner `{learner}` (declared before the run)", dict(model=model)),
+                   ("RPNI on the true (liveness) labels of the same walks — the goal's reference", ref),
+                   ("ALERGIA (positives only)", dict(model="alergia", symbolize="exact")),
+                   ("Sp-Learn (positives only)", dict(model="spectral", symbolize="exact"))]
+        pos_cells = [c for c in positive if c["seed"] in done]
+        out += _table(f"## Positive-only protocol (test labels = liveness), on the {len(pos_tasks)} tasks the "
+                      f"protocol runs it on ({', '.join(pos_tasks)})",
+                      [c for c in pos_cells if c.get("objective", "accept") == learner or c["model"] != "rpni"],
+                      pos_sel, pos_tasks)
+        pos_rows = {"learner": select(pos_cells, **pos_sel[0][1]),
+                    "rpni": [c for c in select(pos_cells, model="rpni", symbolize="exact")
+                             if c.get("objective", "accept") == learner]}
     secs = [c["train_seconds"] for c in cells if c["model"].startswith("latmos")]
-    out += ["", f"LATMOS train seconds per cell (one torch thread, shared 2-core machine under load): median "
+    out += ["", f"LATMOS train seconds per cell (one torch thread per cell; the machine's load is in the README): median "
             f"{np.median(secs):.1f}, max {np.max(secs):.1f}, {len(secs)} cells; by backbone: " + ", ".join(
                 f"{bb} median {np.median(s):.1f} / max {np.max(s):.1f}" for bb in lt["backbones"]
                 if (s := [c["train_seconds"] for c in cells if c["model"] == f"latmos-{bb}"])), ""]
@@ -137,6 +158,23 @@ def main(path: str, protocol: str = "v1") -> int:
     mean_noisy = float(np.mean(avg_over_tasks(noisy))) if noisy else None
     over = [c for c in rb if c["train_seconds"] > 60]
     met = lambda ok: "met" if ok else "missed"  # noqa: E731
+    def mean_of(sel_cells):
+        return float(np.mean(avg_over_tasks(sel_cells))) if sel_cells else None
+
+    edge, val_split = (select(cells, variant=v, model=f"latmos-{rec}") for v in ("novel-edge", "novel"))
+    goal_lines = []
+    if pos_rows.get("learner"):
+        a, b = mean_of(pos_rows["learner"]), mean_of(pos_rows["rpni"])
+        goal_lines.append(f"- positive-only, the declared learner within 0.02 of RPNI on the true labels: {a:.3f} "
+                          f"against {b:.3f} ({a - b:+.3f}) — {met(a >= b - 0.02)};")
+    else:
+        goal_lines.append("- positive-only protocol: not run;")
+    if edge:
+        e = mean_of(edge)
+        goal_lines.append(f"- novel, the paper's whole-edge split, the network alone above the paper's 0.864 "
+                          f"(on the {len({c['task'] for c in edge})} tasks run): {e:.3f} — {met(e > 0.864)};")
+    if val_split:
+        goal_lines.append(f"- novel, the valuation split (reported beside it): {mean_of(val_split):.3f};")
     out += ["## Goals (issue 24), on this held-out run", "",
             f"- base, {rec}, mean ≥ 0.99: {mean_base:.3f} — {met(mean_base >= 0.99)};",
             f"- base, {rec}, ≥ 0.95 on every DFA with ≤ 10 states (mean over seeds): worst {worst} "
@@ -145,7 +183,7 @@ def main(path: str, protocol: str = "v1") -> int:
             (f"- noisy-0.1, {rec}, mean ≥ 0.95 (on the {len({c['task'] for c in noisy})} tasks run): "
              f"{mean_noisy:.3f} — {met(mean_noisy >= 0.95)};") if noisy else "- noisy-0.1: not run;",
             f"- each cell ≤ 60 s: {len(over)} of {len(rb)} base {rec} cells over 60 s of training (one thread, "
-            f"machine under load, so an upper bound) — {met(not over)};"]
+            f"see the README for the machine's load) — {met(not over)};", *goal_lines]
     out.append("")
     print("\n".join(out))
     return 0

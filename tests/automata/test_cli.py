@@ -45,6 +45,13 @@ def test_cell_and_baselines_verbs(tmp_path, capsys):
                  "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)
     assert {r["heldout_transitions"] for r in rows} == {6} and len({r["spec_digest"] for r in rows}) == 1
+    # the paper's whole-edge split: the cell and the baselines name the same held-out edge
+    assert main(["automata", "cell", "--task", "tomita-3", "--variant", "novel-edge", "--backbone", "gru",
+                 "--hidden-factor", "1", *TINY, "--epochs", "1", "--json"]) == 0
+    edge = _last_json(capsys)
+    assert main(["automata", "baselines", "--task", "tomita-3", "--variant", "novel-edge", *TINY, "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert {tuple(r["heldout_edge"]) for r in rows} == {tuple(edge["heldout_edge"])} and edge["heldout_transitions"] >= 1
     # --learner baselines on `cell` is the baselines verb
     assert main(["automata", "cell", "--learner", "baselines", "--task-file", str(write(tmp_path, GOOD, "good.json")),
                  "--n-train", "40", "--n-test", "20", "--max-len", "4", "--json"]) == 0

@@ -45,3 +45,19 @@ def test_bad_preset_values_are_one_line(override, needle):
     assert needle in str(e.value) and "\n" not in str(e.value)
     with pytest.raises(LatmosConfigError, match="unknown config 'nope'; packaged configs: paper, quick"):
         load_preset("nope")
+
+
+def test_each_variant_gets_its_dropout_from_the_settings():
+    """clean_dropout: the paper protocol's noise-free variants; noisy_dropout: noisy ones; none on positive."""
+    from pipeline.automata.settings import Settings
+    from pipeline.automata.spec import resolve_cell
+
+    st = Settings(clean_dropout=0.15, noisy_dropout=0.25)
+    got = {(v, proto): resolve_cell("random-4-2-s0", v, "gru", 1, 0, proto, settings=st)[0].dropout
+           for v, proto in (("base", "paper"), ("novel", "paper"), ("novel-edge", "paper"),
+                            ("noisy-0.1", "paper"), ("base", "positive"))}
+    assert got == {("base", "paper"): 0.15, ("novel", "paper"): 0.15, ("novel-edge", "paper"): 0.15,
+                   ("noisy-0.1", "paper"): 0.25, ("base", "positive"): 0.0}
+    assert resolve_cell("random-4-2-s0", "base", "gru", 1, 0, "paper")[0].dropout == 0.0  # the v1 default
+    with pytest.raises(LatmosConfigError, match="clean_dropout"):
+        Settings(clean_dropout=-0.1).validate()

@@ -1,0 +1,140 @@
+"""Tuning of protocol v2's learners on its tuning suite (never its held-out suite): a grid declared
+before it ran (four configurations for the recommended backbone and each baseline, two for attention and
+the SSM), paper protocol, run seed 0, on six tuning tasks
+(docs/automata_tuning.md#protocol-v2). Base: every backbone and both baselines; noisy-0.1: the GRU
+and both baselines. Cells are cached by their spec hash under ``OUT/cells``; the record (every cell,
+the per-configuration means, train seconds) goes to ``tuning_v2.json`` next to this file.
+
+    python results/automata/tuning_v2.py [OUT] [--part base-gru|base-attention|base-ssm|noisy|baselines]
+
+``--part`` runs one share of the cells (two parts can run side by side on two cores); without it
+every cell is computed or read back and the record is written.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pipeline.automata.cell import run_baselines_spec, run_spec
+from pipeline.automata.grid import cached, cell_id, short_id
+from pipeline.automata.protocol import load_protocol, protocol_digest, protocol_suites
+from pipeline.automata.spec import resolve_baselines, resolve_cell, resolve_task
+from pipeline.core.io import atomic_write_json
+
+#: v1's four tuning tasks (4-16 states, 1-3 atoms), a Tomita grammar of the v2 tuning suite, and the
+#: 3-atom DFA v1's held-out run scored worst on (that suite has been seen: it is tuning data now)
+TASKS = ["random-4-1-s2042843476", "random-9-2-s207383185", "random-12-3-s2141682498", "random-16-1-s605502783",
+         "tomita-4", "random-9-3-s494885885"]
+SEEDS_FROM_V1_HELDOUT = ["random-9-3-s494885885"]
+SEED = 0
+#: configurations on base: (hidden factor, dropout, epochs, patience); the first is v1's. The
+#: recommended backbone's four; attention and the SSM get the first two only (compute: an SSM cell
+#: takes about three times a GRU cell's time, docs/automata_tuning.md#protocol-v2)
+CLEAN_GRID = [(8, 0.0, 80, 10), (8, 0.1, 80, 10), (8, 0.1, 200, 30), (12, 0.1, 80, 10)]
+GRIDS = {"gru": CLEAN_GRID, "attention": CLEAN_GRID[:2], "ssm": CLEAN_GRID[:2]}
+#: four configurations of the recommended backbone (GRU) on noisy-0.1; the first is v1's
+NOISY_GRID = [(8, 0.1, 80, 10), (8, 0.2, 80, 10), (8, 0.3, 80, 10), (8, 0.2, 200, 30)]
+ALERGIA_EPS = [0.5, 1.0, 1.5, 1.9]  # the Hoeffding bound needs eps < 2; v1 chose 1.5 at its grid's edge
+SPECTRAL_RANK_FACTORS = [0.5, 1, 1.5, 2]
+PARTS = ("base-gru", "base-attention", "base-ssm", "noisy", "baselines")
+
+
+def main(out: str = "runs/automata-tuning-v2", part: str | None = None) -> list[dict]:
+    torch.set_num_threads(1)
+    p = load_protocol("v2")
+    suite = protocol_suites(p)["tuning"]
+    assert all(t in suite.names() or t in SEEDS_FROM_V1_HELDOUT for t in TASKS), "a task is in no tuning set"
+    out_p = Path(out)
+    base_train = {k: v for k, v in vars(p.latmos.train).items() if v is not None}
+    data = {"n_train": p.data.n_train, "n_test": p.data.n_test, "max_len": p.data.max_len}
+    rows: list[dict] = []
+    record_path = Path(__file__).with_name("tuning_v2.json")
+
+    def save() -> None:
+        if part is None:
+            atomic_write_json(record_path, {
+                "protocol": "v2", "protocol_digest": protocol_digest(p), "tasks": TASKS, "seed": SEED,
+                "protocol_kind": "paper", "clean_grids": GRIDS, "noisy_grid": NOISY_GRID,
+                "alergia_eps": ALERGIA_EPS, "spectral_rank_factors": SPECTRAL_RANK_FACTORS,
+                "summary": summarise(rows), "rows": rows})
+
+    if part in (None, "baselines"):
+        for variant in ("base", "noisy-0.1"):
+            for eps in ALERGIA_EPS:
+                st = dataclasses.replace(p.settings, alergia_eps=eps, spectral_basis=p.baselines.spectral_basis)
+                for task in TASKS:
+                    cs, _ = resolve_baselines(task, variant, SEED, "paper", tuple(SPECTRAL_RANK_FACTORS), data=data,
+                                              methods=("alergia", "spectral", "rpni"), settings=st)
+                    cid = short_id(cell_id("baselines", task=task, variant=variant, eps=eps, spec=cs.digest()[:16]))
+                    got = cached(out_p, cid, lambda cs=cs: {"spec": cs.to_dict(), "rows": run_baselines_spec(
+                        cs, resolve_task(cs.task))}, spec=cs.to_dict())
+                    for r in got["rows"]:
+                        if r.get("symbolize", "exact") != "exact" and variant == "base":
+                            continue
+                        tag = f"{variant}/{r.get('symbolize', 'exact')}"
+                        if r["model"] == "alergia":
+                            rows.append({"method": "alergia", "variant": tag, "config": f"eps={eps}", **_keep(r)})
+                        elif eps == ALERGIA_EPS[0]:
+                            cfg = f"rank_factor={r['rank_factor']:g}" if r["model"] == "spectral" else "-"
+                            rows.append({"method": r["model"], "variant": tag, "config": cfg, **_keep(r)})
+        save()
+    runs = [("base", bb, GRIDS[bb]) for bb in ("gru", "attention", "ssm")] + [("noisy-0.1", "gru", NOISY_GRID)]
+    for variant, bb, grid in runs:
+        if part is not None and part != ("noisy" if variant != "base" else f"base-{bb}"):
+            continue
+        for hf, drop, ep, pat in grid:
+            key = "noisy_dropout" if variant != "base" else "clean_dropout"
+            st = dataclasses.replace(p.settings, **{key: drop})
+            for task in TASKS:
+                cs, dfa = resolve_cell(task, variant, bb, hf, SEED, "paper", data=data,
+                                       train={**base_train, "epochs": ep, "patience": pat}, settings=st)
+                cid = short_id(cell_id("cell", task=task, variant=variant, backbone=bb, hf=hf, dropout=drop,
+                                       epochs=ep, spec=cs.digest()[:16]))
+                t0 = time.perf_counter()
+                r = cached(out_p, cid, lambda cs=cs, dfa=dfa: run_spec(cs, dfa), spec=cs.to_dict())
+                rows.append({"method": f"latmos-{bb}", "variant": variant,
+                             "config": f"hidden_factor={hf:g},dropout={drop:g},epochs={ep},patience={pat}", **_keep(r),
+                             "epochs_run": r["epochs"], "stopped": r["stopped"], "final_loss": r["final_loss"]})
+                print(f"{variant} {bb} hf={hf} drop={drop} ep={ep} {task}: acc {r['accuracy']:.3f} "
+                      f"train {r['train_seconds']:.1f}s (lookup {time.perf_counter() - t0:.1f}s)", flush=True)
+        save()
+    save()
+    return summarise(rows)
+
+
+def _keep(r: dict) -> dict:
+    return {k: r.get(k) for k in ("task", "accuracy", "step_accuracy", "accuracy_unseen_prefix",
+                                  "test_prefix_of_train", "train_seconds")}
+
+
+def summarise(rows: list[dict]) -> list[dict]:
+    """Mean sequence accuracy (and mean train seconds) per method, variant and configuration over the tasks."""
+    out = []
+    for key in dict.fromkeys((r["method"], r["variant"], r["config"]) for r in rows):
+        rs = [r for r in rows if (r["method"], r["variant"], r["config"]) == key]
+        out.append({"method": key[0], "variant": key[1], "config": key[2], "n_tasks": len(rs),
+                    "mean_accuracy": float(np.mean([r["accuracy"] for r in rs])),
+                    "min_accuracy": float(np.min([r["accuracy"] for r in rs])),
+                    "mean_train_seconds": float(np.mean([r["train_seconds"] or 0.0 for r in rs])),
+                    "per_task": {r["task"]: round(r["accuracy"], 4) for r in rs}})
+    return out
+
+
+if __name__ == "__main__":
+    args = sys.argv[1:]
+    part = None
+    if "--part" in args:
+        i = args.index("--part")
+        part = args[i + 1]
+        if part not in PARTS:
+            raise SystemExit(f"error: --part {part!r}: choose one of {', '.join(PARTS)}")
+        del args[i:i + 2]
+    for s in main(*args, part=part):
+        print(f"{s['method']:18s} {s['variant']:16s} {s['config']:50s} mean {s['mean_accuracy']:.3f} "
+              f"min {s['min_accuracy']:.3f} train {s['mean_train_seconds']:.1f}s  {s['per_task']}")
