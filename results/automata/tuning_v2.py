@@ -38,8 +38,9 @@ SEED = 0
 #: takes about three times a GRU cell's time, docs/automata_tuning.md#protocol-v2)
 CLEAN_GRID = [(8, 0.0, 80, 10), (8, 0.1, 80, 10), (8, 0.1, 200, 30), (12, 0.1, 80, 10)]
 GRIDS = {"gru": CLEAN_GRID, "attention": CLEAN_GRID[:2], "ssm": CLEAN_GRID[:2]}
-#: four configurations of the recommended backbone (GRU) on noisy-0.1; the first is v1's
-NOISY_GRID = [(8, 0.1, 80, 10), (8, 0.2, 80, 10), (8, 0.3, 80, 10), (8, 0.2, 200, 30)]
+#: configurations of the recommended backbone (GRU) on noisy-0.1, its dropout; the first is v1's (a
+#: fourth, dropout 0.2 for 200 epochs, was cut for compute before the noisy cells ran)
+NOISY_GRID = [(8, 0.1, 80, 10), (8, 0.2, 80, 10), (8, 0.3, 80, 10)]
 ALERGIA_EPS = [0.5, 1.0, 1.5, 1.9]  # the Hoeffding bound needs eps < 2; v1 chose 1.5 at its grid's edge
 SPECTRAL_RANK_FACTORS = [0.5, 1, 1.5, 2]
 PARTS = ("base-gru", "base-attention", "base-ssm", "noisy", "baselines")
