@@ -13,12 +13,14 @@ from __future__ import annotations
 
 import dataclasses
 import fnmatch
+import multiprocessing
 import hashlib
 import json
 import platform
 import re
 import time
 import warnings
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
@@ -146,7 +148,7 @@ def _preset(preset: str | S.Preset | dict[str, Any], overrides: list[str] | None
 def run_benchmark(preset: str | S.Preset | dict[str, Any] = "quick", seeds: int | list[int] = 1,
                   out: str | Path = "automata-out", force: bool = False, progress: bool = True,
                   only: str | list[str] | None = None, train: dict[str, Any] | None = None,
-                  cached_only: bool = False, overrides: list[str] | None = None) -> dict[str, Any]:
+                  cached_only: bool = False, overrides: list[str] | None = None, jobs: int = 1) -> dict[str, Any]:
     """Run a preset's grid and write the tables, ``results.json`` and the plot into ``out``.
 
     Args:
@@ -164,6 +166,8 @@ def run_benchmark(preset: str | S.Preset | dict[str, Any] = "quick", seeds: int 
         cached_only: compute nothing; build the tables from the cells already in ``out/cells``
             (missing cells are counted in ``results.json["missing_cells"]``).
         overrides: ``--set`` overrides of a named or YAML preset (``train.epochs=5``).
+        jobs: cells computed side by side in this many worker processes (each cell trains on one
+            torch thread, as in a serial run, so the results are the same); 1 = in this process.
 
     Returns:
         The ``results.json`` object (``{"preset", "seeds", "spec", "settings", "cells": [...], "tables": {...}}``).
@@ -174,37 +178,45 @@ def run_benchmark(preset: str | S.Preset | dict[str, Any] = "quick", seeds: int 
     out = Path(out)
     data_kw = S.overrides(spec.get("data", {}))
     train_kw = {**S.overrides(spec.get("train", {})), **S.overrides(train)}
-    jobs = plan(spec, seed_list)
+    plan_jobs = plan(spec, seed_list)
     alts = ([only] if isinstance(only, str) else list(only)) if only else []
+    if not isinstance(jobs, int) or isinstance(jobs, bool) or jobs < 1:
+        raise LatmosConfigError(f"jobs {jobs!r}: a number of worker processes, >= 1")
 
     def chosen(kind: str, kw: dict[str, Any]) -> bool:
         return not alts or any(all(part in cell_id(kind, **kw) for part in alt.split(",")) for alt in alts)
 
-    if alts and not any(chosen(kind, kw) for kind, kw in jobs):
+    if alts and not any(chosen(kind, kw) for kind, kw in plan_jobs):
         raise LatmosConfigError(f"--only {' / '.join(alts)}: no cell of the {name} preset matches")
-    resolved = [(kind, kw, resolve_job(kind, kw, data_kw, train_kw, settings)) for kind, kw in jobs]
+    resolved = [(kind, kw, resolve_job(kind, kw, data_kw, train_kw, settings)) for kind, kw in plan_jobs]
     out.mkdir(parents=True, exist_ok=True)
     cells: list[dict[str, Any]] = []
     missing = 0
     from pipeline.core.progress import progress_bar
 
     t0 = time.perf_counter()
-    with progress_bar(len(jobs), f"automata {name}", unit="cell", enable=progress) as bar:
-        for kind, kw, cs in resolved:
-            cid = short_id(cell_id(kind, **kw, spec=cs.digest()[:16]))
-            if kind == "cell":
-                d = out / "models" / cid
-                fn = lambda cs=cs, d=d: run_spec(cs, resolve_task(cs.task), out_dir=d if cs.extract else None)  # noqa: E731
-            else:
-                fn = lambda cs=cs: {"spec": cs.to_dict(), "spec_digest": cs.digest(),  # noqa: E731
-                                    "rows": run_baselines_spec(cs, resolve_task(cs.task))}
-            # unselected cells (``only``) and ``cached_only`` runs are read from the cache, never computed
-            got = cached(out, cid, fn, force, compute=chosen(kind, kw) and not cached_only, spec=cs.to_dict())
+    ids = [short_id(cell_id(kind, **kw, spec=cs.digest()[:16])) for kind, kw, cs in resolved]
+    # unselected cells (``only``) and ``cached_only`` runs are read from the cache, never computed
+    compute = [chosen(kind, kw) and not cached_only for kind, kw, _ in resolved]
+    with progress_bar(len(plan_jobs), f"automata {name}", unit="cell", enable=progress) as bar:
+        if jobs > 1:
+            todo = [(kind, cs, cid) for (kind, _, cs), cid, c in zip(resolved, ids, compute)
+                    if c and (force or cached(out, cid, None, compute=False, spec=cs.to_dict()) is None)]
+            # the longest first (positive-protocol cells, then LATMOS cells), so no worker is left with one at the end
+            todo.sort(key=lambda j: (j[1].protocol != "positive", j[0] != "cell"))
+            bar.update(len(resolved) - len(todo))
+            with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+                for f in as_completed([pool.submit(_compute_cell, out, kind, cs, cid) for kind, cs, cid in todo]):
+                    f.result()
+                    bar.update(1)
+        for (kind, _, cs), cid, c in zip(resolved, ids, compute):
+            got = cached(out, cid, _cell_fn(out, kind, cs, cid), force and jobs == 1, compute=c, spec=cs.to_dict())
             if got is None:
                 missing += 1
             else:
                 cells.extend([got] if kind == "cell" else got["rows"])
-            bar.update(1)
+            if jobs == 1:
+                bar.update(1)
     tables = write_tables(cells, spec, out)
     result = {"preset": name, "seeds": seed_list, "spec": spec, "settings": dataclasses.asdict(settings),
               "train_overrides": train_kw, "wall_seconds": time.perf_counter() - t0,
@@ -212,6 +224,20 @@ def run_benchmark(preset: str | S.Preset | dict[str, Any] = "quick", seeds: int 
               "missing_cells": missing, "tables": tables, "cells": cells}
     atomic_write_json(out / "results.json", result)
     return result
+
+
+def _cell_fn(out: Path, kind: str, cs: CellSpec, cid: str):
+    """What computes cell ``cid``: a LATMOS cell (its model saved under ``out/models`` when it
+    extracts) or a baselines cell."""
+    if kind == "cell":
+        d = out / "models" / cid
+        return lambda: run_spec(cs, resolve_task(cs.task), out_dir=d if cs.extract else None)
+    return lambda: {"spec": cs.to_dict(), "spec_digest": cs.digest(), "rows": run_baselines_spec(cs, resolve_task(cs.task))}
+
+
+def _compute_cell(out: Path, kind: str, cs: CellSpec, cid: str) -> None:
+    """A worker process of ``run_benchmark(jobs > 1)``: compute cell ``cid`` into the cache."""
+    cached(out, cid, _cell_fn(out, kind, cs, cid), force=True, spec=cs.to_dict())
 
 
 def reextract(out: str | Path, pattern: str = "*") -> int:

@@ -274,12 +274,13 @@ def _claim(out: Path, suite: str, p: Protocol, force: bool) -> None:
 
 
 def run_protocol(protocol: str | Protocol, suite: str, out: str | Path, force: bool = False, progress: bool = True,
-                 only: str | list[str] | None = None) -> dict[str, Any]:
+                 only: str | list[str] | None = None, jobs: int = 1) -> dict[str, Any]:
     """Run protocol ``protocol``'s grid on suite ``suite`` (``tuning`` | ``heldout``) into ``out``
     through :func:`~pipeline.automata.grid.run_benchmark` (cells cached by their spec hash). The
     results (``results.json``) record the protocol, its digest and the suite; a held-out run writes
     :data:`HELDOUT_MARKER` (started, then complete; a forced rerun is counted and leaves it
-    complete) and refuses to run again into ``out`` unless ``force``. ``only`` as in :func:`run_benchmark` (a partial run is not marked complete)."""
+    complete) and refuses to run again into ``out`` unless ``force``. ``only`` and ``jobs`` as in
+    :func:`run_benchmark` (a partial run is not marked complete)."""
     from pipeline.automata.grid import run_benchmark
 
     if suite not in SUITES:
@@ -298,7 +299,7 @@ def run_protocol(protocol: str | Protocol, suite: str, out: str | Path, force: b
         if prev.get("complete"):  # a forced rerun: the suite stays marked as run
             marker.update(complete=True, forced_reruns=int(prev.get("forced_reruns", 0)) + 1)
         atomic_write_json(out / HELDOUT_MARKER, marker)
-    res = run_benchmark(protocol_preset(p, s.names()), p.seeds, out, progress=progress, only=only)
+    res = run_benchmark(protocol_preset(p, s.names()), p.seeds, out, progress=progress, only=only, jobs=jobs)
     res.update({"preset": f"protocol-v{p.version}-{suite}", "protocol": describe(p), "suite": s.to_dict()})
     atomic_write_json(out / "results.json", res)
     if suite == "heldout" and not only and res["missing_cells"] == 0:

@@ -100,6 +100,9 @@ def add_subparser(subparsers) -> None:
                         "protocol=positive or backbone=attention,hidden_factor=12; the tables still cover the "
                         "whole preset, from the cells already in --out")
     r.add_argument("--cached-only", action="store_true", help="compute nothing, build the tables from --out's cells")
+    r.add_argument("--jobs", type=int, default=1,
+                   help="cells computed side by side in this many processes (one torch thread each, so the "
+                        "results equal a serial run's; default 1)")
     r.add_argument("--force", action="store_true", help="recompute cached cells; with --protocol (cells still come "
                                                         "from the cache): allow a second held-out run into --out")
     _train_flags(r)
@@ -259,7 +262,7 @@ def _run(args) -> int:
     res = benchmark.run_benchmark(args.config, args.seeds, args.out, force=args.force,
                                   progress=progress_enabled(args) and not args.json, only=args.only,
                                   train=_train_kw(args) or None, cached_only=args.cached_only,
-                                  overrides=args.overrides)
+                                  overrides=args.overrides, jobs=args.jobs)
     if args.json:
         print(json.dumps({k: res[k] for k in ("preset", "seeds", "missing_cells", "tables")} | {"out": str(args.out)}))
         return 0
@@ -283,7 +286,7 @@ def _run_protocol(args) -> int:
     if args.seeds != [0]:
         raise LatmosConfigError("--seeds: a protocol fixes its seeds")
     res = run_protocol(args.protocol_file, args.suite, args.out, force=args.force,
-                       progress=progress_enabled(args) and not args.json, only=args.only)
+                       progress=progress_enabled(args) and not args.json, only=args.only, jobs=args.jobs)
     if args.json:
         print(json.dumps({"out": str(args.out), "suite": args.suite, "protocol_digest": res["protocol"]["digest"],
                           "seeds": res["seeds"], "missing_cells": res["missing_cells"], "tables": res["tables"]}))

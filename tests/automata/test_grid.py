@@ -210,3 +210,30 @@ def test_every_setting_reaches_some_cell_spec():
     lat = [i for i, (k, _) in enumerate(jobs) if k == "cell"]
     got = digests(train={"epochs": 5})
     assert all(got[i] != ref[i] for i in lat) and all(got[i] == ref[i] for i in range(len(jobs)) if i not in lat)
+
+
+@pytest.mark.slow
+def test_cells_computed_side_by_side_equal_a_serial_run(tmp_path):
+    """``jobs=2``: the same cells, bit for bit (one torch thread per cell either way); cached afterwards."""
+    from pipeline.automata.benchmark import run_benchmark
+
+    spec = {"tasks": ["tomita-4", "random-4-2-s0"], "backbones": ["gru"], "hidden_factors": [1], "rank_factors": [1],
+            "table2_variants": ["novel-edge"], "table2_hidden_factor": 1, "table2_rank_factor": 1,
+            "positive_tasks": [], "positive_backbones": ["gru"], "positive_hidden_factor": 1,
+            "extract": False, "data": {"n_train": 40, "n_test": 30, "max_len": 5}, "train": {"epochs": 2}}
+    serial = run_benchmark(spec, [0, 1], tmp_path / "serial", progress=False)
+    side = run_benchmark(spec, [0, 1], tmp_path / "side", progress=False, jobs=2)
+
+    def key(c):
+        return (c["task"], c["variant"], c["model"], c["seed"], c.get("symbolize"), c.get("rank_factor"))
+
+    drop = ("train_seconds", "seconds")
+    a = {key(c): {k: v for k, v in c.items() if k not in drop} for c in serial["cells"]}
+    b = {key(c): {k: v for k, v in c.items() if k not in drop} for c in side["cells"]}
+    assert len(a) == len(serial["cells"]) > 8 and a.keys() == b.keys()  # every row has its own key
+    for k in a:
+        assert a[k]["accuracy"] == b[k]["accuracy"] and a[k].get("final_loss") == b[k].get("final_loss"), k
+    n_files = len(list((tmp_path / "serial" / "cells").iterdir()))
+    assert side["missing_cells"] == 0 and len(list((tmp_path / "side" / "cells").iterdir())) == n_files
+    with pytest.raises(LatmosConfigError, match="jobs"):
+        run_benchmark(spec, [0], tmp_path / "bad", progress=False, jobs=0)
