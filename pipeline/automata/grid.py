@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import dataclasses
 import fnmatch
-import multiprocessing
 import hashlib
 import json
+import multiprocessing
 import platform
 import re
 import time
