@@ -178,6 +178,9 @@ def run_benchmark(preset: str | S.Preset | dict[str, Any] = "quick", seeds: int 
     out = Path(out)
     data_kw = S.overrides(spec.get("data", {}))
     train_kw = {**S.overrides(spec.get("train", {})), **S.overrides(train)}
+    # a variant's own budget sits between the preset's ``train`` and the caller's ``train``
+    per_variant = {v: {**S.overrides(spec.get("train", {})), **S.overrides(t), **S.overrides(train)}
+                   for v, t in (spec.get("variant_train") or {}).items()}
     plan_jobs = plan(spec, seed_list)
     alts = ([only] if isinstance(only, str) else list(only)) if only else []
     if not isinstance(jobs, int) or isinstance(jobs, bool) or jobs < 1:
@@ -188,7 +191,9 @@ def run_benchmark(preset: str | S.Preset | dict[str, Any] = "quick", seeds: int 
 
     if alts and not any(chosen(kind, kw) for kind, kw in plan_jobs):
         raise LatmosConfigError(f"--only {' / '.join(alts)}: no cell of the {name} preset matches")
-    resolved = [(kind, kw, resolve_job(kind, kw, data_kw, train_kw, settings)) for kind, kw in plan_jobs]
+    resolved = [(kind, kw, resolve_job(kind, kw, data_kw, per_variant.get(kw["variant"], train_kw)
+                                       if kind == "cell" and kw["protocol"] == "paper" else train_kw, settings))
+                for kind, kw in plan_jobs]
     out.mkdir(parents=True, exist_ok=True)
     cells: list[dict[str, Any]] = []
     missing = 0

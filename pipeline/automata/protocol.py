@@ -51,7 +51,9 @@ class LatmosLearner:
     backbone -> how many of the suite's tasks, the first ones in suite order (0 = every task); a
     variant in ``scope`` runs only the backbones it names, and every variant of ``data.variants``
     must be named (an empty ``scope`` runs everything). ``scope.positive`` likewise narrows the
-    positive protocol (with ``data.positive``) to the backbones it names, one number of tasks for all."""
+    positive protocol (with ``data.positive``) to the backbones it names, one number of tasks for all.
+    ``variant_train`` (optional): a variant's paper-protocol budget over ``train``, where its tuning
+    chose another (epochs only, never seconds)."""
 
     backbones: list[str] = MISSING
     recommended: str = MISSING
@@ -61,6 +63,7 @@ class LatmosLearner:
     extract: bool = MISSING
     train: S.TrainOverrides = MISSING
     scope: dict[str, dict[str, int]] = MISSING
+    variant_train: dict[str, S.TrainOverrides] = field(default_factory=dict)
 
     def validate(self) -> None:
         for name, values, allowed in (("backbones", self.backbones, BACKBONES),
@@ -80,6 +83,9 @@ class LatmosLearner:
                 if n < 0:
                     raise LatmosConfigError(f"scope.{v}.{bb}: a number of tasks, >= 0 (0 = every task)")
         _no_wall_clock("train", self.train)
+        for v, t in self.variant_train.items():
+            if t.max_seconds is not None and not math.isinf(t.max_seconds):
+                raise LatmosConfigError(f"variant_train.{v}.max_seconds: must be .inf (budgets are in epochs)")
 
 
 @dataclass(frozen=True)
@@ -172,6 +178,9 @@ class Protocol:
             if left:
                 raise LatmosConfigError(f"latmos.scope: says nothing of variant {left[0]!r} (name every variant "
                                         "of data.variants, with the backbones that run it)")
+        for v in self.latmos.variant_train:
+            if v != "base" and v not in self.data.variants:
+                raise LatmosConfigError(f"latmos.variant_train.{v}: neither base nor one of data.variants")
 
 
 def protocol_names() -> list[str]:
@@ -188,7 +197,7 @@ def load_protocol(name_or_path: str = "v1") -> Protocol:
 #: out of the digest while they hold it, so the digest v1 recorded stays its digest
 _ADDED_AFTER_V1: dict[tuple[str, ...], Any] = {("suites", s, k): [] for s in ("tuning", "heldout")
                                                for k in ("patterns", "grammars")} | {
-                                                   ("settings", "clean_dropout"): 0.0}
+                                                   ("settings", "clean_dropout"): 0.0, ("latmos", "variant_train"): {}}
 
 
 def protocol_digest(p: Protocol) -> str:
@@ -229,8 +238,11 @@ def protocol_preset(p: Protocol, tasks: list[str]) -> S.Preset:
         positive_tasks=positive_tasks, positive_backbones=positive_backbones,
         positive_hidden_factor=lt.positive_hidden_factor, positive_objectives=list(lt.positive_objectives),
         positive_baselines=list(bl.methods), extract=lt.extract, cell_tasks=cell_tasks,
-        data=S.DataOverrides(n_train=d.n_train, n_test=d.n_test, max_len=d.max_len), train=lt.train,
-        settings=settings)
+        data=S.DataOverrides(n_train=d.n_train, n_test=d.n_test, max_len=d.max_len),
+        # ``latmos.train`` is the paper protocol's budget: the positive learners keep their own
+        # (``settings.positive_train`` / ``next_train``)
+        variant_train={v: S.TrainOverrides(**{**S.overrides(lt.train), **S.overrides(lt.variant_train.get(v))})
+                       for v in ["base", *d.variants]}, settings=settings)
     preset.validate()
     return preset
 

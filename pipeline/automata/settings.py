@@ -188,6 +188,9 @@ class Preset:
     #: variant) -> backbone -> the tasks it runs on; a variant named here runs only the backbones it
     #: names, a variant not named runs every backbone on every task
     cell_tasks: dict[str, dict[str, list[str]]] = field(default_factory=dict)
+    #: training overrides of one variant's paper-protocol LATMOS cells (``base`` or a Table II
+    #: variant), over ``train`` (the budget tuned for that variant)
+    variant_train: dict[str, TrainOverrides] = field(default_factory=dict)
     settings: Settings = Settings()
 
     def validate(self) -> None:
@@ -214,6 +217,10 @@ class Preset:
                 if bad:
                     raise LatmosConfigError(f"cell_tasks.{v}.{bb}: {bad[0]!r} is not one of the tasks")
         TrainConfig(**overrides(self.train))  # the overrides make a valid training config
+        for v, t in self.variant_train.items():
+            if v != "base" and v not in self.table2_variants:
+                raise LatmosConfigError(f"variant_train: variant {v!r} is neither base nor in table2_variants")
+            TrainConfig(**{**overrides(self.train), **overrides(t)})
 
     def grid(self) -> dict[str, Any]:
         """The grid as plain data, in the order ``results.json`` keeps it (the tables read it)."""
@@ -221,9 +228,12 @@ class Preset:
         order = ["tasks", "backbones", "hidden_factors", "rank_factors", "table2_variants", "table2_hidden_factor",
                  "table2_rank_factor", "table2_extract", "positive_tasks", "positive_backbones",
                  "positive_hidden_factor", "positive_objectives", "positive_baselines", "extract", "data", "train",
-                 "table2_distil"] + (["cell_tasks"] if self.cell_tasks else [])
+                 "table2_distil"] + (["cell_tasks"] if self.cell_tasks else []) + (
+                     ["variant_train"] if self.variant_train else [])
         out = {k: d[k] for k in order}
         out["data"], out["train"] = overrides(self.data), overrides(self.train)
+        if self.variant_train:
+            out["variant_train"] = {v: overrides(t) for v, t in self.variant_train.items()}
         return {k: (dict(v) if isinstance(v, dict) else list(v) if isinstance(v, list) else v) for k, v in out.items()}
 
 

@@ -99,6 +99,8 @@ def test_digest_changes_with_any_setting(tmp_path):
     (lambda r: r["suites"]["heldout"].update(grammars=["tomita-8"]), "grammars"),
     (lambda r: r["suites"]["heldout"].update(patterns=["pattern-absence"]), "patterns"),
     (lambda r: r["suites"]["heldout"].update(grammar=["tomita-1"]), "grammar"),      # an unknown key
+    (lambda r: r["latmos"].update(variant_train={"noisy-0.3": {"epochs": 5}}), "variant_train.noisy-0.3"),
+    (lambda r: r["latmos"].update(variant_train={"base": {"max_seconds": 30.0}}), "variant_train.base.max_seconds"),
 ])
 def test_bad_protocol_is_one_line_naming_the_key(tmp_path, edit, key):
     raw = _v1()
@@ -134,6 +136,20 @@ def test_scope_narrows_the_grid_to_the_first_tasks(tmp_path):
     jobs = plan(protocol_preset(load_protocol(str(_write(tmp_path, raw))), tasks).grid(), [0])
     pos = {(kw["backbone"], kw["task"]) for kind, kw in jobs if kind == "cell" and kw["protocol"] == "positive"}
     assert pos == {("gru", t) for t in tasks[:2]}
+    # latmos.train is the paper protocol's budget (variant_train over it); positive cells keep settings.next_train
+    from pipeline.automata.grid import resolve_job
+    from pipeline.automata.settings import Settings
+
+    raw["latmos"]["train"] = {"epochs": 7, "patience": 3, "max_seconds": math.inf}
+    raw["latmos"]["variant_train"] = {"noisy-0.1": {"epochs": 5}}
+    p = load_protocol(str(_write(tmp_path, raw)))
+    g = protocol_preset(p, tasks).grid()
+    specs = {(kw["protocol"], kw["variant"]): resolve_job(kind, kw, g["data"], g["variant_train"].get(kw["variant"], g["train"])
+                                                          if kw["protocol"] == "paper" else g["train"], p.settings)
+             for kind, kw in plan(g, [0]) if kind == "cell"}
+    assert specs[("paper", "base")].train["epochs"] == 7 and specs[("paper", "noisy-0.1")].train["epochs"] == 5
+    assert specs[("paper", "noisy-0.1")].train["patience"] == 3
+    assert specs[("positive", "base")].train["epochs"] == Settings().next_train.epochs
 
 
 def test_suite_verb_lists_and_saves(tmp_path, capsys):
@@ -201,3 +217,24 @@ def _first_task(path, suite: str) -> str:
     from pipeline.automata.protocol import protocol_suites
 
     return protocol_suites(load_protocol(str(path)))[suite].names()[0]
+
+
+def test_v2_suites_hold_grammars_and_patterns_no_earlier_suite_held():
+    """v2: the held-out suite has a new seed, the between/until patterns and Tomita 3, 5, 6, 7; tuning the rest."""
+    from pipeline.automata.ltlf import mona_available
+    from pipeline.automata.protocol import protocol_suites
+
+    p = load_protocol("v2")
+    assert p.latmos.recommended == "gru" and set(p.data.variants) == {"noisy-0.1", "novel", "novel-edge"}
+    v1 = load_protocol("v1")
+    assert p.suites.heldout.seed not in (v1.suites.tuning.seed, v1.suites.heldout.seed)
+    s = protocol_suites(p)
+    kinds = {name: [t.kind for t in s[name].tasks] for name in ("tuning", "heldout")}
+    assert kinds["heldout"].count("random") == 30 and kinds["heldout"].count("grammar") == 4
+    assert [t for t in s["heldout"].names() if t.startswith("tomita")] == ["tomita-3", "tomita-5", "tomita-6", "tomita-7"]
+    assert not set(s["tuning"].names()) & set(s["heldout"].names())
+    if mona_available():
+        assert kinds["heldout"].count("pattern") == 10 and kinds["tuning"].count("pattern") == 15
+        old = {t for t in protocol_suites(v1)["tuning"].names() + protocol_suites(v1)["heldout"].names()
+               if t.startswith("pattern")}
+        assert not old & set(s["heldout"].names())  # no held-out pattern was in a v1 suite

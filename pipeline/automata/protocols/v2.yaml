@@ -1,5 +1,15 @@
-# DRAFT of benchmark protocol v2 (suites fixed; learner settings still v1's until the tuning study
-# has chosen them on the tuning suite).
+# Benchmark protocol v2, frozen before its held-out run. The suites were fixed first (new held-out
+# seed 3003: v1's held-out suite has been seen and counts as tuning data); the learner settings were
+# then chosen on the tuning suite only (results/automata/tuning_v2.py, record in
+# docs/automata_tuning.md#protocol-v2): run seed 0, paper protocol, six tuning tasks; four
+# configurations for the GRU and each baseline, two for attention and the SSM, three dropouts on
+# noisy-0.1. A changed value is a new protocol file (v3.yaml), never an edit.
+# Every backbone runs the one `train` block (the paper's rule: same epochs and learning rate); the
+# positive learners keep their own budgets (settings.positive_train / next_train).
+# Not tuned (kept from v1): the positive protocol's settings and the novel variants' input noise.
+# Scope (compute: two CPU cores for about 95 minutes): the recommended backbone on base on every
+# held-out task; attention, SSM, noisy-0.1, both novel splits and the positive protocol on the
+# suite's first tasks (suite order: the 30 random DFAs come first), sized from the tuning cells' times.
 version: 2
 seeds: [0, 1, 2]
 data:
@@ -15,8 +25,10 @@ latmos:
   positive_hidden_factor: 4
   positive_objectives: [next]
   extract: false
-  train: {epochs: 80, patience: 10, lr: 0.003, batch_size: 64, weight_decay: 0.0, max_seconds: .inf}
-  scope: {base: {gru: 0, attention: 0, ssm: 0}, noisy-0.1: {gru: 0}, novel: {gru: 0}, novel-edge: {gru: 0},
+  train: {epochs: 200, patience: 30, lr: 0.003, batch_size: 64, weight_decay: 0.0, max_seconds: .inf}
+  # noisy-0.1 was tuned at 80 epochs, patience 10 (its three dropouts); the novel splits take `train`
+  variant_train: {noisy-0.1: {epochs: 80, patience: 10}}
+  scope: {base: {gru: 0, attention: 5, ssm: 3}, noisy-0.1: {gru: 6}, novel: {gru: 4}, novel-edge: {gru: 4},
           positive: {gru: 2}}
 baselines:
   methods: [alergia, spectral, rpni]
@@ -50,6 +62,8 @@ suites:
                pattern-universality-between, pattern-universality-until, pattern-precedence-between,
                pattern-precedence-until, pattern-response-between, pattern-response-until]
     grammars: [tomita-3, tomita-5, tomita-6, tomita-7]
+# the remaining tuned constants (pipeline/automata/settings.py), written out so the code's defaults
+# cannot move a frozen protocol; ALERGIA's eps and Sp-Learn's basis come from `baselines`
 settings:
   positive_train: {epochs: 20, weight_decay: 0.1, max_seconds: .inf}
   next_train: {objective: next, epochs: 200, weight_decay: 0.0, val_frac: 0.1, patience: 15, max_seconds: .inf,
@@ -61,7 +75,7 @@ settings:
   next_prior_strength: 40.0
   next_dropout: 0.5
   noisy_dropout: 0.1
-  clean_dropout: 0.0
+  clean_dropout: 0.1
   novel_input_noise: 0.05
   guard_max_depth: 2
   distil_walks: 1.0
