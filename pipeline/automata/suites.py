@@ -175,34 +175,31 @@ def _draw_random(draw: SuiteDraw, taken: set[bytes], skipped: dict[str, int]) ->
     return out
 
 
-def _draw_patterns(names: list[str], taken: set[bytes], skipped: dict[str, int]) -> list[tuple[SuiteTask, DFA]]:
+def _named(kind: str, names: list[str], build, formula, taken: set[bytes],
+           skipped: dict[str, int]) -> list[tuple[SuiteTask, DFA]]:
+    """The named tasks of one kind (``build(name)`` their DFA, ``formula(name, dfa)`` their formula),
+    each valid and of a language no earlier task has (else skipped and counted)."""
     out: list[tuple[SuiteTask, DFA]] = []
-    if names and not mona_available():
-        skipped["pattern: mona not installed"] = len(names)
-        return out
     for name in names:
-        dfa = pattern_dfa(name)
+        dfa = build(name)
         key = canonical(dfa)
         if check_task(dfa) is not None or key in taken:
-            skipped["pattern: invalid or duplicate"] = skipped.get("pattern: invalid or duplicate", 0) + 1
+            skipped[f"{kind}: invalid or duplicate"] = skipped.get(f"{kind}: invalid or duplicate", 0) + 1
             continue
         taken.add(key)
-        out.append((SuiteTask(name, "pattern", dfa.n_states, dfa.n_atoms, PATTERNS[name.removeprefix("pattern-")]),
-                    dfa))
+        out.append((SuiteTask(name, kind, dfa.n_states, dfa.n_atoms, formula(name, dfa)), dfa))
     return out
+
+
+def _draw_patterns(names: list[str], taken: set[bytes], skipped: dict[str, int]) -> list[tuple[SuiteTask, DFA]]:
+    if names and not mona_available():
+        skipped["pattern: mona not installed"] = len(names)
+        return []
+    return _named("pattern", names, pattern_dfa, lambda n, _: PATTERNS[n.removeprefix("pattern-")], taken, skipped)
 
 
 def _grammars(names: list[str], taken: set[bytes], skipped: dict[str, int]) -> list[tuple[SuiteTask, DFA]]:
-    out: list[tuple[SuiteTask, DFA]] = []
-    for name in names:
-        dfa = load_task(name)
-        key = canonical(dfa)
-        if check_task(dfa) is not None or key in taken:
-            skipped["grammar: invalid or duplicate"] = skipped.get("grammar: invalid or duplicate", 0) + 1
-            continue
-        taken.add(key)
-        out.append((SuiteTask(name, "grammar", dfa.n_states, dfa.n_atoms, dfa.formula), dfa))
-    return out
+    return _named("grammar", names, load_task, lambda _, d: d.formula, taken, skipped)
 
 
 def draw_suites(tuning: SuiteDraw, heldout: SuiteDraw) -> dict[str, Suite]:

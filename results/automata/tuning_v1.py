@@ -93,12 +93,13 @@ def _keep(r: dict) -> dict:
                                   "test_prefix_of_train", "train_seconds")}
 
 
-def summarise(rows: list[dict]) -> list[dict]:
-    """Mean sequence accuracy (and mean train seconds) per method and configuration over the tasks."""
+def summarise(rows: list[dict], by: tuple[str, ...] = ("method", "config")) -> list[dict]:
+    """Mean sequence accuracy (and mean train seconds) per group of rows (``by``: method and
+    configuration) over the tasks."""
     out = []
-    for key in dict.fromkeys((r["method"], r["config"]) for r in rows):
-        rs = [r for r in rows if (r["method"], r["config"]) == key]
-        out.append({"method": key[0], "config": key[1], "n_tasks": len(rs),
+    for key in dict.fromkeys(tuple(r[k] for k in by) for r in rows):
+        rs = [r for r in rows if tuple(r[k] for k in by) == key]
+        out.append({**dict(zip(by, key)), "n_tasks": len(rs),
                     "mean_accuracy": float(np.mean([r["accuracy"] for r in rs])),
                     "min_accuracy": float(np.min([r["accuracy"] for r in rs])),
                     "mean_train_seconds": float(np.mean([r["train_seconds"] or 0.0 for r in rs])),

@@ -18,8 +18,9 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
+from tuning_v1 import _keep
+from tuning_v1 import summarise as _summarise
 
 from pipeline.automata.cell import run_baselines_spec, run_spec
 from pipeline.automata.grid import cached, cell_id, short_id
@@ -109,22 +110,9 @@ def main(out: str = "runs/automata-tuning-v2", part: str | None = None) -> list[
     return summarise(rows)
 
 
-def _keep(r: dict) -> dict:
-    return {k: r.get(k) for k in ("task", "accuracy", "step_accuracy", "accuracy_unseen_prefix",
-                                  "test_prefix_of_train", "train_seconds")}
-
-
 def summarise(rows: list[dict]) -> list[dict]:
     """Mean sequence accuracy (and mean train seconds) per method, variant and configuration over the tasks."""
-    out = []
-    for key in dict.fromkeys((r["method"], r["variant"], r["config"]) for r in rows):
-        rs = [r for r in rows if (r["method"], r["variant"], r["config"]) == key]
-        out.append({"method": key[0], "variant": key[1], "config": key[2], "n_tasks": len(rs),
-                    "mean_accuracy": float(np.mean([r["accuracy"] for r in rs])),
-                    "min_accuracy": float(np.min([r["accuracy"] for r in rs])),
-                    "mean_train_seconds": float(np.mean([r["train_seconds"] or 0.0 for r in rs])),
-                    "per_task": {r["task"]: round(r["accuracy"], 4) for r in rs}})
-    return out
+    return _summarise(rows, by=("method", "variant", "config"))
 
 
 if __name__ == "__main__":
