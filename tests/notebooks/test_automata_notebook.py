@@ -10,8 +10,8 @@ import pytest
 @pytest.mark.slow
 def test_automata_notebook_executes(run_notebook):
     text = run_notebook("02_automata.ipynb", timeout=600)
-    # the numbers, not just the lines: LATMOS learns the held-out task (random-4-2-s411379349: 0.967,
-    # 30 epochs, no time cap reached), the extracted DFA agrees with the truth and aalpy reads it back
+    # the numbers, not just the lines: LATMOS learns the held-out task (protocol v2's first random DFA
+    # of at most 4 states over 2 atoms), the extracted DFA agrees with the truth and aalpy reads it back
     latmos = float(re.search(r"LATMOS test: \{'accuracy': ([0-9.]+)", text).group(1))
     rpni = float(re.search(r"^rpni +accuracy ([0-9.]+)", text, re.M).group(1))
     agree = float(re.search(r"ground truth on the test set: \{'agreement': ([0-9.]+)", text).group(1))
