@@ -54,6 +54,19 @@ def _table(title: str, cells, rows, tasks, keys=("accuracy", "accuracy_unseen_pr
             "share of test sequences that are such a prefix |", "|---|---|---|---|---|", *out, ""]
 
 
+def _scoped(cells, model: str, tasks: list[str], seeds: list[int], **sel):
+    """The seeds on which ``model`` has a cell on every task of ``tasks`` (with ``sel``), and the cells
+    of ``cells`` on those seeds and tasks: a partly run variant is compared on complete seeds only."""
+    have = {(c["task"], c["seed"]) for c in select(cells, model=model, **sel)}
+    ok = [s for s in seeds if all((t, s) in have for t in tasks)]
+    return ok, [c for c in cells if c["seed"] in ok and c["task"] in tasks]
+
+
+def _seeds_note(ok: list[int], seeds: list[int]) -> str:
+    left = [s for s in seeds if s not in ok]
+    return f"seeds {', '.join(map(str, ok))}" + (f"; seed {', '.join(map(str, left))} not run: left out" if left else "")
+
+
 def _from_cache(out: str, protocol: str) -> dict:
     """The results of an unfinished held-out run in ``out``, from its cached cells (nothing computed)."""
     from pipeline.automata.grid import run_benchmark
@@ -101,18 +114,27 @@ def main(path: str, protocol: str = "v2") -> int:
         sub = [t for t in tasks if info[t]["n_atoms"] == n_atoms and info[t]["kind"] == "random"]
         out += _table(f"### Base, the random tasks over {n_atoms} atom(s) ({len(sub)}: {2 ** n_atoms} valuations)",
                       base, [r for r in latmos_rows if r[1]["model"] == f"latmos-{rec}"] + BASELINES, sub)
+    scope = lt.get("scope") or {}
+
+    def scoped_tasks(v: str, bb: str) -> list[str]:
+        n = scope.get(v, {}).get(bb)
+        return [] if n is None and scope.get(v) is not None else tasks[:n] if n else list(tasks)
+
     for bb in lt["backbones"]:
-        if bb == rec:
+        if bb == rec or not (sub := scoped_tasks("base", bb)):
             continue
-        sub = sorted({c["task"] for c in select(base, model=f"latmos-{bb}")}, key=tasks.index)
-        if sub:
-            out += _table(f"## Base, the backbones compared on the {len(sub)} tasks {bb} ran on "
-                          f"({', '.join(sub)})", base, latmos_rows + BASELINES, sub)
+        ok, sc = _scoped(base, f"latmos-{bb}", sub, done)
+        if ok:
+            out += _table(f"## Base, the backbones compared on the {len(sub)} tasks {bb} runs on "
+                          f"({', '.join(sub)}; {_seeds_note(ok, done)})", sc, latmos_rows + BASELINES, sub)
+    variant_cells: dict[str, list] = {}
     for v in proto["data"]["variants"]:
-        vc = select(cells, variant=v)
-        sub = sorted({c["task"] for c in vc if c["model"].startswith("latmos")}, key=tasks.index)
-        if sub:
-            out += _table(f"## {v}, on the {len(sub)} tasks the protocol runs it on", vc,
+        if not (sub := scoped_tasks(v, rec)):
+            continue
+        ok, sc = _scoped(select(cells, variant=v), f"latmos-{rec}", sub, done)
+        variant_cells[v] = select(sc, model=f"latmos-{rec}")
+        if ok:
+            out += _table(f"## {v}, on the {len(sub)} tasks the protocol runs it on ({_seeds_note(ok, done)})", sc,
                           latmos_rows + BASELINES + THRESHOLDED, sub)
     # per task, the recommended backbone against RPNI
     pt = _per_task_mean(select(base, model=f"latmos-{rec}"))
@@ -125,8 +147,8 @@ def main(path: str, protocol: str = "v2") -> int:
             out.append(f"| {t} | {i['kind']} | {i['n_states']} | {i['n_atoms']} | {pt[t]:.3f} | {pr.get(t, float('nan')):.3f} |")
     # the positive-only protocol: the declared learner against RPNI on the true labels of the same data
     pos_rows: dict[str, list] = {}
-    if positive:
-        pos_tasks = sorted({c["task"] for c in positive if c["model"].startswith("latmos")}, key=tasks.index)
+    pos_tasks = scoped_tasks("positive", rec) if proto["data"].get("positive") else []
+    if positive and pos_tasks:
         learner = proto["latmos"]["positive_objectives"][0]
         model = f"latmos-{rec}" + ("-next" if learner == "next" else "")
         ref = dict(model="rpni", symbolize="exact", objective=learner) if learner == "next" else dict(
@@ -135,9 +157,12 @@ def main(path: str, protocol: str = "v2") -> int:
                    ("RPNI on the true (liveness) labels of the same walks — the goal's reference", ref),
                    ("ALERGIA (positives only)", dict(model="alergia", symbolize="exact")),
                    ("Sp-Learn (positives only)", dict(model="spectral", symbolize="exact"))]
-        pos_cells = [c for c in positive if c["seed"] in done]
+        ok_l, pos_cells = _scoped(positive, model, pos_tasks, done)
+        ok_r, _ = _scoped(positive, "rpni", pos_tasks, done, symbolize="exact", **(
+            {"objective": learner} if learner == "next" else {}))
+        pos_cells = [c for c in pos_cells if c["seed"] in ok_r]
         out += _table(f"## Positive-only protocol (test labels = liveness), on the {len(pos_tasks)} tasks the "
-                      f"protocol runs it on ({', '.join(pos_tasks)})",
+                      f"protocol runs it on ({', '.join(pos_tasks)}; {_seeds_note([s for s in ok_l if s in ok_r], done)})",
                       [c for c in pos_cells if c.get("objective", "accept") == learner or c["model"] != "rpni"],
                       pos_sel, pos_tasks)
         pos_rows = {"learner": select(pos_cells, **pos_sel[0][1]),
@@ -154,14 +179,14 @@ def main(path: str, protocol: str = "v2") -> int:
     small = {t: a for t, a in pt.items() if info[t]["n_states"] <= 10}
     worst = min(small, key=small.get) if small else None
     below = sorted(t for t, a in small.items() if a < 0.95)
-    noisy = select(cells, variant="noisy-0.1", model=f"latmos-{rec}")
+    noisy = variant_cells.get("noisy-0.1", [])
     mean_noisy = float(np.mean(avg_over_tasks(noisy))) if noisy else None
     over = [c for c in rb if c["train_seconds"] > 60]
     met = lambda ok: "met" if ok else "missed"  # noqa: E731
     def mean_of(sel_cells):
         return float(np.mean(avg_over_tasks(sel_cells))) if sel_cells else None
 
-    edge, val_split = (select(cells, variant=v, model=f"latmos-{rec}") for v in ("novel-edge", "novel"))
+    edge, val_split = (variant_cells.get(v, []) for v in ("novel-edge", "novel"))
     goal_lines = []
     if pos_rows.get("learner"):
         a, b = mean_of(pos_rows["learner"]), mean_of(pos_rows["rpni"])
