@@ -154,9 +154,8 @@ def main(path: str, protocol: str = "v2") -> int:
         ref = dict(model="rpni", symbolize="exact", objective=learner) if learner == "next" else dict(
             model="rpni", symbolize="exact")
         pos_sel = [(f"LATMOS ({rec}), learner `{learner}` (declared before the run)", dict(model=model)),
-                   ("RPNI on the true (liveness) labels of the same walks — the goal's reference", ref),
-                   ("ALERGIA (positives only)", dict(model="alergia", symbolize="exact")),
-                   ("Sp-Learn (positives only)", dict(model="spectral", symbolize="exact"))]
+                   ("RPNI on the true (liveness) labels of the same walks — the goal's reference", ref)]
+        # (ALERGIA and Sp-Learn run on the `accept` learner's data, other walks: `table_positive` has them)
         ok_l, pos_cells = _scoped(positive, model, pos_tasks, done)
         ok_r, _ = _scoped(positive, "rpni", pos_tasks, done, symbolize="exact", **(
             {"objective": learner} if learner == "next" else {}))
