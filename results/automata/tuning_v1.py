@@ -10,6 +10,7 @@ it was frozen). The cells depend only on the settings this script fixes, so a re
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -57,19 +58,10 @@ def main(out: str = "runs/automata-tuning-v1") -> dict:
 
     # baselines: ALERGIA at each eps (a setting), Sp-Learn at each rank factor, RPNI
     for eps in ALERGIA_EPS:
-        st = __import__("dataclasses").replace(p.settings, alergia_eps=eps, spectral_basis=p.baselines.spectral_basis)
         for task in TASKS:
-            cs, _ = resolve_baselines(task, "base", SEED, "paper", tuple(SPECTRAL_RANK_FACTORS), data=data,
-                                      methods=("alergia", "spectral", "rpni"), settings=st)
-            cid = short_id(cell_id("baselines", task=task, eps=eps, spec=cs.digest()[:16]))
-            got = cached(out_p, cid, lambda cs=cs: {"spec": cs.to_dict(), "rows": run_baselines_spec(
-                cs, resolve_task(cs.task))}, spec=cs.to_dict())
-            for r in got["rows"]:
-                if r["model"] == "alergia":
-                    rows.append({"method": "alergia", "config": f"eps={eps}", **_keep(r)})
-                elif eps == ALERGIA_EPS[0]:
-                    cfg = f"rank_factor={r['rank_factor']:g}" if r["model"] == "spectral" else "-"
-                    rows.append({"method": r["model"], "config": cfg, **_keep(r)})
+            for method, cfg, r in baseline_rows(out_p, p, task, "base", eps, data, SPECTRAL_RANK_FACTORS,
+                                                eps == ALERGIA_EPS[0]):
+                rows.append({"method": method, "config": cfg, **_keep(r)})
     save()
     for bb in BACKBONE_ORDER:
         for hf, ep in LATMOS_GRID:
@@ -86,6 +78,28 @@ def main(out: str = "runs/automata-tuning-v1") -> dict:
                 save()
     save()
     return summarise(rows)
+
+
+def baseline_rows(out_p: Path, p, task: str, variant: str, eps: float, data: dict, rank_factors: list[float],
+                  with_others: bool, variant_in_id: bool = False) -> list[tuple[str, str, dict]]:
+    """One tuning task's baselines cell at ALERGIA tolerance ``eps`` (cached under ``out_p``), as
+    (method, configuration, row): ALERGIA's row, and with ``with_others`` Sp-Learn's (one per rank
+    factor) and RPNI's, which do not depend on ``eps``. ``variant_in_id``: the variant is part of the
+    cell's file name (v1's study ran base only and left it out)."""
+    st = dataclasses.replace(p.settings, alergia_eps=eps, spectral_basis=p.baselines.spectral_basis)
+    cs, _ = resolve_baselines(task, variant, SEED, "paper", tuple(rank_factors), data=data,
+                              methods=("alergia", "spectral", "rpni"), settings=st)
+    id_kw = {"variant": variant} if variant_in_id else {}
+    cid = short_id(cell_id("baselines", task=task, eps=eps, **id_kw, spec=cs.digest()[:16]))
+    got = cached(out_p, cid, lambda: {"spec": cs.to_dict(), "rows": run_baselines_spec(cs, resolve_task(cs.task))},
+                 spec=cs.to_dict())
+    out = []
+    for r in got["rows"]:
+        if r["model"] == "alergia":
+            out.append(("alergia", f"eps={eps}", r))
+        elif with_others:
+            out.append((r["model"], f"rank_factor={r['rank_factor']:g}" if r["model"] == "spectral" else "-", r))
+    return out
 
 
 def _keep(r: dict) -> dict:

@@ -19,13 +19,13 @@ import time
 from pathlib import Path
 
 import torch
-from tuning_v1 import _keep
+from tuning_v1 import _keep, baseline_rows
 from tuning_v1 import summarise as _summarise
 
-from pipeline.automata.cell import run_baselines_spec, run_spec
+from pipeline.automata.cell import run_spec
 from pipeline.automata.grid import cached, cell_id, short_id
 from pipeline.automata.protocol import load_protocol, protocol_digest, protocol_suites
-from pipeline.automata.spec import resolve_baselines, resolve_cell, resolve_task
+from pipeline.automata.spec import resolve_cell
 from pipeline.core.io import atomic_write_json
 
 #: v1's four tuning tasks (4-16 states, 1-3 atoms), a Tomita grammar of the v2 tuning suite, and the
@@ -69,22 +69,13 @@ def main(out: str = "runs/automata-tuning-v2", part: str | None = None) -> list[
     if part in (None, "baselines"):
         for variant in ("base", "noisy-0.1"):
             for eps in ALERGIA_EPS:
-                st = dataclasses.replace(p.settings, alergia_eps=eps, spectral_basis=p.baselines.spectral_basis)
                 for task in TASKS:
-                    cs, _ = resolve_baselines(task, variant, SEED, "paper", tuple(SPECTRAL_RANK_FACTORS), data=data,
-                                              methods=("alergia", "spectral", "rpni"), settings=st)
-                    cid = short_id(cell_id("baselines", task=task, variant=variant, eps=eps, spec=cs.digest()[:16]))
-                    got = cached(out_p, cid, lambda cs=cs: {"spec": cs.to_dict(), "rows": run_baselines_spec(
-                        cs, resolve_task(cs.task))}, spec=cs.to_dict())
-                    for r in got["rows"]:
+                    for method, cfg, r in baseline_rows(out_p, p, task, variant, eps, data, SPECTRAL_RANK_FACTORS,
+                                                        eps == ALERGIA_EPS[0], variant_in_id=True):
                         if r.get("symbolize", "exact") != "exact" and variant == "base":
                             continue
-                        tag = f"{variant}/{r.get('symbolize', 'exact')}"
-                        if r["model"] == "alergia":
-                            rows.append({"method": "alergia", "variant": tag, "config": f"eps={eps}", **_keep(r)})
-                        elif eps == ALERGIA_EPS[0]:
-                            cfg = f"rank_factor={r['rank_factor']:g}" if r["model"] == "spectral" else "-"
-                            rows.append({"method": r["model"], "variant": tag, "config": cfg, **_keep(r)})
+                        rows.append({"method": method, "variant": f"{variant}/{r.get('symbolize', 'exact')}",
+                                     "config": cfg, **_keep(r)})
         save()
     runs = [("base", bb, GRIDS[bb]) for bb in ("gru", "attention", "ssm")] + [("noisy-0.1", "gru", NOISY_GRID)]
     for variant, bb, grid in runs:
