@@ -41,11 +41,8 @@ BACKBONE_ORDER = ["gru", "attention"]
 def main(out: str = "runs/automata-tuning-v1") -> dict:
     torch.set_num_threads(1)
     p = load_protocol("v1")
-    suite = protocol_suites(p)["tuning"]
-    assert all(t in suite.names() for t in TASKS), "a tuning task is not in the tuning suite"
+    base_train, data = study_inputs(p, TASKS)
     out_p = Path(out)
-    base_train = {k: v for k, v in vars(p.latmos.train).items() if v is not None}
-    data = {"n_train": p.data.n_train, "n_test": p.data.n_test, "max_len": p.data.max_len}
     rows: list[dict] = []
     record_path = Path(__file__).with_name("tuning_v1.json")
 
@@ -69,15 +66,29 @@ def main(out: str = "runs/automata-tuning-v1") -> dict:
                 cs, dfa = resolve_cell(task, "base", bb, hf, SEED, "paper", data=data,
                                        train={**base_train, "epochs": ep}, settings=p.settings)
                 cid = short_id(cell_id("cell", task=task, backbone=bb, hf=hf, epochs=ep, spec=cs.digest()[:16]))
-                t0 = time.perf_counter()
-                r = cached(out_p, cid, lambda cs=cs, dfa=dfa: run_spec(cs, dfa), spec=cs.to_dict())
-                rows.append({"method": f"latmos-{bb}", "config": f"hidden_factor={hf:g},epochs={ep}", **_keep(r),
-                             "epochs_run": r["epochs"], "stopped": r["stopped"], "final_loss": r["final_loss"]})
-                print(f"{bb} hf={hf} ep={ep} {task}: acc {r['accuracy']:.3f} train {r['train_seconds']:.1f}s "
-                      f"(lookup {time.perf_counter() - t0:.1f}s)", flush=True)
+                row = latmos_row(out_p, cid, cs, dfa, f"{bb} hf={hf} ep={ep} {task}")
+                rows.append({"method": f"latmos-{bb}", "config": f"hidden_factor={hf:g},epochs={ep}", **row})
                 save()
     save()
     return summarise(rows)
+
+
+def study_inputs(p, tasks: list[str], also_tuning: tuple[str, ...] = ()) -> tuple[dict, dict]:
+    """Protocol ``p``'s training overrides and data sizes for a tuning study on ``tasks``, which must
+    all be tuning tasks: of ``p``'s tuning suite or ``also_tuning`` (tasks declared tuning data)."""
+    suite = protocol_suites(p)["tuning"]
+    assert all(t in suite.names() or t in also_tuning for t in tasks), "a task is in no tuning set"
+    base_train = {k: v for k, v in vars(p.latmos.train).items() if v is not None}
+    return base_train, {"n_train": p.data.n_train, "n_test": p.data.n_test, "max_len": p.data.max_len}
+
+
+def latmos_row(out_p: Path, cid: str, cs, dfa, label: str) -> dict:
+    """LATMOS cell ``cs`` (cached under ``out_p`` as ``cid``) as a record row; prints ``label`` and its result."""
+    t0 = time.perf_counter()
+    r = cached(out_p, cid, lambda: run_spec(cs, dfa), spec=cs.to_dict())
+    print(f"{label}: acc {r['accuracy']:.3f} train {r['train_seconds']:.1f}s (lookup {time.perf_counter() - t0:.1f}s)",
+          flush=True)
+    return {**_keep(r), "epochs_run": r["epochs"], "stopped": r["stopped"], "final_loss": r["final_loss"]}
 
 
 def baseline_rows(out_p: Path, p, task: str, variant: str, eps: float, data: dict, rank_factors: list[float],

@@ -15,16 +15,14 @@ from __future__ import annotations
 
 import dataclasses
 import sys
-import time
 from pathlib import Path
 
 import torch
-from tuning_v1 import _keep, baseline_rows
+from tuning_v1 import _keep, baseline_rows, latmos_row, study_inputs
 from tuning_v1 import summarise as _summarise
 
-from pipeline.automata.cell import run_spec
-from pipeline.automata.grid import cached, cell_id, short_id
-from pipeline.automata.protocol import load_protocol, protocol_digest, protocol_suites
+from pipeline.automata.grid import cell_id, short_id
+from pipeline.automata.protocol import load_protocol, protocol_digest
 from pipeline.automata.spec import resolve_cell
 from pipeline.core.io import atomic_write_json
 
@@ -50,11 +48,8 @@ PARTS = ("base-gru", "base-attention", "base-ssm", "noisy", "baselines")
 def main(out: str = "runs/automata-tuning-v2", part: str | None = None) -> list[dict]:
     torch.set_num_threads(1)
     p = load_protocol("v2")
-    suite = protocol_suites(p)["tuning"]
-    assert all(t in suite.names() or t in SEEDS_FROM_V1_HELDOUT for t in TASKS), "a task is in no tuning set"
+    base_train, data = study_inputs(p, TASKS, tuple(SEEDS_FROM_V1_HELDOUT))
     out_p = Path(out)
-    base_train = {k: v for k, v in vars(p.latmos.train).items() if v is not None}
-    data = {"n_train": p.data.n_train, "n_test": p.data.n_test, "max_len": p.data.max_len}
     rows: list[dict] = []
     record_path = Path(__file__).with_name("tuning_v2.json")
 
@@ -89,13 +84,9 @@ def main(out: str = "runs/automata-tuning-v2", part: str | None = None) -> list[
                                        train={**base_train, "epochs": ep, "patience": pat}, settings=st)
                 cid = short_id(cell_id("cell", task=task, variant=variant, backbone=bb, hf=hf, dropout=drop,
                                        epochs=ep, spec=cs.digest()[:16]))
-                t0 = time.perf_counter()
-                r = cached(out_p, cid, lambda cs=cs, dfa=dfa: run_spec(cs, dfa), spec=cs.to_dict())
+                row = latmos_row(out_p, cid, cs, dfa, f"{variant} {bb} hf={hf} drop={drop} ep={ep} {task}")
                 rows.append({"method": f"latmos-{bb}", "variant": variant,
-                             "config": f"hidden_factor={hf:g},dropout={drop:g},epochs={ep},patience={pat}", **_keep(r),
-                             "epochs_run": r["epochs"], "stopped": r["stopped"], "final_loss": r["final_loss"]})
-                print(f"{variant} {bb} hf={hf} drop={drop} ep={ep} {task}: acc {r['accuracy']:.3f} "
-                      f"train {r['train_seconds']:.1f}s (lookup {time.perf_counter() - t0:.1f}s)", flush=True)
+                             "config": f"hidden_factor={hf:g},dropout={drop:g},epochs={ep},patience={pat}", **row})
         save()
     save()
     return summarise(rows)
