@@ -241,8 +241,8 @@ def novel_edge_holdout(dfa: DFA, rng: np.random.Generator) -> tuple[np.ndarray, 
     edges = sorted({(s, int(t)) for s in np.flatnonzero(reach) for t in dfa.delta[s]
                     if int(t) != s and (dfa.delta[s] != t).any()})
     if not edges:
-        raise LatmosConfigError(f"{dfa.name}: no edge can be held out for novel-edge (every reachable state has "
-                                "one successor besides itself)")
+        raise LatmosConfigError(f"{dfa.name}: no edge can be held out for novel-edge (no reachable state has an edge "
+                                "to another state and a second edge besides it)")
     s, t = edges[int(rng.integers(len(edges)))]
     allowed = np.ones(dfa.delta.shape, dtype=bool)
     allowed[s, dfa.delta[s] == t] = False

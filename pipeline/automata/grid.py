@@ -203,10 +203,13 @@ def run_benchmark(preset: str | S.Preset | dict[str, Any] = "quick", seeds: int 
     ids = [short_id(cell_id(kind, **kw, spec=cs.digest()[:16])) for kind, kw, cs in resolved]
     # unselected cells (``only``) and ``cached_only`` runs are read from the cache, never computed
     compute = [chosen(kind, kw) and not cached_only for kind, kw, _ in resolved]
+    done: dict[str, Any] = {}  # jobs > 1: the cells read from the cache before the workers start
     with progress_bar(len(plan_jobs), f"automata {name}", unit="cell", enable=progress) as bar:
         if jobs > 1:
-            todo = [(kind, cs, cid) for (kind, _, cs), cid, c in zip(resolved, ids, compute)
-                    if c and (force or cached(out, cid, None, compute=False, spec=cs.to_dict()) is None)]
+            if not force:
+                done = {cid: got for (_, _, cs), cid in zip(resolved, ids)
+                        if (got := cached(out, cid, None, compute=False, spec=cs.to_dict())) is not None}
+            todo = [(kind, cs, cid) for (kind, _, cs), cid, c in zip(resolved, ids, compute) if c and cid not in done]
             # the longest first (positive-protocol cells, then LATMOS cells), so no worker is left with one at the end
             todo.sort(key=lambda j: (j[1].protocol != "positive", j[0] != "cell"))
             bar.update(len(resolved) - len(todo))
@@ -215,7 +218,8 @@ def run_benchmark(preset: str | S.Preset | dict[str, Any] = "quick", seeds: int 
                     f.result()
                     bar.update(1)
         for (kind, _, cs), cid, c in zip(resolved, ids, compute):
-            got = cached(out, cid, _cell_fn(out, kind, cs, cid), force and jobs == 1, compute=c, spec=cs.to_dict())
+            got = done.get(cid) or cached(out, cid, _cell_fn(out, kind, cs, cid), force and jobs == 1, compute=c,
+                                          spec=cs.to_dict())
             if got is None:
                 missing += 1
             else:
