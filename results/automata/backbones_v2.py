@@ -24,7 +24,7 @@ import sys
 from pathlib import Path
 
 from pipeline.automata.grid import run_benchmark
-from pipeline.automata.protocol import load_protocol, protocol_digest, protocol_preset, protocol_suites
+from pipeline.automata.protocol import Protocol, load_protocol, protocol_digest, protocol_preset, protocol_suites
 from pipeline.automata.tables import avg_over_tasks, mean_std, select
 from pipeline.core.io import atomic_path, atomic_write_json
 
@@ -33,6 +33,20 @@ PROTOCOL = "v2"
 KINDS = ("pattern", "grammar")
 ROWS = [("LATMOS (GRU)", "latmos-gru"), ("LATMOS (attention)", "latmos-attention"), ("LATMOS (SSM)", "latmos-ssm"),
         ("ALERGIA", "alergia"), ("Sp-Learn", "spectral"), ("RPNI (true labels; reference)", "rpni")]
+
+
+def protocol_cells(p: Protocol, tasks: list[str], cell_tasks: dict[str, dict[str, list[str]]], out: str | Path,
+                   jobs: int = 1, only: str | None = None, progress: bool = True) -> dict:
+    """Protocol ``p``'s paper-protocol cells on ``tasks`` as far as ``cell_tasks`` says (variant ->
+    backbone -> tasks; the variants it names beside ``base``), with the baselines on each cell's
+    data, through :func:`~pipeline.automata.grid.run_benchmark`: every cell has the spec the
+    protocol gives it. No positive-protocol cell."""
+    preset = protocol_preset(p, tasks)
+    variants = [v for v in preset.table2_variants if v in cell_tasks]
+    preset = dataclasses.replace(preset, table2_variants=variants, positive_tasks=[], cell_tasks=cell_tasks,
+                                 variant_train={v: t for v, t in preset.variant_train.items() if v in ["base", *variants]})
+    preset.validate()
+    return run_benchmark(preset, p.seeds, out, progress=progress, jobs=jobs, only=only)
 
 
 def _reuse(src: Path, out: Path, tasks: list[str]) -> int:
@@ -58,14 +72,10 @@ def study(out: str | Path = "runs/automata-backbones-v2", jobs: int = 1, progres
     suite = protocol_suites(p)["heldout"]
     info = {t.name: t for t in suite.tasks}
     tasks = [t.name for t in suite.tasks if t.kind in KINDS]
-    preset = protocol_preset(p, tasks)
-    preset = dataclasses.replace(preset, table2_variants=[], positive_tasks=[],
-                                 variant_train={"base": preset.variant_train["base"]},
-                                 cell_tasks={"base": {bb: list(tasks) for bb in p.latmos.backbones}})
-    preset.validate()
     if reuse is not None:
         print(f"reused {_reuse(Path(reuse), Path(out), tasks)} cells from {reuse}", file=sys.stderr)
-    res = run_benchmark(preset, p.seeds, out, progress=progress, jobs=jobs, only=only)
+    res = protocol_cells(p, tasks, {"base": {bb: list(tasks) for bb in p.latmos.backbones}}, out, jobs=jobs,
+                         only=only, progress=progress)
     cells = [c for c in select(res["cells"], variant="base", protocol="paper")
              if c.get("symbolize", "exact") == "exact"]
     by_kind = {}
