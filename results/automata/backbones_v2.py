@@ -3,9 +3,9 @@ and the GRU on the base cells of the 10 patterns and 4 Tomita grammars of v2's h
 v2's frozen settings (nothing chosen here), seeds 0-2, with the baselines on the same cells.
 
 v2's ``scope`` ran attention and the SSM on the suite's first tasks only, which are all random DFAs,
-so the held-out run said nothing of them on the other kinds. This study was declared after that run
-(results/automata/README.md says so) and only adds cells: every cell has the spec the protocol would
-give it, so its result is the one a wider ``scope`` would have cached.
+so the held-out run said nothing of them on the other kinds. This study was declared after that run's
+results had been read (results/automata/README.md says so) and only adds cells: every cell has the
+spec the protocol would give it, so its result is the one a wider ``scope`` would have cached.
 
     python results/automata/backbones_v2.py [OUT] [--jobs N] [--reuse HELDOUT_RUN_DIR] [--only TEXT]
 
