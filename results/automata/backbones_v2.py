@@ -76,8 +76,8 @@ def study(out: str | Path = "runs/automata-backbones-v2", jobs: int = 1, progres
         print(f"reused {_reuse(Path(reuse), Path(out), tasks)} cells from {reuse}", file=sys.stderr)
     res = protocol_cells(p, tasks, {"base": {bb: list(tasks) for bb in p.latmos.backbones}}, out, jobs=jobs,
                          only=only, progress=progress)
-    cells = [c for c in select(res["cells"], variant="base", protocol="paper")
-             if c.get("symbolize", "exact") == "exact"]
+    cells = sorted((c for c in select(res["cells"], variant="base", protocol="paper")
+                    if c.get("symbolize", "exact") == "exact"), key=lambda c: c["seed"])  # lists in seed order
     by_kind = {}
     for kind in KINDS:
         sub = [t for t in tasks if info[t].kind == kind]

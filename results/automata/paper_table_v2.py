@@ -50,7 +50,8 @@ def study(out: str | Path = "runs/automata-paper-v2", jobs: int = 1, progress: b
     table = {v: {t: {m: [c["accuracy"] for c in select(cells, variant=v, task=t, model=m)
                          if m.startswith("latmos-") or c.get("symbolize", "exact") == _symbolize(v)]
                      for _, m in MODELS} for t in TASKS} for v in VARIANTS}
-    train_s = {m: [c["train_seconds"] for c in select(cells, model=m)] for _, m in MODELS[:3]}
+    train_s = {v: {m: [c["train_seconds"] for c in select(cells, model=m, variant=v)] for _, m in MODELS[:3]}
+               for v in VARIANTS}
     record = {"protocol": PROTOCOL, "protocol_digest": protocol_digest(p), "tasks": TASKS, "variants": VARIANTS,
               "backbones": BACKBONES, "seeds": p.seeds, "missing_cells": res["missing_cells"],
               "baseline_observations": {v: _symbolize(v) for v in VARIANTS}, "accuracy": table,
@@ -73,13 +74,15 @@ def markdown(record: dict) -> str:
                   "| formula | " + " | ".join(label for label, _ in models) + " |", "|---|" + "---|" * len(models)]
         for t in record["tasks"]:
             lines.append(f"| {t} | " + " | ".join(mean_std(acc[t][m]) for _, m in models) + " |")
-        # the mean over formulas, per seed, then over seeds
-        per_seed = {m: [statistics.mean(acc[t][m][i] for t in record["tasks"]) for i in range(len(record["seeds"]))]
-                    for _, m in models if all(len(acc[t][m]) == len(record["seeds"]) for t in record["tasks"])}
+        # the mean over formulas, per seed, then over seeds (from the cells, by seed)
+        by_seed = {(c["model"], c["seed"], c["task"]): c["accuracy"] for c in record["cells"] if c["variant"] == v
+                   and (c["model"].startswith("latmos-") or c.get("symbolize", "exact") == record["baseline_observations"][v])}
+        per_seed = {m: [statistics.mean(by_seed[(m, sd, t)] for t in record["tasks"]) for sd in record["seeds"]]
+                    for _, m in models if all((m, sd, t) in by_seed for sd in record["seeds"] for t in record["tasks"])}
         lines += ["| mean | " + " | ".join(mean_std(per_seed.get(m, [])) for _, m in models) + " |", ""]
-    lines.append("Training seconds per cell (one torch thread; median / max): " + "; ".join(
-        f"{m.removeprefix('latmos-')} {statistics.median(v):.1f} / {max(v):.1f}"
-        for m, v in record["train_seconds"].items() if v))
+    for v, by_model in record["train_seconds"].items():
+        lines.append(f"Training seconds per {v} cell (one torch thread; median / max): " + "; ".join(
+            f"{m.removeprefix('latmos-')} {statistics.median(t):.1f} / {max(t):.1f}" for m, t in by_model.items() if t))
     return "\n".join(lines)
 
 
