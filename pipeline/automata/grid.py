@@ -218,8 +218,8 @@ def run_benchmark(preset: str | S.Preset | dict[str, Any] = "quick", seeds: int 
                     f.result()
                     bar.update(1)
         for (kind, _, cs), cid, c in zip(resolved, ids, compute):
-            got = done.get(cid) or cached(out, cid, _cell_fn(out, kind, cs, cid), force and jobs == 1, compute=c,
-                                          spec=cs.to_dict())
+            got = done[cid] if cid in done else cached(out, cid, _cell_fn(out, kind, cs, cid), force and jobs == 1,
+                                                       compute=c, spec=cs.to_dict())
             if got is None:
                 missing += 1
             else:

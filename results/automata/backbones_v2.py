@@ -52,6 +52,8 @@ def protocol_cells(p: Protocol, tasks: list[str], cell_tasks: dict[str, dict[str
 def _reuse(src: Path, out: Path, tasks: list[str]) -> int:
     """Copy the held-out run's base cells of ``tasks`` from ``src/cells`` into ``out/cells`` (the GRU's
     and the baselines': same spec, same file); the cache still checks each one's spec digest."""
+    if not (src / "cells").is_dir():
+        raise SystemExit(f"--reuse {src}: no cells/ folder there (give a held-out run's --out directory)")
     n = 0
     (out / "cells").mkdir(parents=True, exist_ok=True)
     for t in tasks:

@@ -114,11 +114,14 @@ def main(path: str, protocol: str = "v2") -> int:
         sub = [t for t in tasks if info[t]["n_atoms"] == n_atoms and info[t]["kind"] == "random"]
         out += _table(f"### Base, the random tasks over {n_atoms} atom(s) ({len(sub)}: {2 ** n_atoms} valuations)",
                       base, [r for r in latmos_rows if r[1]["model"] == f"latmos-{rec}"] + BASELINES, sub)
-    scope = lt.get("scope") or {}
+    grid = res["spec"]  # the run's resolved grid: which tasks each variant and backbone ran on
 
     def scoped_tasks(v: str, bb: str) -> list[str]:
-        n = scope.get(v, {}).get(bb)
-        return [] if n is None and scope.get(v) is not None else tasks[:n] if n else list(tasks)
+        """The tasks the grid runs (variant ``v``, backbone ``bb``) on, as ``grid.plan`` does."""
+        if v == "positive":
+            return list(grid["positive_tasks"]) if bb in grid["positive_backbones"] else []
+        scope = grid.get("cell_tasks") or {}
+        return list(scope[v].get(bb, [])) if v in scope else list(tasks)
 
     for bb in lt["backbones"]:
         if bb == rec or not (sub := scoped_tasks("base", bb)):
@@ -147,7 +150,7 @@ def main(path: str, protocol: str = "v2") -> int:
             out.append(f"| {t} | {i['kind']} | {i['n_states']} | {i['n_atoms']} | {pt[t]:.3f} | {pr.get(t, float('nan')):.3f} |")
     # the positive-only protocol: the declared learner against RPNI on the true labels of the same data
     pos_rows: dict[str, list] = {}
-    pos_tasks = scoped_tasks("positive", rec) if proto["data"].get("positive") else []
+    pos_tasks = scoped_tasks("positive", rec)
     if positive and pos_tasks:
         learner = proto["latmos"]["positive_objectives"][0]
         model = f"latmos-{rec}" + ("-next" if learner == "next" else "")

@@ -22,7 +22,7 @@ from pathlib import Path
 from backbones_v2 import PROTOCOL, protocol_cells
 
 from pipeline.automata.protocol import load_protocol, protocol_digest
-from pipeline.automata.tables import mean_std, select
+from pipeline.automata.tables import avg_over_tasks, mean_std, select
 from pipeline.core.io import atomic_write_json
 
 TASKS = ["ltl0", "ltl1", "ltl2"]
@@ -47,15 +47,23 @@ def study(out: str | Path = "runs/automata-paper-v2", jobs: int = 1, progress: b
     res = protocol_cells(p, TASKS, {v: {bb: list(TASKS) for bb in BACKBONES[v]} for v in VARIANTS}, out, jobs=jobs,
                          progress=progress)
     cells = sorted(select(res["cells"], protocol="paper"), key=lambda c: c["seed"])  # each list in seed order
-    table = {v: {t: {m: [c["accuracy"] for c in select(cells, variant=v, task=t, model=m)
-                         if m.startswith("latmos-") or c.get("symbolize", "exact") == _symbolize(v)]
-                     for _, m in MODELS} for t in TASKS} for v in VARIANTS}
+
+    def of(v: str, m: str, **sel) -> list[dict]:
+        """Model ``m``'s cells on variant ``v`` (a baseline's on the observations reported for ``v``)."""
+        return [c for c in select(cells, variant=v, model=m, **sel)
+                if m.startswith("latmos-") or c.get("symbolize", "exact") == _symbolize(v)]
+
+    table = {v: {t: {m: [c["accuracy"] for c in of(v, m, task=t)] for _, m in MODELS} for t in TASKS}
+             for v in VARIANTS}
+    # the mean over the formulas per seed (only where a model has every formula), as the paper's tables average
+    means = {v: {m: avg_over_tasks(of(v, m)) for _, m in MODELS
+                 if all(len(table[v][t][m]) == len(p.seeds) for t in TASKS)} for v in VARIANTS}
     train_s = {v: {m: [c["train_seconds"] for c in select(cells, model=m, variant=v)] for _, m in MODELS[:3]}
                for v in VARIANTS}
     record = {"protocol": PROTOCOL, "protocol_digest": protocol_digest(p), "tasks": TASKS, "variants": VARIANTS,
               "backbones": BACKBONES, "seeds": p.seeds, "missing_cells": res["missing_cells"],
               "baseline_observations": {v: _symbolize(v) for v in VARIANTS}, "accuracy": table,
-              "train_seconds": train_s,
+              "mean_over_formulas": means, "train_seconds": train_s,
               "cells": [{k: c.get(k) for k in ("task", "variant", "model", "seed", "symbolize", "accuracy",
                                                "accuracy_unseen_prefix", "train_seconds")} for c in cells]}
     if not res["missing_cells"]:
@@ -74,12 +82,8 @@ def markdown(record: dict) -> str:
                   "| formula | " + " | ".join(label for label, _ in models) + " |", "|---|" + "---|" * len(models)]
         for t in record["tasks"]:
             lines.append(f"| {t} | " + " | ".join(mean_std(acc[t][m]) for _, m in models) + " |")
-        # the mean over formulas, per seed, then over seeds (from the cells, by seed)
-        by_seed = {(c["model"], c["seed"], c["task"]): c["accuracy"] for c in record["cells"] if c["variant"] == v
-                   and (c["model"].startswith("latmos-") or c.get("symbolize", "exact") == record["baseline_observations"][v])}
-        per_seed = {m: [statistics.mean(by_seed[(m, sd, t)] for t in record["tasks"]) for sd in record["seeds"]]
-                    for _, m in models if all((m, sd, t) in by_seed for sd in record["seeds"] for t in record["tasks"])}
-        lines += ["| mean | " + " | ".join(mean_std(per_seed.get(m, [])) for _, m in models) + " |", ""]
+        means = record["mean_over_formulas"][v]
+        lines += ["| mean | " + " | ".join(mean_std(means.get(m, [])) for _, m in models) + " |", ""]
     for v, by_model in record["train_seconds"].items():
         lines.append(f"Training seconds per {v} cell (one torch thread; median / max): " + "; ".join(
             f"{m.removeprefix('latmos-')} {statistics.median(t):.1f} / {max(t):.1f}" for m, t in by_model.items() if t))
