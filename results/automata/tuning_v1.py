@@ -92,13 +92,13 @@ def latmos_row(out_p: Path, cid: str, cs, dfa, label: str) -> dict:
 
 
 def baseline_rows(out_p: Path, p, task: str, variant: str, eps: float, data: dict, rank_factors: list[float],
-                  with_others: bool, variant_in_id: bool = False) -> list[tuple[str, str, dict]]:
+                  with_others: bool, variant_in_id: bool = False, seed: int = SEED) -> list[tuple[str, str, dict]]:
     """One tuning task's baselines cell at ALERGIA tolerance ``eps`` (cached under ``out_p``), as
-    (method, configuration, row): ALERGIA's row, and with ``with_others`` Sp-Learn's (one per rank
+    (method, configuration, row) for run seed ``seed``: ALERGIA's row, and with ``with_others`` Sp-Learn's (one per rank
     factor) and RPNI's, which do not depend on ``eps``. ``variant_in_id``: the variant is part of the
     cell's file name (v1's study ran base only and left it out)."""
     st = dataclasses.replace(p.settings, alergia_eps=eps, spectral_basis=p.baselines.spectral_basis)
-    cs, _ = resolve_baselines(task, variant, SEED, "paper", tuple(rank_factors), data=data,
+    cs, _ = resolve_baselines(task, variant, seed, "paper", tuple(rank_factors), data=data,
                               methods=("alergia", "spectral", "rpni"), settings=st)
     id_kw = {"variant": variant} if variant_in_id else {}
     cid = short_id(cell_id("baselines", task=task, eps=eps, **id_kw, spec=cs.digest()[:16]))

@@ -66,7 +66,7 @@ def main(out: str = "runs/automata-tuning-v2", part: str | None = None) -> list[
             for eps in ALERGIA_EPS:
                 for task in TASKS:
                     for method, cfg, r in baseline_rows(out_p, p, task, variant, eps, data, SPECTRAL_RANK_FACTORS,
-                                                        eps == ALERGIA_EPS[0], variant_in_id=True):
+                                                        eps == ALERGIA_EPS[0], variant_in_id=True, seed=SEED):
                         if r.get("symbolize", "exact") != "exact" and variant == "base":
                             continue
                         rows.append({"method": method, "variant": f"{variant}/{r.get('symbolize', 'exact')}",
